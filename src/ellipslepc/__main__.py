@@ -1,0 +1,3 @@
+from ellipslepc.cli import main
+
+raise SystemExit(main())
