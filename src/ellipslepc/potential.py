@@ -1,0 +1,176 @@
+"""Harmonic repulsion V = eps/2 (1 - s)^2 for s < 1 (paper, Eq. 1): energy, forces, torques, virial.
+
+Generalised forces are f = -dV/du per particle, in the DOF order of :mod:`ellipslepc.geometry`
+(2D: F_x, F_y, T_theta; 3D: F_x, F_y, F_z, and the torque components along e1, e2).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from . import geometry as geo
+from .neighbours import VerletList
+
+_CHUNK = 256
+
+
+@njit(cache=True, inline="always")
+def _min_image(pos, box, i, j, r):
+    d = r.shape[0]
+    for p in range(d):
+        x = pos[j, p] - pos[i, p]
+        r[p] = x - box[p] * np.rint(x / box[p])
+
+
+@njit(cache=True, parallel=True)
+def evaluate_pairs(pos, box, Q, dQ, d2Q, pairs, lam, model, order, cutoff, s, grad):
+    """s (and ds/du if order >= 1, only where s < cutoff) for every pair; lam updated in place."""
+    P = pairs.shape[0]
+    d = pos.shape[1]
+    dr = dQ.shape[1]
+    n = 2 * (d + dr)
+    nchunk = (P + _CHUNK - 1) // _CHUNK
+    for c in prange(nchunk):
+        wm = np.empty((4, d, d))
+        wv = np.empty((5 + 2 * dr, d))
+        wf = np.empty(n)
+        h = np.empty((n, n))
+        r = np.empty(d)
+        for k in range(c * _CHUNK, min(P, (c + 1) * _CHUNK)):
+            i = pairs[k, 0]
+            j = pairs[k, 1]
+            _min_image(pos, box, i, j, r)
+            sk, lk, _ = geo.pair_kernel(r, Q[i], Q[j], dQ[i], dQ[j], d2Q[i], d2Q[j], lam[k], model,
+                                        min(order, 1), cutoff, grad[k], h, wm, wv, wf)
+            s[k] = sk
+            lam[k] = lk
+
+
+@njit(cache=True)
+def _accumulate(pos, box, pairs, s, grad, eps, N, df, d):
+    """Energy, generalised forces and virial tensor from the pair results (serial scatter)."""
+    f = np.zeros((N, df))
+    vir = np.zeros((d, d))
+    V = 0.0
+    r = np.empty(d)
+    for k in range(pairs.shape[0]):
+        sk = s[k]
+        if sk < 1.0:
+            w = eps * (1.0 - sk)
+            V += 0.5 * w * (1.0 - sk)
+            i = pairs[k, 0]
+            j = pairs[k, 1]
+            for m in range(df):
+                f[i, m] += w * grad[k, m]
+                f[j, m] += w * grad[k, df + m]
+            _min_image(pos, box, i, j, r)
+            # -r_a dV/dr_b with dV/dr = dV/dx_j = -w ds/dx_j
+            for a in range(d):
+                for b in range(d):
+                    vir[a, b] += w * r[a] * grad[k, df + b]
+    return V, f, vir
+
+
+@dataclass
+class ForceResult:
+    energy: float            # total V
+    force: np.ndarray        # (N, d_f) generalised forces -dV/du
+    pressure: float          # virial pressure, P = tr(stress)/d = sum eps (1-s) s / (d Vol)
+    stress: np.ndarray       # (d, d) virial stress tensor, -(1/Vol) sum r_a dV/dr_b
+    s: np.ndarray            # (P,) r/sigma for every candidate pair
+    pairs: np.ndarray        # (P, 2) candidate pairs
+    lam: np.ndarray          # (P,) lambda* (warm start for the next call)
+
+    @property
+    def contacts(self):
+        """(N_c, 2) pairs with s < 1 (all contacts, rattlers included)."""
+        return self.pairs[self.s < 1.0]
+
+
+class System:
+    """A configuration of ellipses/spheroids with a Verlet candidate list and warm-started lambdas.
+
+    `position` (N,d), `orientation` (N,d) unit major axes, `semi_axes` (N,2) = (A, B), `box` (d,).
+    `skin` is the Verlet skin (default 0.1 B_min); candidate pairs are those whose bounding
+    spheres (radius A) overlap within the skin; the list is rebuilt when a particle has moved by
+    more than skin/2 (orientations never force a rebuild).
+    """
+
+    def __init__(self, position, orientation, semi_axes, box, model="pw", eps=1.0, skin=None,
+                 neighbour_method="auto"):
+        self.semi_axes = np.ascontiguousarray(semi_axes, dtype=float)
+        self.box = np.ascontiguousarray(box, dtype=float)
+        self.dim = self.box.shape[0]
+        self.d_f = geo.dof_per_particle(self.dim)
+        self.model = geo.model_code(model)
+        self.eps = float(eps)
+        self.skin = float(0.1 * self.semi_axes[:, 1].min()) if skin is None else float(skin)
+        self.neighbour_method = neighbour_method
+        self.verlet = VerletList(self.semi_axes[:, 0], self.box, self.skin, method=neighbour_method)
+        self.set_configuration(position, orientation)
+
+    @property
+    def N(self):
+        return self.position.shape[0]
+
+    def set_configuration(self, position, orientation=None):
+        self.position = np.ascontiguousarray(position, dtype=float) % self.box
+        if orientation is not None:
+            mu = np.asarray(orientation, dtype=float)
+            self.orientation = np.ascontiguousarray(mu / np.linalg.norm(mu, axis=1)[:, None])
+            self.frames = geo.particle_frames(self.orientation, self.semi_axes)
+        self._update_pairs()
+
+    def _update_pairs(self):
+        if self.verlet.update(self.position):
+            self.pairs = self.verlet.pairs
+            self.lam = np.full(len(self.pairs), -1.0)   # cold start after a rebuild
+            return True
+        return False
+
+    @property
+    def n_builds(self):
+        return self.verlet.n_builds
+
+    def _evaluate(self, order, cutoff=1.0):
+        P = len(self.pairs)
+        s = np.empty(P)
+        grad = np.empty((P, 2 * self.d_f)) if order >= 1 else np.empty((P, 0))
+        fr = self.frames
+        evaluate_pairs(self.position, self.box, fr.Q, fr.dQ, fr.d2Q, self.pairs, self.lam,
+                       self.model, order, cutoff, s, grad)
+        return s, grad
+
+    def contact_values(self):
+        """(pairs, s, lam) of all candidate pairs."""
+        s, _ = self._evaluate(0)
+        return self.pairs, s, self.lam.copy()
+
+    def energy(self):
+        s, _ = self._evaluate(0)
+        o = np.clip(1.0 - s, 0.0, None)
+        return 0.5 * self.eps * float(np.dot(o, o))
+
+    def forces(self) -> ForceResult:
+        s, grad = self._evaluate(1)
+        V, f, vir = _accumulate(self.position, self.box, self.pairs, s, grad, self.eps, self.N,
+                                self.d_f, self.dim)
+        vol = float(np.prod(self.box))
+        stress = vir / vol
+        return ForceResult(V, f, float(np.trace(stress)) / self.dim, stress, s, self.pairs,
+                           self.lam.copy())
+
+    def contacts(self):
+        """Contacts (s < 1): pairs (N_c, 2), s and lambda."""
+        s, _ = self._evaluate(0)
+        m = s < 1.0
+        return self.pairs[m], s[m], self.lam[m].copy()
+
+
+def system_from_packing(packing, model=None, **kw) -> System:
+    """A :class:`System` for a :class:`ellipslepc.packing.Packing`."""
+    model = packing.contact_model if model is None else model
+    return System(packing.position, packing.orientation, packing.semi_axes, packing.box,
+                  model=model, **kw)
