@@ -1,2 +1,233 @@
-def main(argv=None):
+"""Command line: a thin layer over the Python API.
+
+    ellipslepc                       small default scene (also under mpirun -n 2)
+    ellipslepc random  ...           random configuration in the packing format
+    ellipslepc info FILE.h5          what a packing file holds: N, phi, V, contacts, residual
+    ellipslepc matrix FILE.h5 --which M|H|S [--mass-weighted] --out OUT.npz|OUT.petsc
+
+Exit status: 0 success, 2 usage or input errors (one line on stderr, nothing written),
+1 runtime failures.  Arguments after `--` (or any -eps_*, -st_*, -tao_*, -mat_*, -ksp_*, -pc_*
+option) go to PETSc.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+import numpy as np
+
+PETSC_PREFIXES = ("-eps_", "-st_", "-tao_", "-mat_", "-ksp_", "-pc_", "-log_", "-options_",
+                  "-malloc", "-info", "-help_petsc")
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, no usage dump
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def split_petsc_args(argv):
+    """Separate PETSc options (-eps_*, -st_*, ... and everything after `--`) from ours."""
+    ours, petsc = [], []
+    k = 0
+    while k < len(argv):
+        a = argv[k]
+        if a == "--":
+            petsc.extend(argv[k + 1:])
+            break
+        if a.startswith(PETSC_PREFIXES):
+            petsc.append(a)
+            if k + 1 < len(argv) and not argv[k + 1].startswith("-"):
+                petsc.append(argv[k + 1])
+                k += 1
+        else:
+            ours.append(a)
+        k += 1
+    return ours, petsc
+
+
+def _finite(name):
+    def conv(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{name} must be finite, got {text!r}")
+        return v
+    return conv
+
+
+def _positive_int(name, minimum=1):
+    def conv(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"{name} must be >= {minimum}, got {v}")
+        return v
+    return conv
+
+
+def _check_output(path, force):
+    """An output we may write: parent exists and is writable, no clobbering without --force."""
+    parent = os.path.dirname(os.path.abspath(path)) or "."
+    if not os.path.isdir(parent):
+        raise UsageError(f"--out: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise UsageError(f"--out: directory {parent} is not writable")
+    if os.path.exists(path) and not force:
+        raise UsageError(f"--out: {path} exists (use --force to overwrite)")
+
+
+def build_parser():
+    p = _Parser(prog="ellipslepc", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command")
+
+    r = sub.add_parser("random", help="random configuration in the packing format")
+    r.add_argument("--dim", type=int, choices=(2, 3), default=2)
+    r.add_argument("--n", type=_positive_int("--n", 2), default=64)
+    r.add_argument("--alpha", type=_finite("--alpha"), default=1.5)
+    r.add_argument("--phi", type=_finite("--phi"), default=0.5,
+                   help="nominal packing fraction (sum of particle areas / box)")
+    r.add_argument("--ratio", type=_finite("--ratio"), default=None,
+                   help="size ratio large/small (default 1.4 in 2D, 1 in 3D)")
+    r.add_argument("--large-fraction", type=_finite("--large-fraction"), default=1 / 3,
+                   help="number fraction of large particles (default 1/3: small:large = 2:1)")
+    r.add_argument("--seed", type=int, default=1)
+    r.add_argument("--out", required=True)
+    r.add_argument("--force", action="store_true")
+
+    i = sub.add_parser("info", help="summary of the packings in a file")
+    i.add_argument("file")
+    i.add_argument("--contact", choices=("pw", "gb"), default=None,
+                   help="contact model for the evaluation (default: the file's)")
+
+    m = sub.add_parser("matrix", help="export H, S or M of a packing")
+    m.add_argument("file")
+    m.add_argument("--which", choices=("M", "H", "S"), default="M")
+    m.add_argument("--mass-weighted", action="store_true")
+    m.add_argument("--group", default=None, help="packing group (default: the only one)")
+    m.add_argument("--out", required=True, help=".npz (scipy) or .petsc/.bin (PETSc binary)")
+    m.add_argument("--force", action="store_true")
+    m.add_argument("--contact", choices=("pw", "gb"), default=None)
+    return p
+
+
+# ------------------------------------------------------------------------------ commands
+
+def cmd_random(a):
+    from .io import write_packings
+    from .scenes import random_packing
+    _check_output(a.out, a.force)
+    ratio = a.ratio if a.ratio is not None else (1.4 if a.dim == 2 else 1.0)
+    pk = random_packing(a.n, a.dim, a.alpha, a.phi, seed=a.seed, ratio=ratio,
+                        large_fraction=a.large_fraction)
+    write_packings(a.out, {"/random": pk}, overwrite=a.force)
+    print(f"wrote {a.out}: N={pk.N} dim={pk.dim} alpha={pk.alpha:g} phi={pk.phi:.6f}")
     return 0
+
+
+def cmd_info(a):
+    from .io import read_packings
+    from .potential import system_from_packing
+    packs = read_packings(a.file)
+    print(f"{'group':<28} {'dim':>3} {'N':>7} {'alpha':>7} {'phi':>9} {'V/N':>11} {'N_c':>7} "
+          f"{'max|f|':>10} {'P':>10}")
+    for g, pk in packs.items():
+        system = system_from_packing(pk, model=a.contact)
+        fr = system.forces()
+        print(f"{g:<28} {pk.dim:>3} {pk.N:>7} {pk.alpha:>7.4g} {pk.phi:>9.6f} "
+              f"{fr.energy / pk.N:>11.4e} {len(fr.contacts):>7} {np.abs(fr.force).max():>10.3e} "
+              f"{fr.pressure:>10.3e}")
+    return 0
+
+
+def cmd_matrix(a, petsc_args):
+    from .assembly import assemble, assemble_petsc
+    from .io import read_packing
+    from .potential import system_from_packing
+    out = a.out
+    kind = "npz" if out.endswith(".npz") else ("petsc" if out.endswith((".petsc", ".bin", ".dat"))
+                                             else None)
+    if kind is None:
+        raise UsageError("--out: suffix must be .npz (scipy) or .petsc/.bin/.dat (PETSc binary)")
+    _check_output(out, a.force)
+    pk = read_packing(a.file, a.group)
+    system = system_from_packing(pk, model=a.contact)
+    tmp = f"{out}.tmp-{os.getpid()}"
+    if kind == "npz":
+        import scipy.sparse as sp
+        A = assemble(system, which=(a.which,), mass=pk.mass, inertia=pk.inertia,
+                     mass_weighted=a.mass_weighted)[a.which]
+        with open(tmp, "wb") as fh:
+            sp.save_npz(fh, A)
+        os.replace(tmp, out)
+    else:
+        from .parallel import init
+        PETSc = init(["ellipslepc"] + petsc_args)
+        A = assemble_petsc(system, which=(a.which,), mass=pk.mass, inertia=pk.inertia,
+                           mass_weighted=a.mass_weighted)[a.which]
+        comm = PETSc.COMM_WORLD
+        tmp = comm.tompi4py().bcast(tmp, root=0)
+        viewer = PETSc.Viewer().createBinary(tmp, mode="w", comm=comm)
+        A.view(viewer)
+        viewer.destroy()
+        comm.tompi4py().Barrier()
+        if comm.getRank() == 0:
+            os.replace(tmp, out)
+            if os.path.exists(tmp + ".info"):
+                os.replace(tmp + ".info", out + ".info")
+        A = None
+    rank0 = True
+    try:
+        from mpi4py import MPI
+        rank0 = MPI.COMM_WORLD.Get_rank() == 0
+    except Exception:  # pragma: no cover - mpi4py always present in our environment
+        pass
+    if rank0:
+        print(f"wrote {out}: {a.which}{' (mass-weighted)' if a.mass_weighted else ''}, "
+              f"{pk.N * system.d_f} x {pk.N * system.d_f}")
+    return 0
+
+
+def cmd_default(petsc_args):
+    from .scenes import default_scene
+    return default_scene(petsc_args)
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ours, petsc_args = split_petsc_args(argv)
+    try:
+        a = build_parser().parse_args(ours)
+        if a.command is None:
+            return cmd_default(petsc_args)
+        if a.command == "random":
+            return cmd_random(a)
+        if a.command == "info":
+            return cmd_info(a)
+        if a.command == "matrix":
+            return cmd_matrix(a, petsc_args)
+        raise UsageError(f"ellipslepc: unknown command {a.command}")
+    except UsageError as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    except FileExistsError as e:
+        print(f"ellipslepc: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # validation errors name their field; PackingFormatError is one
+        print(f"ellipslepc: {e}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("ellipslepc: out of memory", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("ellipslepc: interrupted", file=sys.stderr)
+        return 130

@@ -30,8 +30,9 @@ PW = 0  # exact Perram-Wertheim contact function
 GB = 1  # Gay-Berne approximation, lambda = 1/2
 MODELS = {"pw": PW, "gb": GB}
 
-#: Newton on F_lam = 0 stops when the step falls below this; the step is then applied with a
-#: first-order update of G and a, whose error is O(step^2) ~ 1e-20.
+#: Newton on F_lam = 0 stops when |step| <= LAM_TOL * min(lam, 1 - lam) (relative to the distance
+#: from the nearer end, where G varies on the scale of lam or 1 - lam); the step is then applied
+#: with a first-order update of G and a, whose relative error is O((step/lam)^2) ~ 1e-20.
 LAM_TOL = 1e-10
 LAM_MAXIT = 100
 
@@ -273,7 +274,7 @@ def pair_kernel(r, Qi, Qj, dQi, dQj, d2Qi, d2Qj, lam0, model, order, cutoff, gra
             else:
                 hi = lam
             step = -Fl / Fll
-            if abs(step) <= LAM_TOL:
+            if abs(step) <= max(LAM_TOL * min(lam, 1.0 - lam), 1e-15):
                 if step != 0.0:
                     # apply the last Newton step to first order, G' = G - step G D G,
                     # a' = a - step G D a (error O(step^2) ~ 1e-20), instead of a new inversion
