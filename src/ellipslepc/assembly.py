@@ -23,7 +23,6 @@ from numba import njit, prange
 
 from . import geometry as geo
 from .neighbours import adjacency
-from .potential import _min_image
 
 
 def mass_metric(mass, inertia, dim):
@@ -88,12 +87,11 @@ def _fill(lo, hi, pos, box, Q, dQ, d2Q, adj_ptr, adj_nbr, adj_pair, lam, model, 
     df = d + dr
     n = 2 * df
     for i in prange(lo, hi):
-        wm = np.empty((4, d, d))
-        wv = np.empty((5 + 2 * dr, d))
+        W = np.empty((5, d, d))
+        V = np.empty((6 + 2 * dr, d))
         wf = np.empty(n)
-        g = np.empty(n)
+        g2 = np.empty((1, n))
         h = np.empty((n, n))
-        r = np.empty(d)
         nb = adj_ptr[i + 1] - adj_ptr[i]
         row0 = (i - lo) * df
         ds = diag_slot[i - lo]
@@ -108,20 +106,25 @@ def _fill(lo, hi, pos, box, Q, dQ, d2Q, adj_ptr, adj_nbr, adj_pair, lam, model, 
             k = adj_pair[adj_ptr[i] + t]
             b = t if t < ds else t + 1          # block slot of column j
             p, q = (i, j) if i < j else (j, i)   # canonical pair order
-            _min_image(pos, box, p, q, r)
-            s, _, _ = geo.pair_kernel(r, Q[p], Q[q], dQ[p], dQ[q], d2Q[p], d2Q[q], lam[k], model,
-                                      2, np.inf, g, h, wm, wv, wf)
+            if d == 2:
+                geo.load_separation(pos, box, p, q, V, 2)
+                s, _, _ = geo.pair_kernel_d(p, q, Q, dQ, d2Q, lam[k], model, 2, np.inf, g2, 0, h,
+                                            W, V, wf, 2, 1)
+            else:
+                geo.load_separation(pos, box, p, q, V, 3)
+                s, _, _ = geo.pair_kernel_d(p, q, Q, dQ, d2Q, lam[k], model, 2, np.inf, g2, 0, h,
+                                            W, V, wf, 3, 2)
             oi = 0 if i == p else df              # offset of i's DOFs in the pair vector
             oj = df - oi
             w = eps * (1.0 - s)
             for a in range(df):
                 st = indptr[row0 + a]
                 for cc in range(df):
-                    hv = eps * g[oi + a] * g[oj + cc]
+                    hv = eps * g2[0, oi + a] * g2[0, oj + cc]
                     sv = w * h[oi + a, oj + cc]
                     dataH[st + b * df + cc] = hv
                     dataS[st + b * df + cc] = sv
-                    dataH[st + ds * df + cc] += eps * g[oi + a] * g[oi + cc]
+                    dataH[st + ds * df + cc] += eps * g2[0, oi + a] * g2[0, oi + cc]
                     dataS[st + ds * df + cc] += w * h[oi + a, oi + cc]
 
 

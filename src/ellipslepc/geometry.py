@@ -159,114 +159,119 @@ def rotate_orientation(mu, rot):
 
 # --------------------------------------------------------------------------------------------
 # Numba pair kernel
+#
+# Performance note: small arrays are never sliced inside the kernel.  Views of workspace rows
+# (C = W[0], ...) cost a reference-count update each, which LLVM cannot prune in a kernel with
+# loops and branches; indexing W[0, p, q] directly instead made the kernel 10-15x faster.  The
+# dimension d (and d_r) are passed as literal constants so that every loop has a fixed trip count.
+# Workspace layout:  W (5, d, d): 0 C, 1 G, 2 D = Qj - Qi, 3 G D;
+#                    V (6 + 2 d_r, d): 0 a, 1 D a, 2 G D a, 3, 4 scratch, 5 r, 6.. w_t = dC_t a.
 # --------------------------------------------------------------------------------------------
 
 @njit(cache=True, inline="always")
-def _inv_sym(C, G, d):
-    """Inverse of a symmetric positive-definite 2x2 or 3x3 matrix (adjugate formula)."""
+def _inv_w(W, src, dst, d):
+    """W[dst] = inverse of the symmetric positive-definite W[src] (adjugate formula)."""
     if d == 2:
-        idet = 1.0 / (C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0])
-        G[0, 0] = C[1, 1] * idet
-        G[1, 1] = C[0, 0] * idet
-        G[0, 1] = -C[0, 1] * idet
-        G[1, 0] = G[0, 1]
+        idet = 1.0 / (W[src, 0, 0] * W[src, 1, 1] - W[src, 0, 1] * W[src, 1, 0])
+        W[dst, 0, 0] = W[src, 1, 1] * idet
+        W[dst, 1, 1] = W[src, 0, 0] * idet
+        W[dst, 0, 1] = -W[src, 0, 1] * idet
+        W[dst, 1, 0] = W[dst, 0, 1]
     else:
-        c00 = C[1, 1] * C[2, 2] - C[1, 2] * C[2, 1]
-        c01 = C[1, 2] * C[2, 0] - C[1, 0] * C[2, 2]
-        c02 = C[1, 0] * C[2, 1] - C[1, 1] * C[2, 0]
-        idet = 1.0 / (C[0, 0] * c00 + C[0, 1] * c01 + C[0, 2] * c02)
-        G[0, 0] = c00 * idet
-        G[0, 1] = (C[0, 2] * C[2, 1] - C[0, 1] * C[2, 2]) * idet
-        G[0, 2] = (C[0, 1] * C[1, 2] - C[0, 2] * C[1, 1]) * idet
-        G[1, 1] = (C[0, 0] * C[2, 2] - C[0, 2] * C[2, 0]) * idet
-        G[1, 2] = (C[0, 2] * C[1, 0] - C[0, 0] * C[1, 2]) * idet
-        G[2, 2] = (C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]) * idet
-        G[1, 0] = G[0, 1]
-        G[2, 0] = G[0, 2]
-        G[2, 1] = G[1, 2]
+        c00 = W[src, 1, 1] * W[src, 2, 2] - W[src, 1, 2] * W[src, 2, 1]
+        c01 = W[src, 1, 2] * W[src, 2, 0] - W[src, 1, 0] * W[src, 2, 2]
+        c02 = W[src, 1, 0] * W[src, 2, 1] - W[src, 1, 1] * W[src, 2, 0]
+        idet = 1.0 / (W[src, 0, 0] * c00 + W[src, 0, 1] * c01 + W[src, 0, 2] * c02)
+        W[dst, 0, 0] = c00 * idet
+        W[dst, 0, 1] = (W[src, 0, 2] * W[src, 2, 1] - W[src, 0, 1] * W[src, 2, 2]) * idet
+        W[dst, 0, 2] = (W[src, 0, 1] * W[src, 1, 2] - W[src, 0, 2] * W[src, 1, 1]) * idet
+        W[dst, 1, 1] = (W[src, 0, 0] * W[src, 2, 2] - W[src, 0, 2] * W[src, 2, 0]) * idet
+        W[dst, 1, 2] = (W[src, 0, 2] * W[src, 1, 0] - W[src, 0, 0] * W[src, 1, 2]) * idet
+        W[dst, 2, 2] = (W[src, 0, 0] * W[src, 1, 1] - W[src, 0, 1] * W[src, 1, 0]) * idet
+        W[dst, 1, 0] = W[dst, 0, 1]
+        W[dst, 2, 0] = W[dst, 0, 2]
+        W[dst, 2, 1] = W[dst, 1, 2]
 
 
 @njit(cache=True, inline="always")
-def _matvec(M, v, out, d):
+def _wv(W, m, V, src, dst, d):
+    """V[dst] = W[m] V[src]."""
     for p in range(d):
         acc = 0.0
         for q in range(d):
-            acc += M[p, q] * v[q]
-        out[p] = acc
+            acc += W[m, p, q] * V[src, q]
+        V[dst, p] = acc
 
 
 @njit(cache=True, inline="always")
-def _dot(u, v, d):
+def _vv(V, x, y, d):
     acc = 0.0
     for p in range(d):
-        acc += u[p] * v[p]
+        acc += V[x, p] * V[y, p]
     return acc
 
 
 @njit(cache=True, inline="always")
-def _lam_eval(lam, r, Qi, Qj, D, C, G, a, Da, GDa, d):
+def _lam_eval(lam, i, j, Q, W, V, d):
     """C, G, a, Da, GDa at lam; returns (r.a, a.D.a, F_lam, F_lamlam)."""
     for p in range(d):
         for q in range(d):
-            C[p, q] = (1.0 - lam) * Qi[p, q] + lam * Qj[p, q]
-    _inv_sym(C, G, d)
-    _matvec(G, r, a, d)
-    _matvec(D, a, Da, d)
-    _matvec(G, Da, GDa, d)
-    ra = _dot(r, a, d)
-    aDa = _dot(a, Da, d)
-    aDGDa = _dot(Da, GDa, d)
+            W[0, p, q] = (1.0 - lam) * Q[i, p, q] + lam * Q[j, p, q]
+    _inv_w(W, 0, 1, d)
+    _wv(W, 1, V, 5, 0, d)
+    _wv(W, 2, V, 0, 1, d)
+    _wv(W, 1, V, 1, 2, d)
+    ra = _vv(V, 5, 0, d)
+    aDa = _vv(V, 0, 1, d)
+    aDGDa = _vv(V, 1, 2, d)
     c = lam * (1.0 - lam)
     Fl = (1.0 - 2.0 * lam) * ra - c * aDa
     Fll = -2.0 * ra - 2.0 * (1.0 - 2.0 * lam) * aDa + 2.0 * c * aDGDa
     return ra, aDa, Fl, Fll
 
 
-@njit(cache=True)
-def pair_kernel(r, Qi, Qj, dQi, dQj, d2Qi, d2Qj, lam0, model, order, cutoff, grad, hess, wm, wv, wf):
-    """Contact function of one pair and its derivatives.
-
-    r: (d,) minimum-image x_j - x_i.  Q*, dQ*, d2Q*: frames of i and j.  lam0: warm start in (0,1)
-    (anything else: cold start).  model: PW or GB.  order: 0 (s), 1 (+grad), 2 (+hess).
-    cutoff: derivatives are only computed when s < cutoff.  grad (2 d_f,), hess (2 d_f, 2 d_f):
-    outputs, derivatives of s with respect to [x_i, rot_i, x_j, rot_j].
-    Workspace: wm (4, d, d), wv (5 + 2 d_r, d), wf (2 d_f,).
-    Returns (s, lam, number of Newton evaluations).
-    """
-    d = r.shape[0]
-    dr = dQi.shape[0]
-    df = d + dr
-    C = wm[0]
-    G = wm[1]
-    D = wm[2]
-    a = wv[0]
-    Da = wv[1]
-    GDa = wv[2]
-    tmp = wv[3]
-    tmp2 = wv[4]
+@njit(cache=True, inline="always")
+def _quad_inv(i, Q, W, V, d):
+    """r.Q_i^-1.r (uses W[4] and V[3])."""
     for p in range(d):
         for q in range(d):
-            D[p, q] = Qj[p, q] - Qi[p, q]
+            W[4, p, q] = Q[i, p, q]
+    _inv_w(W, 4, 1, d)
+    _wv(W, 1, V, 5, 3, d)
+    return _vv(V, 5, 3, d)
+
+
+@njit(cache=True, inline="always")
+def pair_kernel_d(i, j, Q, dQ, d2Q, lam0, model, order, cutoff, gout, krow, hess, W, V, wf,
+                  d, dr):
+    """Contact function of the pair (i, j) and its derivatives, for a literal dimension d, d_r.
+
+    The caller puts r = x_j - x_i (minimum image) in V[5].  Q (N,d,d), dQ (N,d_r,d,d),
+    d2Q (N,d_r,d_r,d,d): per-particle frames.  lam0: warm start in (0,1) (else cold start).
+    model: PW or GB.  order: 0 (s), 1 (+grad), 2 (+hess).  Derivatives are computed only when
+    s < cutoff: ds/du into gout[krow, :], d2s/du2 into hess (2 d_f, 2 d_f), u = [x_i, rot_i, x_j,
+    rot_j].  Returns (s, lam, number of Newton evaluations).
+    """
+    df = d + dr
+    for p in range(d):
+        for q in range(d):
+            W[2, p, q] = Q[j, p, q] - Q[i, p, q]
 
     nit = 0
     if model == GB:
         lam = 0.5
-        ra, aDa, Fl, Fll = _lam_eval(lam, r, Qi, Qj, D, C, G, a, Da, GDa, d)
+        ra, aDa, Fl, Fll = _lam_eval(lam, i, j, Q, W, V, d)
     else:
         lo = 0.0
         hi = 1.0
         lam = lam0
         if not (lam0 > 0.0 and lam0 < 1.0):
             # cold start, exact for spheres: lam* = q/(p+q), p^2 = r.Qi^-1.r, q^2 = r.Qj^-1.r
-            _inv_sym(Qi, G, d)
-            _matvec(G, r, a, d)
-            pp = np.sqrt(_dot(r, a, d))
-            _inv_sym(Qj, G, d)
-            _matvec(G, r, a, d)
-            qq = np.sqrt(_dot(r, a, d))
+            pp = np.sqrt(_quad_inv(i, Q, W, V, d))
+            qq = np.sqrt(_quad_inv(j, Q, W, V, d))
             lam = qq / (pp + qq)
         while True:
-            ra, aDa, Fl, Fll = _lam_eval(lam, r, Qi, Qj, D, C, G, a, Da, GDa, d)
+            ra, aDa, Fl, Fll = _lam_eval(lam, i, j, Q, W, V, d)
             nit += 1
             # F is concave in lam, so F_lam decreases: keep the root bracketed
             if Fl > 0.0:
@@ -277,29 +282,28 @@ def pair_kernel(r, Qi, Qj, dQi, dQj, d2Qi, d2Qj, lam0, model, order, cutoff, gra
             if abs(step) <= max(LAM_TOL * min(lam, 1.0 - lam), 1e-15):
                 if step != 0.0:
                     # apply the last Newton step to first order, G' = G - step G D G,
-                    # a' = a - step G D a (error O(step^2) ~ 1e-20), instead of a new inversion
-                    GD = wm[3]
+                    # a' = a - step G D a (error O((step/lam)^2)), instead of a new inversion
                     for p in range(d):
                         for q in range(d):
                             acc = 0.0
                             for k in range(d):
-                                acc += G[p, k] * D[k, q]
-                            GD[p, q] = acc
+                                acc += W[1, p, k] * W[2, k, q]
+                            W[3, p, q] = acc
                     for p in range(d):
                         for q in range(p, d):
                             acc = 0.0
                             for k in range(d):
-                                acc += GD[p, k] * G[k, q]
-                            G[p, q] -= step * acc
-                            G[q, p] = G[p, q]
+                                acc += W[3, p, k] * W[1, k, q]
+                            W[1, p, q] -= step * acc
+                            W[1, q, p] = W[1, p, q]
                     for p in range(d):
-                        a[p] -= step * GDa[p]
+                        V[0, p] -= step * V[2, p]
                     lam += step
-                    _matvec(D, a, Da, d)
-                    _matvec(G, Da, GDa, d)
-                    ra = _dot(r, a, d)
-                    aDa = _dot(a, Da, d)
-                    aDGDa = _dot(Da, GDa, d)
+                    _wv(W, 2, V, 0, 1, d)
+                    _wv(W, 1, V, 1, 2, d)
+                    ra = _vv(V, 5, 0, d)
+                    aDa = _vv(V, 0, 1, d)
+                    aDGDa = _vv(V, 1, 2, d)
                     Fll = (-2.0 * ra - 2.0 * (1.0 - 2.0 * lam) * aDa
                            + 2.0 * lam * (1.0 - lam) * aDGDa)
                 break
@@ -319,22 +323,23 @@ def pair_kernel(r, Qi, Qj, dQi, dQj, d2Qi, d2Qj, lam0, model, order, cutoff, gra
     # ---------------- first derivatives of F (at fixed lam: envelope theorem) ----------------
     n = 2 * df
     l1 = 1.0 - lam
-    for k in range(n):
-        grad[k] = 0.0
     for p in range(d):
-        grad[p] = -2.0 * c * a[p]          # F_r = 2 c a; d/dx_i = -, d/dx_j = +
-        grad[df + p] = 2.0 * c * a[p]
-    # w_t = dC_t a for the rotational DOFs: i's (t < dr) with (1-lam) dQi, j's with lam dQj
-    for u in range(dr):
-        wi = wv[5 + u]
-        wj = wv[5 + dr + u]
-        _matvec(dQi[u], a, wi, d)
-        _matvec(dQj[u], a, wj, d)
+        gout[krow, p] = -2.0 * c * V[0, p]          # F_r = 2 c a; d/dx_i = -, d/dx_j = +
+        gout[krow, df + p] = 2.0 * c * V[0, p]
+    # w_t = dC_t a: i's DOFs (t < dr) with (1-lam) dQi, j's with lam dQj  -> V[6 + t]
+    for t in range(2 * dr):
+        if t < dr:
+            pi, u, fac, col = i, t, l1, d + t
+        else:
+            pi, u, fac, col = j, t - dr, lam, df + d + (t - dr)
+        aw = 0.0
         for p in range(d):
-            wi[p] *= l1
-            wj[p] *= lam
-        grad[d + u] = -c * _dot(a, wi, d)  # dF = -c a.dC.a
-        grad[df + d + u] = -c * _dot(a, wj, d)
+            acc = 0.0
+            for q in range(d):
+                acc += dQ[pi, u, p, q] * V[0, q]
+            V[6 + t, p] = fac * acc
+            aw += V[0, p] * V[6 + t, p]
+        gout[krow, col] = -c * aw                    # dF = -c a.dC.a
 
     if order >= 2:
         # ---------------- second derivatives of F at fixed lam ----------------
@@ -343,30 +348,33 @@ def pair_kernel(r, Qi, Qj, dQi, dQj, d2Qi, d2Qj, lam0, model, order, cutoff, gra
                 hess[k, m] = 0.0
         for p in range(d):
             for q in range(d):
-                v = 2.0 * c * G[p, q]      # F_rr = 2 c G
+                v = 2.0 * c * W[1, p, q]               # F_rr = 2 c G
                 hess[p, q] = v
                 hess[df + p, df + q] = v
                 hess[p, df + q] = -v
                 hess[df + p, q] = -v
         for t in range(2 * dr):
-            w = wv[5 + t]
             col = d + t if t < dr else df + d + (t - dr)
-            _matvec(G, w, tmp, d)
+            _wv(W, 1, V, 6 + t, 3, d)                  # V[3] = G w_t
             for p in range(d):
-                v = -2.0 * c * tmp[p]      # F_{r,u} = -2 c G w_u
+                v = -2.0 * c * V[3, p]                 # F_{r,u} = -2 c G w_u
                 hess[df + p, col] = v
                 hess[col, df + p] = v
                 hess[p, col] = -v
                 hess[col, p] = -v
             for t2 in range(t, 2 * dr):
                 col2 = d + t2 if t2 < dr else df + d + (t2 - dr)
-                v = 2.0 * c * _dot(tmp, wv[5 + t2], d)   # c [2 w_u.G.w_v - a.d2C_uv.a]
-                if t < dr and t2 < dr:
-                    _matvec(d2Qi[t, t2], a, tmp2, d)
-                    v -= c * l1 * _dot(a, tmp2, d)
-                elif t >= dr and t2 >= dr:
-                    _matvec(d2Qj[t - dr, t2 - dr], a, tmp2, d)
-                    v -= c * lam * _dot(a, tmp2, d)
+                v = 2.0 * c * _vv(V, 3, 6 + t2, d)     # c [2 w_u.G.w_v - a.d2C_uv.a]
+                if (t < dr) == (t2 < dr):
+                    if t < dr:
+                        pi, u1, u2, fac = i, t, t2, l1
+                    else:
+                        pi, u1, u2, fac = j, t - dr, t2 - dr, lam
+                    acc = 0.0
+                    for p in range(d):
+                        for q in range(d):
+                            acc += V[0, p] * d2Q[pi, u1, u2, p, q] * V[0, q]
+                    v -= c * fac * acc
                 hess[col, col2] = v
                 hess[col2, col] = v
 
@@ -374,19 +382,19 @@ def pair_kernel(r, Qi, Qj, dQi, dQj, d2Qi, d2Qj, lam0, model, order, cutoff, gra
             # lambda correction (paper's "corr" terms): - F_{k,lam} F_{m,lam} / F_lamlam with
             #   F_{lam,x_j} = 2 (1-2lam) a - 2 c G D a                      (x_i: minus)
             #   F_{lam,u}   = -(1-2lam) a.dC_u.a + c [2 (GDa).dC_u.a - a.dD_u.a],
-            #   dD_u = -dQi_u (u on i) or +dQj_u (u on j)
+            #   dD_u = -dQi_u (u on i) or +dQj_u (u on j);
+            #   a.dD.a = -a.w/(1-lam) for i, +a.w/lam for j; c/(1-lam) = lam, c/lam = 1-lam
             for p in range(d):
-                v = 2.0 * (1.0 - 2.0 * lam) * a[p] - 2.0 * c * GDa[p]
+                v = 2.0 * (1.0 - 2.0 * lam) * V[0, p] - 2.0 * c * V[2, p]
                 wf[p] = -v
                 wf[df + p] = v
-            for u in range(dr):
-                wi = wv[5 + u]
-                wj = wv[5 + dr + u]
-                awi = _dot(a, wi, d)
-                awj = _dot(a, wj, d)
-                # a.dD.a = -awi/(1-lam) for i, +awj/lam for j; c/(1-lam) = lam, c/lam = 1-lam
-                wf[d + u] = -(1.0 - 2.0 * lam) * awi + 2.0 * c * _dot(GDa, wi, d) + lam * awi
-                wf[df + d + u] = -(1.0 - 2.0 * lam) * awj + 2.0 * c * _dot(GDa, wj, d) - l1 * awj
+            for t in range(2 * dr):
+                aw = _vv(V, 0, 6 + t, d)
+                gw = _vv(V, 2, 6 + t, d)
+                if t < dr:
+                    wf[d + t] = -(1.0 - 2.0 * lam) * aw + 2.0 * c * gw + lam * aw
+                else:
+                    wf[df + d + t - dr] = -(1.0 - 2.0 * lam) * aw + 2.0 * c * gw - l1 * aw
             inv = -1.0 / Fll
             for k in range(n):
                 fk = wf[k] * inv
@@ -399,19 +407,47 @@ def pair_kernel(r, Qi, Qj, dQi, dQj, d2Qi, d2Qj, lam0, model, order, cutoff, gra
         i4s3 = 0.25 / (s * s * s)
         for k in range(n):
             for m in range(k, n):
-                v = hess[k, m] * i2s - grad[k] * grad[m] * i4s3
+                v = hess[k, m] * i2s - gout[krow, k] * gout[krow, m] * i4s3
                 hess[k, m] = v
                 hess[m, k] = v
     i2s = 0.5 / s
     for k in range(n):
-        grad[k] *= i2s
+        gout[krow, k] *= i2s
     return s, lam, nit
 
 
+@njit(cache=True, inline="always")
+def load_separation(pos, box, i, j, V, d):
+    """V[5] = minimum image of x_j - x_i."""
+    for p in range(d):
+        x = pos[j, p] - pos[i, p]
+        V[5, p] = x - box[p] * np.rint(x / box[p])
+
+
+@njit(cache=True)
+def pair_kernel(r, Q, dQ, d2Q, lam0, model, order, cutoff, grad, hess):
+    """One pair (i, j) = (0, 1) with frames Q (2,d,d), dQ, d2Q; r = x_j - x_i.  See pair_kernel_d.
+
+    grad: (1, 2 d_f) output, hess: (2 d_f, 2 d_f) output.  Returns (s, lam, iterations).
+    """
+    d = r.shape[0]
+    if d == 2:
+        W, V, wf = np.empty((5, 2, 2)), np.empty((8, 2)), np.empty(6)
+        for p in range(2):
+            V[5, p] = r[p]
+        return pair_kernel_d(0, 1, Q, dQ, d2Q, lam0, model, order, cutoff, grad, 0, hess, W, V,
+                             wf, 2, 1)
+    W, V, wf = np.empty((5, 3, 3)), np.empty((10, 3)), np.empty(10)
+    for p in range(3):
+        V[5, p] = r[p]
+    return pair_kernel_d(0, 1, Q, dQ, d2Q, lam0, model, order, cutoff, grad, 0, hess, W, V, wf,
+                         3, 2)
+
+
 def workspace(dim):
-    """Scratch arrays for :func:`pair_kernel`."""
+    """Scratch arrays (W, V, wf) for :func:`pair_kernel_d`."""
     dr = dof_per_particle(dim) - dim
-    return (np.empty((4, dim, dim)), np.empty((5 + 2 * dr, dim)),
+    return (np.empty((5, dim, dim)), np.empty((6 + 2 * dr, dim)),
             np.empty(2 * dof_per_particle(dim)))
 
 
@@ -431,14 +467,12 @@ def pair_contact(r, mu_i, semi_i, mu_j, semi_j, model="pw", order=2, lam0=-1.0, 
     r = x_j - x_i (already minimum-imaged), mu_*: major axes (normalised here), semi_*: (A, B).
     Derivatives are with respect to [x_i, rot_i, x_j, rot_j] (module docstring).
     """
-    r = np.asarray(r, dtype=float)
+    r = np.ascontiguousarray(r, dtype=float)
     d = r.shape[0]
     fr = particle_frames(np.array([mu_i, mu_j], dtype=float), np.array([semi_i, semi_j], dtype=float))
     n = 2 * dof_per_particle(d)
-    grad = np.zeros(n)
+    grad = np.zeros((1, n))
     hess = np.zeros((n, n))
-    wm, wv, wf = workspace(d)
-    s, lam, nit = pair_kernel(r, fr.Q[0], fr.Q[1], fr.dQ[0], fr.dQ[1], fr.d2Q[0], fr.d2Q[1],
-                              float(lam0), model_code(model), int(order), float(cutoff),
-                              grad, hess, wm, wv, wf)
-    return PairResult(s, lam, float(np.linalg.norm(r)) / s, grad, hess, nit)
+    s, lam, nit = pair_kernel(r, fr.Q, fr.dQ, fr.d2Q, float(lam0), model_code(model), int(order),
+                              float(cutoff), grad, hess)
+    return PairResult(s, lam, float(np.linalg.norm(r)) / s, grad[0], hess, nit)

@@ -39,16 +39,20 @@ __all__ = ["minimum_image", "candidate_pairs", "adjacency", "VerletList", "METHO
 
 METHODS = ("auto", "kdtree", "cells", "brute")
 
-# "auto" -> "cells".  Measured with benchmarks/neighbours.py (2 cores, serial
-# kernels, NUMBA_NUM_THREADS=OMP_NUM_THREADS=1; bidisperse 1:1.4, bounding-sphere
-# packing fraction 1.5 in 2D and 2.8 in 3D, skin = 0.2*A_mean; candidate_pairs
-# incl. wrap + sort, best of 3):
-#     2D  N=1e3: cells 0.08 ms, kdtree 0.37 ms     3D  N=1e3: cells 0.27 ms, kdtree 1.0 ms
-#     2D  N=1e4: cells 1.0 ms,  kdtree 5.0 ms      3D  N=1e4: cells 3.8 ms,  kdtree 15 ms
-#     2D  N=1e5: cells 18 ms,   kdtree 83 ms       3D  N=1e5: cells 60 ms,   kdtree 210 ms
-# i.e. cells is 3.5-5x faster at every size measured; for tiny systems (fewer than
-# 3 cells per dimension) "cells" itself falls back to the brute-force kernel.
-# See the benchmark table in the report for the full numbers (incl. the Verlet loop).
+# "auto" -> "cells".  Measured with benchmarks/neighbours.py on 2 cores (serial
+# kernels, NUMBA_NUM_THREADS=OMP_NUM_THREADS=1, one unrelated process busy on the
+# other core); bidisperse A in {1, 1.4}, bounding-sphere packing fraction 1.5 (2D)
+# and 2.8 (3D), i.e. ellipses/ellipsoids with B = A/2 at phi 0.75/0.70, skin 0.2;
+# candidate_pairs wall time incl. validation, wrap and sort, best of 3-5:
+#            N:    1e2      1e3      1e4      1e5
+#   2D kdtree:   0.10 ms  0.70 ms  6.6 ms   75 ms
+#   2D cells :   0.06 ms  0.27 ms  2.7 ms   30 ms
+#   3D kdtree:   0.20 ms  2.8 ms   31 ms   400 ms
+#   3D cells :   0.11 ms  1.3 ms   12.5 ms 133 ms   (3D N=1e2: 2 cells/dim -> brute)
+# 200-step Verlet loop (amplitude 0.01 A, 24-27 rebuilds) at N=1e5: 2D 2.1 s vs
+# 1.1 s, 3D 12.4 s vs 4.8 s (kdtree vs cells).  cells is 1.8-3x faster everywhere,
+# so "auto" does not switch on N; with fewer than 3 cells per dimension "cells"
+# itself uses the brute-force kernel (as fast as anything for such tiny systems).
 AUTO_METHOD = "cells"
 
 # Relative margins so that the candidate generators (which work on wrapped

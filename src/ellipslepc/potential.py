@@ -32,18 +32,23 @@ def evaluate_pairs(pos, box, Q, dQ, d2Q, pairs, lam, model, order, cutoff, s, gr
     dr = dQ.shape[1]
     n = 2 * (d + dr)
     nchunk = (P + _CHUNK - 1) // _CHUNK
+    o = min(order, 1)
     for c in prange(nchunk):
-        wm = np.empty((4, d, d))
-        wv = np.empty((5 + 2 * dr, d))
+        W = np.empty((5, d, d))
+        V = np.empty((6 + 2 * dr, d))
         wf = np.empty(n)
         h = np.empty((n, n))
-        r = np.empty(d)
         for k in range(c * _CHUNK, min(P, (c + 1) * _CHUNK)):
             i = pairs[k, 0]
             j = pairs[k, 1]
-            _min_image(pos, box, i, j, r)
-            sk, lk, _ = geo.pair_kernel(r, Q[i], Q[j], dQ[i], dQ[j], d2Q[i], d2Q[j], lam[k], model,
-                                        min(order, 1), cutoff, grad[k], h, wm, wv, wf)
+            if d == 2:
+                geo.load_separation(pos, box, i, j, V, 2)
+                sk, lk, _ = geo.pair_kernel_d(i, j, Q, dQ, d2Q, lam[k], model, o, cutoff, grad, k,
+                                              h, W, V, wf, 2, 1)
+            else:
+                geo.load_separation(pos, box, i, j, V, 3)
+                sk, lk, _ = geo.pair_kernel_d(i, j, Q, dQ, d2Q, lam[k], model, o, cutoff, grad, k,
+                                              h, W, V, wf, 3, 2)
             s[k] = sk
             lam[k] = lk
 
