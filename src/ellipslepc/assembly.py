@@ -79,53 +79,69 @@ def _pattern(lo, hi, adj_ptr, adj_nbr, df):
     return indptr, indices, diag_slot
 
 
-@njit(cache=True, parallel=True)
-def _fill(lo, hi, pos, box, Q, dQ, d2Q, adj_ptr, adj_nbr, adj_pair, lam, model, eps,
-          indptr, diag_slot, dataH, dataS):
-    d = pos.shape[1]
-    dr = dQ.shape[1]
+def _make_fill_rows(d, dr):
+    """Block rows i0..i1 of H and S (serial), with the kernel inlined for the literal d."""
     df = d + dr
     n = 2 * df
-    for i in prange(lo, hi):
+
+    @njit(cache=True)
+    def fill_rows(i0, i1, lo, pos, box, Q, dQ, d2Q, adj_ptr, adj_nbr, adj_pair, lam, model, eps,
+                  indptr, diag_slot, dataH, dataS):
         W = np.empty((5, d, d))
         V = np.empty((6 + 2 * dr, d))
         wf = np.empty(n)
         g2 = np.empty((1, n))
         h = np.empty((n, n))
-        nb = adj_ptr[i + 1] - adj_ptr[i]
-        row0 = (i - lo) * df
-        ds = diag_slot[i - lo]
-        # zero the diagonal block (it accumulates)
-        for a in range(df):
-            st = indptr[row0 + a] + ds * df
-            for cc in range(df):
-                dataH[st + cc] = 0.0
-                dataS[st + cc] = 0.0
-        for t in range(nb):
-            j = adj_nbr[adj_ptr[i] + t]
-            k = adj_pair[adj_ptr[i] + t]
-            b = t if t < ds else t + 1          # block slot of column j
-            p, q = (i, j) if i < j else (j, i)   # canonical pair order
-            if d == 2:
-                geo.load_separation(pos, box, p, q, V, 2)
-                s, _, _ = geo.pair_kernel_d(p, q, Q, dQ, d2Q, lam[k], model, 2, np.inf, g2, 0, h,
-                                            W, V, wf, 2, 1)
-            else:
-                geo.load_separation(pos, box, p, q, V, 3)
-                s, _, _ = geo.pair_kernel_d(p, q, Q, dQ, d2Q, lam[k], model, 2, np.inf, g2, 0, h,
-                                            W, V, wf, 3, 2)
-            oi = 0 if i == p else df              # offset of i's DOFs in the pair vector
-            oj = df - oi
-            w = eps * (1.0 - s)
-            for a in range(df):
-                st = indptr[row0 + a]
+        for i in range(i0, i1):
+            nb = adj_ptr[i + 1] - adj_ptr[i]
+            row0 = (i - lo) * df
+            ds = diag_slot[i - lo]
+            for a in range(df):                      # the diagonal block accumulates
+                st = indptr[row0 + a] + ds * df
                 for cc in range(df):
-                    hv = eps * g2[0, oi + a] * g2[0, oj + cc]
-                    sv = w * h[oi + a, oj + cc]
-                    dataH[st + b * df + cc] = hv
-                    dataS[st + b * df + cc] = sv
-                    dataH[st + ds * df + cc] += eps * g2[0, oi + a] * g2[0, oi + cc]
-                    dataS[st + ds * df + cc] += w * h[oi + a, oi + cc]
+                    dataH[st + cc] = 0.0
+                    dataS[st + cc] = 0.0
+            for t in range(nb):
+                j = adj_nbr[adj_ptr[i] + t]
+                k = adj_pair[adj_ptr[i] + t]
+                b = t if t < ds else t + 1            # block slot of column j
+                p, q = (i, j) if i < j else (j, i)    # canonical pair order: exact symmetry
+                geo.load_separation(pos, box, p, q, V, d)
+                s, _, _ = geo.pair_kernel_d(p, q, Q, dQ, d2Q, lam[k], model, 2, np.inf, g2, 0, h,
+                                            W, V, wf, d, dr)
+                oi = 0 if i == p else df              # offset of i's DOFs in the pair vector
+                oj = df - oi
+                w = eps * (1.0 - s)                   # -V'(s)
+                for a in range(df):
+                    st = indptr[row0 + a]
+                    ga = eps * g2[0, oi + a]
+                    for cc in range(df):
+                        dataH[st + b * df + cc] = ga * g2[0, oj + cc]          # Eq. 15
+                        dataS[st + b * df + cc] = w * h[oi + a, oj + cc]       # Eq. 16
+                        dataH[st + ds * df + cc] += ga * g2[0, oi + cc]
+                        dataS[st + ds * df + cc] += w * h[oi + a, oi + cc]
+
+    return fill_rows
+
+
+_fill_rows_2d = _make_fill_rows(2, 1)
+_fill_rows_3d = _make_fill_rows(3, 2)
+_ROWCHUNK = 64
+
+
+@njit(cache=True, parallel=True)
+def _fill(lo, hi, pos, box, Q, dQ, d2Q, adj_ptr, adj_nbr, adj_pair, lam, model, eps,
+          indptr, diag_slot, dataH, dataS):
+    nchunk = (hi - lo + _ROWCHUNK - 1) // _ROWCHUNK
+    for c in prange(nchunk):
+        i0 = lo + c * _ROWCHUNK
+        i1 = min(hi, i0 + _ROWCHUNK)
+        if pos.shape[1] == 2:
+            _fill_rows_2d(i0, i1, lo, pos, box, Q, dQ, d2Q, adj_ptr, adj_nbr, adj_pair, lam, model,
+                          eps, indptr, diag_slot, dataH, dataS)
+        else:
+            _fill_rows_3d(i0, i1, lo, pos, box, Q, dQ, d2Q, adj_ptr, adj_nbr, adj_pair, lam, model,
+                          eps, indptr, diag_slot, dataH, dataS)
 
 
 @njit(cache=True, parallel=True)

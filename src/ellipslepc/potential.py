@@ -24,33 +24,45 @@ def _min_image(pos, box, i, j, r):
         r[p] = x - box[p] * np.rint(x / box[p])
 
 
-@njit(cache=True, parallel=True)
-def evaluate_pairs(pos, box, Q, dQ, d2Q, pairs, lam, model, order, cutoff, s, grad):
-    """s (and ds/du if order >= 1, only where s < cutoff) for every pair; lam updated in place."""
-    P = pairs.shape[0]
-    d = pos.shape[1]
-    dr = dQ.shape[1]
+def _make_eval_chunk(d, dr):
+    """Serial loop over pairs k0..k1 with the kernel inlined for the literal dimension d."""
     n = 2 * (d + dr)
-    nchunk = (P + _CHUNK - 1) // _CHUNK
-    o = min(order, 1)
-    for c in prange(nchunk):
+
+    @njit(cache=True)
+    def chunk(k0, k1, pos, box, Q, dQ, d2Q, pairs, lam, model, order, cutoff, s, grad):
         W = np.empty((5, d, d))
         V = np.empty((6 + 2 * dr, d))
         wf = np.empty(n)
         h = np.empty((n, n))
-        for k in range(c * _CHUNK, min(P, (c + 1) * _CHUNK)):
+        for k in range(k0, k1):
             i = pairs[k, 0]
             j = pairs[k, 1]
-            if d == 2:
-                geo.load_separation(pos, box, i, j, V, 2)
-                sk, lk, _ = geo.pair_kernel_d(i, j, Q, dQ, d2Q, lam[k], model, o, cutoff, grad, k,
-                                              h, W, V, wf, 2, 1)
-            else:
-                geo.load_separation(pos, box, i, j, V, 3)
-                sk, lk, _ = geo.pair_kernel_d(i, j, Q, dQ, d2Q, lam[k], model, o, cutoff, grad, k,
-                                              h, W, V, wf, 3, 2)
+            geo.load_separation(pos, box, i, j, V, d)
+            sk, lk, _ = geo.pair_kernel_d(i, j, Q, dQ, d2Q, lam[k], model, order, cutoff, grad, k,
+                                          h, W, V, wf, d, dr)
             s[k] = sk
             lam[k] = lk
+
+    return chunk
+
+
+_eval_chunk_2d = _make_eval_chunk(2, 1)
+_eval_chunk_3d = _make_eval_chunk(3, 2)
+
+
+@njit(cache=True, parallel=True)
+def evaluate_pairs(pos, box, Q, dQ, d2Q, pairs, lam, model, order, cutoff, s, grad):
+    """s (and ds/du if order >= 1, only where s < cutoff) for every pair; lam updated in place."""
+    P = pairs.shape[0]
+    nchunk = (P + _CHUNK - 1) // _CHUNK
+    o = min(order, 1)
+    for c in prange(nchunk):
+        k0 = c * _CHUNK
+        k1 = min(P, k0 + _CHUNK)
+        if pos.shape[1] == 2:
+            _eval_chunk_2d(k0, k1, pos, box, Q, dQ, d2Q, pairs, lam, model, o, cutoff, s, grad)
+        else:
+            _eval_chunk_3d(k0, k1, pos, box, Q, dQ, d2Q, pairs, lam, model, o, cutoff, s, grad)
 
 
 @njit(cache=True)
