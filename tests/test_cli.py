@@ -1,0 +1,84 @@
+"""Command line: outputs, and bad input as one line with exit status 2 and nothing written."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from ellipslepc.cli import main
+from ellipslepc.io import read_packing
+
+
+def run_cli(*args):
+    p = subprocess.run([sys.executable, "-m", "ellipslepc", *args], capture_output=True, text=True,
+                       timeout=600)
+    return p.returncode, p.stdout, p.stderr
+
+
+def test_random_info_matrix_roundtrip(tmp_path, capsys):
+    out = tmp_path / "conf.h5"
+    assert main(["random", "--dim", "2", "--n", "40", "--alpha", "1.8", "--phi", "0.9",
+                 "--seed", "3", "--out", str(out)]) == 0
+    pk = read_packing(str(out))
+    assert pk.N == 40 and pk.dim == 2 and np.isclose(pk.phi, 0.9)
+    assert main(["info", str(out)]) == 0
+    assert "/random" in capsys.readouterr().out
+    npz = tmp_path / "M.npz"
+    assert main(["matrix", str(out), "--which", "M", "--mass-weighted", "--out", str(npz)]) == 0
+    M = sp.load_npz(str(npz))
+    assert M.shape == (120, 120)
+    assert abs(M - M.T).max() == 0
+    # the same seed gives the same configuration, bit for bit
+    out2 = tmp_path / "conf2.h5"
+    assert main(["random", "--dim", "2", "--n", "40", "--alpha", "1.8", "--phi", "0.9",
+                 "--seed", "3", "--out", str(out2)]) == 0
+    assert np.array_equal(read_packing(str(out2)).position, pk.position)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["random", "--n", "40", "--alpha", "0.5"], "alpha"),
+    (["random", "--n", "40", "--alpha", "nan"], "--alpha"),
+    (["random", "--n", "1"], "--n"),
+    (["random", "--n", "3", "--phi", "0.9"], "box"),        # box shorter than 4 A_max
+    (["random", "--n", "40", "--dim", "4"], "--dim"),
+    (["random", "--n", "forty"], "--n"),
+])
+def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, args, needle):
+    out = tmp_path / "x.h5"
+    rc, so, se = run_cli(*args, "--out", str(out))
+    assert rc == 2
+    lines = se.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], se
+    assert "Traceback" not in se
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_files_and_outputs(tmp_path):
+    good = tmp_path / "g.h5"
+    assert main(["random", "--n", "40", "--out", str(good)]) == 0
+    cases = [
+        (["info", str(tmp_path / "missing.h5")], "does not exist"),
+        (["matrix", str(good), "--out", str(tmp_path / "m.txt")], "suffix"),
+        (["matrix", str(good), "--out", str(tmp_path / "nodir" / "m.npz")], "does not exist"),
+        (["random", "--n", "40", "--out", str(good)], "exists"),
+    ]
+    notpk = tmp_path / "not.h5"
+    notpk.write_bytes(b"this is not hdf5")
+    cases.append((["info", str(notpk)], "not.h5"))
+    before = sorted(os.listdir(tmp_path))
+    for args, needle in cases:
+        rc, so, se = run_cli(*args)
+        assert rc == 2, (args, se)
+        assert len(se.strip().splitlines()) == 1 and needle in se, (args, se)
+        assert "Traceback" not in se
+    assert sorted(os.listdir(tmp_path)) == before
+
+
+def test_petsc_options_are_split_off():
+    from ellipslepc.cli import split_petsc_args
+    ours, petsc = split_petsc_args(["matrix", "f.h5", "-eps_nev", "5", "--out", "x.npz",
+                                    "-st_type", "sinvert", "--", "-foo"])
+    assert ours == ["matrix", "f.h5", "--out", "x.npz"]
+    assert petsc == ["-eps_nev", "5", "-st_type", "sinvert", "-foo"]
