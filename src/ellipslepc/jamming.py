@@ -1,0 +1,150 @@
+"""The paper's compression protocol to jamming onset and a ladder of compressions (Sec. II B).
+
+Random positions and orientations at phi0 = 0.2 in the periodic unit box; compress in steps of
+dphi_step = 1e-3 (particles grow, box fixed), each followed by energy minimisation; switch between
+compression and decompression, halving the step, whenever the minimised V/N crosses 2 V_tol
+(upwards) or V_tol (downwards); stop when V_tol < V/N < 2 V_tol (V_tol = 1e-16): that packing
+fraction is phi_J.  Each asked dphi is then reached from the onset packing by compression plus
+minimisation, polished with Newton's method on the exact Hessian to the round-off floor.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+
+from .contacts import contact_stats
+from .minimize import fire_minimize, newton_polish, residual
+from .packing import Packing, packing_fraction
+from .potential import System
+from .scenes import random_packing
+
+V_TOL = 1e-16
+
+
+@dataclass
+class JammingResult:
+    onset: Packing
+    packings: Dict[float, Packing]          # dphi -> packing (dphi = 0: the onset)
+    steps: int                              # compression/decompression steps to onset
+    history: List[tuple] = field(default_factory=list)   # (phi, V/N, direction, step)
+    wall_time: float = 0.0
+
+
+def _scaled(semi_axes, phi_from, phi_to, dim):
+    return semi_axes * (phi_to / phi_from) ** (1.0 / dim)
+
+
+def _system(pos, mu, semi, box, model):
+    return System(pos, mu, semi, box, model=model)
+
+
+def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
+          polish=True):
+    """FIRE to ftol_rel (relative to the mean contact force), then Newton to the floor.
+
+    FIRE alone slows down badly near onset (flat, quartic directions); Newton with the exact
+    Hessian converges in a few iterations from a 1e-4 relative residual.
+    """
+    r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
+                      maxsteps=maxsteps)
+    if polish and r.status == "converged" and r.n_contacts > 0:
+        res, _ = newton_polish(system, ftol=0.0)
+        r.residual = res
+        r.energy = system.energy()
+    return r
+
+
+def measured_residual(system):
+    """(absolute residual, residual / mean contact-force magnitude)."""
+    res, fr = residual(system)
+    s = fr.s
+    m = s < 1.0
+    if not m.any():
+        return res, 0.0 if res == 0 else math.inf
+    # contact-force magnitude eps (1 - s) |ds/dx| ~ eps (1 - s) / sigma
+    pairs = fr.pairs[m]
+    r = system.position[pairs[:, 1]] - system.position[pairs[:, 0]]
+    r -= system.box * np.rint(r / system.box)
+    sigma = np.linalg.norm(r, axis=1) / s[m]
+    fmean = float(np.mean(system.eps * (1.0 - s[m]) / sigma))
+    return res, res / fmean
+
+
+def to_packing(system, mass, inertia, phi_J, dphi, seed, extra=None):
+    fr = system.forces()
+    st = contact_stats(fr.contacts, system.N, system.dim)
+    res_abs, res_rel = measured_residual(system)
+    attrs = dict(residual=res_rel, residual_abs=res_abs, n_contacts=st.n_contacts,
+                 n_rattlers=st.n_rattlers, z=st.z, n_iso=st.n_iso, pressure=fr.pressure)
+    attrs.update(extra or {})
+    return Packing.from_arrays(system.position, system.orientation, system.semi_axes, system.box,
+                               mass=mass, inertia=inertia, phi_J=phi_J, dphi=dphi,
+                               energy=fr.energy, seed=seed,
+                               contact_model="pw" if system.model == 0 else "gb", **attrs)
+
+
+def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
+               progress: Optional[Callable] = None):
+    """Compress/decompress pk (at its phi) until vtol < V/N < 2 vtol; returns (system, phi, log)."""
+    dim, N = pk.dim, pk.N
+    pos, mu, semi = pk.position.copy(), pk.orientation.copy(), pk.semi_axes.copy()
+    phi = pk.phi
+    step = step0
+    direction = +1
+    history = []
+    for k in range(max_steps):
+        phi_new = phi + direction * step
+        semi = _scaled(semi, phi, phi_new, dim)
+        phi = phi_new
+        system = _system(pos, mu, semi, pk.box, model)
+        r = relax(system, pk.mass, pk.inertia, vstop=vtol, ftol=1e-15 * semi[:, 1].min())
+        vn = r.energy / N
+        pos, mu = system.position.copy(), system.orientation.copy()
+        history.append((phi, vn, direction, step))
+        if progress is not None:
+            progress(k, phi, vn, direction, step)
+        if vn > 2 * vtol:
+            if direction > 0:
+                direction, step = -1, step / 2
+        elif vn < vtol:
+            if direction < 0:
+                direction, step = +1, step / 2
+        else:
+            return system, phi, history
+        if step < 1e-15:
+            break
+    raise RuntimeError(f"no jamming onset found after {len(history)} steps "
+                       f"(phi = {phi:.10f}, V/N = {history[-1][1]:.3e})")
+
+
+def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
+        model="pw", vtol=V_TOL, step0=1e-3, progress=None) -> JammingResult:
+    """Make the onset packing and one packing per asked dphi (paper Sec. II B)."""
+    t0 = time.perf_counter()
+    pk0 = random_packing(N, dim, alpha, phi0, seed=seed, ratio=ratio,
+                         large_fraction=large_fraction)
+    system, _, history = find_onset(pk0, vtol=vtol, step0=step0, model=model,
+                                    progress=progress)
+    # phi_J is the packing fraction of the onset packing, computed from its sizes and box
+    phi_J = packing_fraction(system.semi_axes, system.box, dim)
+    extra = dict(alpha_nominal=float(alpha), protocol="compress-decompress", v_tol=vtol,
+                 phi0=phi0)
+    onset = to_packing(system, pk0.mass, pk0.inertia, phi_J, 0.0, seed, extra)
+    out = {0.0: onset}
+    pos, mu = onset.position, onset.orientation
+    for dphi in sorted(float(x) for x in dphis):
+        phi = phi_J + dphi
+        semi = _scaled(onset.semi_axes, phi_J, phi, dim)   # one scaling from the onset sizes
+        sysd = _system(pos, mu, semi, onset.box, model)
+        r = relax(sysd, onset.mass, onset.inertia)
+        if progress is not None:
+            progress(-1, phi, r.energy / N, 0, dphi)
+        pk = to_packing(sysd, onset.mass, onset.inertia, phi_J, dphi, seed,
+                        dict(extra, converged=int(r.converged)))
+        out[dphi] = pk
+        pos, mu = sysd.position, sysd.orientation
+    return JammingResult(onset, out, len(history), history, time.perf_counter() - t0)

@@ -1,0 +1,418 @@
+"""Energy minimisation at fixed box and particle sizes: FIRE with rotational DOFs, in Numba.
+
+FIRE (Bitzek et al., PRL 97, 170201 (2006), with the FIRE 2.0 half-step correction of Guenole et
+al., Comput. Mater. Sci. 175, 109584 (2020)) runs on the generalised coordinates of
+:mod:`ellipslepc.geometry`: translations and rotations, with masses m and moments of inertia I.
+Velocity mixing uses the mass-weighted metric (sqrt(m) v and F / sqrt(m)), so translations and
+rotations are mixed consistently.  The whole loop (frames, pair forces, integration) is one Numba
+call; it hands control back to Python only when the Verlet list must be rebuilt.
+
+Stopping rules (whichever comes first):
+  * residual = max_i max(|F_i|, |T_i| / B_i) <= max(ftol, ftol_rel * mean contact force);
+  * V/N <= vstop (the protocol's "unjammed" test, paper Sec. II B);
+  * maxsteps.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from . import geometry as geo
+
+CONVERGED, UNJAMMED, MAXSTEPS, REBUILD = 0, 1, 2, 3
+STATUS = {CONVERGED: "converged", UNJAMMED: "energy below vstop", MAXSTEPS: "maxsteps",
+          REBUILD: "rebuild"}
+
+# FIRE parameters (Bitzek 2006 defaults)
+N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99
+
+
+@njit(cache=True, inline="always")
+def _tangent(mu, k, e1, e2):
+    """Numba twin of geometry.tangent_basis for one 3D axis (same tie-breaking)."""
+    c = 0
+    if abs(mu[k, 1]) < abs(mu[k, c]):
+        c = 1
+    if abs(mu[k, 2]) < abs(mu[k, c]):
+        c = 2
+    for p in range(3):
+        e1[p] = -mu[k, c] * mu[k, p]
+    e1[c] += 1.0
+    nrm = np.sqrt(e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2)
+    for p in range(3):
+        e1[p] /= nrm
+    e2[0] = mu[k, 1] * e1[2] - mu[k, 2] * e1[1]
+    e2[1] = mu[k, 2] * e1[0] - mu[k, 0] * e1[2]
+    e2[2] = mu[k, 0] * e1[1] - mu[k, 1] * e1[0]
+
+
+def _make_fire(d, dr):
+    df = d + dr
+    n = 2 * df
+
+    @njit(cache=True)
+    def frames(mu, semi, Q, dQ):
+        """Q = B^2 + (A^2-B^2) mu mu^T; dQ_k = (A^2-B^2)(t mu^T + mu t^T), t = e_k x mu."""
+        e1 = np.empty(3)
+        e2 = np.empty(3)
+        t = np.empty(3)
+        for k in range(mu.shape[0]):
+            A2 = semi[k, 0] ** 2
+            B2 = semi[k, 1] ** 2
+            g = A2 - B2
+            for p in range(d):
+                for q in range(d):
+                    Q[k, p, q] = g * mu[k, p] * mu[k, q]
+                Q[k, p, p] += B2
+            if d == 2:
+                t[0] = -mu[k, 1]
+                t[1] = mu[k, 0]
+                for p in range(2):
+                    for q in range(2):
+                        dQ[k, 0, p, q] = g * (t[p] * mu[k, q] + mu[k, p] * t[q])
+            else:
+                _tangent(mu, k, e1, e2)
+                for u in range(2):
+                    e = e1 if u == 0 else e2
+                    t[0] = e[1] * mu[k, 2] - e[2] * mu[k, 1]
+                    t[1] = e[2] * mu[k, 0] - e[0] * mu[k, 2]
+                    t[2] = e[0] * mu[k, 1] - e[1] * mu[k, 0]
+                    for p in range(3):
+                        for q in range(3):
+                            dQ[k, u, p, q] = g * (t[p] * mu[k, q] + mu[k, p] * t[q])
+
+    @njit(cache=True)
+    def forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf):
+        """V, generalised forces F (N, d_f), number of contacts and sum of |contact force|."""
+        for k in range(F.shape[0]):
+            for m in range(df):
+                F[k, m] = 0.0
+        E = 0.0
+        nc = 0
+        fsum = 0.0
+        for k in range(pairs.shape[0]):
+            i = pairs[k, 0]
+            j = pairs[k, 1]
+            geo.load_separation(pos, box, i, j, V, d)
+            s, lk, _ = geo.pair_kernel_d(i, j, Q, dQ, d2Q, lam[k], model, 1, 1.0, grad, 0, h, W,
+                                         V, wf, d, dr)
+            lam[k] = lk
+            if s < 1.0:
+                w = eps * (1.0 - s)
+                E += 0.5 * w * (1.0 - s)
+                nc += 1
+                fx = 0.0
+                for m in range(df):
+                    F[i, m] += w * grad[0, m]
+                    F[j, m] += w * grad[0, df + m]
+                for p in range(d):
+                    fx += grad[0, p] ** 2
+                fsum += w * np.sqrt(fx)
+        return E, nc, fsum
+
+    @njit(cache=True)
+    def rotate(mu, k, w, e1, e2, ax):
+        """mu_k <- exp([w]x) mu_k with w the rotation increment (2D angle; 3D tangent comps)."""
+        if d == 2:
+            c = np.cos(w[0])
+            s = np.sin(w[0])
+            x = mu[k, 0]
+            y = mu[k, 1]
+            mu[k, 0] = c * x - s * y
+            mu[k, 1] = s * x + c * y
+        else:
+            _tangent(mu, k, e1, e2)
+            for p in range(3):
+                ax[p] = w[0] * e1[p] + w[1] * e2[p]
+            th = np.sqrt(ax[0] ** 2 + ax[1] ** 2 + ax[2] ** 2)
+            if th > 0.0:
+                for p in range(3):
+                    ax[p] /= th
+                cx = ax[1] * mu[k, 2] - ax[2] * mu[k, 1]
+                cy = ax[2] * mu[k, 0] - ax[0] * mu[k, 2]
+                cz = ax[0] * mu[k, 1] - ax[1] * mu[k, 0]
+                ct = np.cos(th)
+                st = np.sin(th)
+                mu[k, 0] = ct * mu[k, 0] + st * cx
+                mu[k, 1] = ct * mu[k, 1] + st * cy
+                mu[k, 2] = ct * mu[k, 2] + st * cz
+        nrm = 0.0
+        for p in range(d):
+            nrm += mu[k, p] ** 2
+        nrm = np.sqrt(nrm)
+        for p in range(d):
+            mu[k, p] /= nrm
+
+    @njit(cache=True)
+    def move(pos, mu, vel, dt, e1, e2, wbuf, om, ax):
+        """x += dt v; rotations by dt omega, carrying omega into the new tangent basis (3D)."""
+        N = pos.shape[0]
+        for k in range(N):
+            for p in range(d):
+                pos[k, p] += dt * vel[k, p]
+            for u in range(dr):
+                wbuf[u] = dt * vel[k, d + u]
+            if d == 3:
+                _tangent(mu, k, e1, e2)
+                for p in range(3):
+                    om[p] = vel[k, 3] * e1[p] + vel[k, 4] * e2[p]
+                rotate(mu, k, wbuf, e1, e2, ax)
+                _tangent(mu, k, e1, e2)
+                vel[k, 3] = om[0] * e1[0] + om[1] * e1[1] + om[2] * e1[2]
+                vel[k, 4] = om[0] * e2[0] + om[1] * e2[1] + om[2] * e2[2]
+            else:
+                rotate(mu, k, wbuf, e1, e2, ax)
+
+    @njit(cache=True)
+    def run(pos, mu, semi, box, pairs, lam, minv, ref, skin, model, eps, vel, st, maxsteps,
+            ftol, ftol_rel, vstop, dtmax, F):
+        """FIRE steps until a stopping rule or a needed rebuild.
+
+        st (float array): [dt, alpha, npos, steps_done]; updated in place.
+        minv (N, d_f): inverse masses/inertias.  Returns (status, V, residual, n_contacts).
+        """
+        N = pos.shape[0]
+        Q = np.empty((N, d, d))
+        dQ = np.empty((N, dr, d, d))
+        d2Q = np.zeros((1, dr, dr, d, d))
+        grad = np.empty((1, n))
+        h = np.empty((n, n))
+        W = np.empty((5, d, d))
+        V = np.empty((6 + 2 * dr, d))
+        wf = np.empty(n)
+        e1 = np.empty(3)
+        e2 = np.empty(3)
+        wbuf = np.empty(2)
+        om = np.empty(3)
+        ax = np.empty(3)
+        dt = st[0]
+        alpha = st[1]
+        npos = int(st[2])
+        steps = int(st[3])
+        half2 = (0.5 * skin) ** 2
+        status = MAXSTEPS
+        E = 0.0
+        res = 0.0
+        nc = 0
+        while True:
+            frames(mu, semi, Q, dQ)
+            E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V,
+                                 wf)
+            # residual: max |F_i|, |T_i| / B_i
+            res = 0.0
+            for k in range(N):
+                ft = 0.0
+                for p in range(d):
+                    ft += F[k, p] ** 2
+                tt = 0.0
+                for u in range(dr):
+                    tt += F[k, d + u] ** 2
+                r1 = max(np.sqrt(ft), np.sqrt(tt) / semi[k, 1])
+                if r1 > res:
+                    res = r1
+            fmean = fsum / nc if nc > 0 else 0.0
+            if res <= max(ftol, ftol_rel * fmean):
+                status = CONVERGED
+                break
+            if E / N <= vstop:
+                status = UNJAMMED
+                break
+            if steps >= maxsteps:
+                status = MAXSTEPS
+                break
+            # FIRE
+            P = 0.0
+            for k in range(N):
+                for m in range(df):
+                    P += F[k, m] * vel[k, m]
+            if P > 0.0:
+                npos += 1
+                if npos > N_MIN:
+                    dt = min(dt * F_INC, dtmax)
+                    alpha *= F_ALPHA
+            else:
+                npos = 0
+                dt = dt * F_DEC
+                alpha = ALPHA0
+                move(pos, mu, vel, -0.5 * dt, e1, e2, wbuf, om, ax)   # FIRE 2.0: undo half a step
+                for k in range(N):
+                    for m in range(df):
+                        vel[k, m] = 0.0
+            vn = 0.0
+            fn = 0.0
+            for k in range(N):
+                for m in range(df):
+                    vel[k, m] += dt * F[k, m] * minv[k, m]
+                    vn += vel[k, m] ** 2 / minv[k, m]
+                    fn += F[k, m] ** 2 * minv[k, m]
+            if fn > 0.0:
+                c = alpha * np.sqrt(vn / fn)
+                for k in range(N):
+                    for m in range(df):
+                        vel[k, m] = (1.0 - alpha) * vel[k, m] + c * F[k, m] * minv[k, m]
+            move(pos, mu, vel, dt, e1, e2, wbuf, om, ax)
+            steps += 1
+            # Verlet list still valid?
+            far = False
+            for k in range(N):
+                dd = 0.0
+                for p in range(d):
+                    x = pos[k, p] - ref[k, p]
+                    x -= box[p] * np.rint(x / box[p])
+                    dd += x * x
+                if dd > half2:
+                    far = True
+                    break
+            if far:
+                status = REBUILD
+                break
+        st[0] = dt
+        st[1] = alpha
+        st[2] = npos
+        st[3] = steps
+        return status, E, res, nc
+
+    return run
+
+
+_FIRE = {2: _make_fire(2, 1), 3: _make_fire(3, 2)}
+
+
+@dataclass
+class MinResult:
+    status: str
+    converged: bool      # residual criterion met (or energy below vstop when that was asked)
+    steps: int
+    energy: float
+    residual: float      # max_i max(|F_i|, |T_i|/B_i), absolute
+    n_contacts: int
+    rebuilds: int
+    wall_time: float
+
+
+def inverse_masses(mass, inertia, dim):
+    df = geo.dof_per_particle(dim)
+    minv = np.empty((len(mass), df))
+    minv[:, :dim] = 1.0 / np.asarray(mass, dtype=float)[:, None]
+    minv[:, dim:] = 1.0 / np.asarray(inertia, dtype=float)[:, None]
+    return minv
+
+
+def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vstop=-1.0,
+                  maxsteps=1_000_000, dtmax=None, dt0=None):
+    """Minimise the energy of a :class:`~ellipslepc.potential.System` in place with FIRE.
+
+    ftol: absolute residual target; ftol_rel: relative to the mean contact force; vstop: stop
+    when V/N <= vstop.  dtmax defaults to 0.1 * 2 B_min * sqrt(m_min / eps), a tenth of the
+    period of the stiffest contact.
+    """
+    t0 = time.perf_counter()
+    N, dim = system.N, system.dim
+    if mass is None:
+        mass = np.ones(N)
+    if inertia is None:
+        from .packing import default_inertia
+        inertia = default_inertia(mass, system.semi_axes, dim)
+    minv = inverse_masses(mass, inertia, dim)
+    if dtmax is None:
+        dtmax = 0.1 * 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
+    st = np.array([dtmax / 10.0 if dt0 is None else dt0, ALPHA0, 0.0, 0.0])
+    vel = np.zeros((N, system.d_f))
+    F = np.empty((N, system.d_f))
+    pos = system.position.copy()
+    mu = system.orientation.copy()
+    run = _FIRE[dim]
+    builds0 = system.n_builds
+    while True:
+        status, E, res, nc = run(pos, mu, system.semi_axes, system.box, system.pairs, system.lam,
+                                 minv, system.verlet.position_at_build, system.skin, system.model,
+                                 system.eps, vel, st, int(maxsteps), float(ftol), float(ftol_rel),
+                                 float(vstop), float(dtmax), F)
+        system.set_configuration(pos % system.box, mu)
+        pos = system.position.copy()
+        mu = system.orientation.copy()
+        if status != REBUILD:
+            break
+    conv = status == CONVERGED or (status == UNJAMMED and vstop >= 0)
+    return MinResult(STATUS[status], conv, int(st[3]), float(E), float(res), int(nc),
+                     system.n_builds - builds0, time.perf_counter() - t0)
+
+
+def residual(system, force=None):
+    """max_i max(|F_i|, |T_i| / B_i) and the mean contact-force magnitude."""
+    fr = system.forces()
+    f = fr.force if force is None else force
+    d = system.dim
+    r = np.maximum(np.linalg.norm(f[:, :d], axis=1),
+                   np.linalg.norm(f[:, d:], axis=1) / system.semi_axes[:, 1])
+    return float(r.max()), fr
+
+
+def apply_displacement(system, u):
+    """Move a System by the generalised displacement u (N, d_f): x + u_x, exp-map rotations."""
+    d = system.dim
+    u = np.asarray(u, dtype=float).reshape(system.N, system.d_f)
+    system.set_configuration((system.position + u[:, :d]) % system.box,
+                             geo.rotate_orientation(system.orientation, u[:, d:]))
+
+
+def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40):
+    """Newton with the exact Hessian M and a backtracking line search, re-anchored each step.
+
+    Each iteration solves (M + mu I) du = F at the current configuration (so the 3D exp-map
+    chart is exact there; mu = shift_rel * max|diag M| regularises the exact zero modes:
+    translations, contact-free rattlers).  M is positive on the non-trivial subspace of a stable
+    packing, so du is a descent direction; the step t du (t = 1, 1/2, ...) is accepted when the
+    energy satisfies Armijo's condition, or when the energy does not rise and ||F|| falls (near
+    onset energy decreases approach round-off).  Near onset the quartic directions are soft and
+    Newton converges only linearly along them: the line search keeps it safe.
+    When no step passes the energy test, a step that lowers ||F|| is taken instead (energy
+    round-off).  Stops at residual <= ftol, when no step is accepted (the round-off floor), or
+    after maxit.
+    Returns (residual max_i max(|F_i|, |T_i|/B_i), iterations).
+    """
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    from .assembly import assemble
+
+    res, fr = residual(system)
+    it = 0
+    for it in range(1, maxit + 1):
+        F = fr.force.reshape(-1)
+        gnorm = float(np.linalg.norm(F))
+        if res <= ftol or gnorm == 0.0:
+            break
+        M = assemble(system, which=("M",))["M"].tocsc()
+        mu = shift_rel * max(float(np.abs(M.diagonal()).max()), 1e-300)
+        du = spla.spsolve(M + mu * sp.identity(M.shape[0], format="csc"), F)
+        slope = float(F @ du)          # -dV/dt at t = 0 (> 0 for a descent direction)
+        if not np.isfinite(slope) or slope <= 0.0:
+            du, slope = F, gnorm ** 2  # fall back to steepest descent
+        V0 = fr.energy
+        pos0, mu0 = system.position.copy(), system.orientation.copy()
+        accepted = False
+        # first an energy line search; at the round-off floor of V, the gradient norm decides
+        for energy_merit in (True, False):
+            t = 1.0
+            for _ in range(max_halvings if energy_merit else 8):
+                apply_displacement(system, t * du)
+                r1, f1 = residual(system)
+                g1 = float(np.linalg.norm(f1.force))
+                if energy_merit:
+                    ok = f1.energy <= V0 - 1e-4 * t * slope or (f1.energy <= V0 and g1 < gnorm)
+                else:
+                    ok = g1 < gnorm
+                if ok:
+                    res, fr, accepted = r1, f1, True
+                    break
+                system.set_configuration(pos0, mu0)
+                t *= 0.5
+            if accepted:
+                break
+        if not accepted:
+            break
+    res, fr = residual(system)
+    return res, it
