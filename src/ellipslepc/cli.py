@@ -1,6 +1,8 @@
 """Command line: a thin layer over the Python API.
 
     ellipslepc                       small default scene (also under mpirun -n 2)
+    ellipslepc pack --dim 2 --n 64 --alpha 2 --dphi 1e-6 1e-4 --out P.h5   jammed packings
+    ellipslepc relax IN.h5 --out OUT.h5 [--ftol F]   minimise at fixed box and sizes
     ellipslepc random  ...           random configuration in the packing format
     ellipslepc info FILE.h5          what a packing file holds: N, phi, V, contacts, residual
     ellipslepc matrix FILE.h5 --which M|H|S [--mass-weighted] --out OUT.npz|OUT.petsc
@@ -104,6 +106,34 @@ def build_parser():
     r.add_argument("--out", required=True)
     r.add_argument("--force", action="store_true")
 
+    pk = sub.add_parser("pack", help="jammed packings: onset and a dphi ladder (paper Sec. II B)")
+    pk.add_argument("--dim", type=int, choices=(2, 3), default=2)
+    pk.add_argument("--n", type=_positive_int("--n", 2), default=64)
+    pk.add_argument("--alpha", type=_finite("--alpha"), default=1.5)
+    pk.add_argument("--dphi", type=_finite("--dphi"), nargs="+", default=[],
+                    help="compressions above onset, each in (0, 0.5)")
+    pk.add_argument("--seed", type=int, default=1)
+    pk.add_argument("--seeds", default=None, help="a sweep: e.g. 1-16 or 1,3,5 (spread over MPI ranks)")
+    pk.add_argument("--contact", choices=("pw", "gb"), default="pw")
+    pk.add_argument("--minimizer", choices=("auto", "fire", "newton"), default="auto")
+    pk.add_argument("--vtol", type=_finite("--vtol"), default=1e-16)
+    pk.add_argument("--ratio", type=_finite("--ratio"), default=None,
+                    help="size ratio of the bidisperse mix (default 1.4 in 2D, 1 in 3D)")
+    pk.add_argument("--large-fraction", type=_finite("--large-fraction"), default=1 / 3,
+                    help="number fraction of large particles (default 1/3: small:large = 2:1)")
+    pk.add_argument("--out", required=True)
+    pk.add_argument("--force", action="store_true")
+    pk.add_argument("--quiet", action="store_true")
+
+    rl = sub.add_parser("relax", help="minimise packings at fixed box and sizes")
+    rl.add_argument("file")
+    rl.add_argument("--out", required=True)
+    rl.add_argument("--minimizer", choices=("auto", "fire", "newton"), default="auto")
+    rl.add_argument("--ftol", type=_finite("--ftol"), default=1e-12,
+                    help="target of max_i max(|F_i|, |T_i|/B_i), absolute, in the file's units")
+    rl.add_argument("--contact", choices=("pw", "gb"), default=None)
+    rl.add_argument("--force", action="store_true")
+
     i = sub.add_parser("info", help="summary of the packings in a file")
     i.add_argument("file")
     i.add_argument("--contact", choices=("pw", "gb"), default=None,
@@ -131,6 +161,76 @@ def cmd_random(a):
                         large_fraction=a.large_fraction)
     write_packings(a.out, {"/random": pk}, overwrite=a.force)
     print(f"wrote {a.out}: N={pk.N} dim={pk.dim} alpha={pk.alpha:g} phi={pk.phi:.6f}")
+    return 0
+
+
+def _mpi_comm():
+    try:
+        from mpi4py import MPI
+    except ImportError:  # pragma: no cover
+        return None
+    return MPI.COMM_WORLD if MPI.COMM_WORLD.Get_size() > 1 else None
+
+
+def cmd_pack(a):
+    from .sweep import parse_seeds, run_sweep
+    if not a.alpha >= 1.0:
+        raise UsageError(f"ellipslepc pack: --alpha must be >= 1, got {a.alpha:g}")
+    for d in a.dphi:
+        if not 0.0 < d < 0.5:
+            raise UsageError(f"ellipslepc pack: --dphi must be in (0, 0.5), got {d:g}")
+    if not a.vtol > 0:
+        raise UsageError("ellipslepc pack: --vtol must be positive")
+    seeds = parse_seeds(a.seeds) if a.seeds is not None else [a.seed]
+    resuming = os.path.isdir(a.out + ".parts")
+    comm = _mpi_comm()
+    rank = 0 if comm is None else comm.Get_rank()
+    if not resuming:
+        _check_output(a.out, a.force)
+    elif rank == 0:
+        print(f"resuming {a.out} from {a.out}.parts", file=sys.stderr)
+    ratio = a.ratio if a.ratio is not None else (1.4 if a.dim == 2 else 1.0)
+    # a size check before any work: the box must hold 4 A_max at the onset density (phi < 1)
+    from .scenes import random_packing
+    random_packing(a.n, a.dim, a.alpha, 0.9 if a.dim == 2 else 0.7, seed=seeds[0], ratio=ratio,
+                   large_fraction=a.large_fraction)
+    try:
+        n = run_sweep(a.out, seeds, a.n, a.dim, a.alpha, sorted(set(a.dphi)), comm=comm,
+                      quiet=a.quiet, model=a.contact, vtol=a.vtol, ratio=ratio,
+                      large_fraction=a.large_fraction, minimizer=a.minimizer)
+    except RuntimeError as e:
+        if rank == 0:
+            print(f"ellipslepc pack: {e}", file=sys.stderr)
+        return 1
+    if rank == 0:
+        print(f"wrote {a.out}: {n} packings ({len(seeds)} seed(s), onset + {len(set(a.dphi))} dphi)")
+    return 0
+
+
+def cmd_relax(a):
+    from .io import read_packings, write_packings
+    from .jamming import relax, to_packing
+    from .potential import system_from_packing
+    _check_output(a.out, a.force)
+    if not a.ftol > 0:
+        raise UsageError("ellipslepc relax: --ftol must be positive")
+    packs = read_packings(a.file)
+    out, failed = {}, []
+    for g, pk in packs.items():
+        system = system_from_packing(pk, model=a.contact)
+        r = relax(system, pk.mass, pk.inertia, ftol=a.ftol, minimizer=a.minimizer)
+        if not r.residual <= a.ftol:
+            failed.append(f"{g}: residual {r.residual:.3e} > ftol {a.ftol:.1e} ({r.status})")
+            continue
+        out[g] = to_packing(system, pk.mass, pk.inertia, pk.phi_J, pk.dphi, pk.seed,
+                            dict(pk.extra_attrs, relaxed_by=a.minimizer, ftol=a.ftol))
+        print(f"{g}: V/N = {r.energy / pk.N:.4e}, residual {r.residual:.3e}, {r.steps} FIRE steps")
+    if failed:
+        print("ellipslepc relax: did not converge, nothing written: " + "; ".join(failed),
+              file=sys.stderr)
+        return 1
+    write_packings(a.out, out, overwrite=a.force)
+    print(f"wrote {a.out}: {len(out)} packing(s)")
     return 0
 
 
@@ -211,6 +311,10 @@ def main(argv=None):
             return cmd_default(petsc_args)
         if a.command == "random":
             return cmd_random(a)
+        if a.command == "pack":
+            return cmd_pack(a)
+        if a.command == "relax":
+            return cmd_relax(a)
         if a.command == "info":
             return cmd_info(a)
         if a.command == "matrix":

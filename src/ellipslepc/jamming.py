@@ -42,20 +42,36 @@ def _system(pos, mu, semi, box, model):
     return System(pos, mu, semi, box, model=model)
 
 
+MINIMIZERS = ("auto", "fire", "newton")
+
+
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
-          polish=True):
+          minimizer="auto"):
     """FIRE to ftol_rel (relative to the mean contact force), then Newton to the floor.
 
     FIRE alone slows down badly near onset (flat, quartic directions); Newton with the exact
     Hessian converges in a few iterations from a 1e-4 relative residual.
     """
+    if minimizer not in MINIMIZERS:
+        raise ValueError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
+    if minimizer == "fire":   # FIRE alone, as far as it goes
+        return fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=0.0, vstop=vstop,
+                             maxsteps=maxsteps)
     r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
                       maxsteps=maxsteps)
-    if polish and r.status == "converged" and r.n_contacts > 0:
-        res, _ = newton_polish(system, ftol=0.0)
+    if r.status == "converged" and r.n_contacts > 0:
+        res, _ = newton_polish(system, ftol=ftol)
         r.residual = res
         r.energy = system.energy()
+        r.converged = res <= max(ftol, 1e3 * _floor(system))
     return r
+
+
+def _floor(system):
+    """Scale of the double-precision floor of the residual: |F| from one-ulp position noise."""
+    sa = system.semi_axes
+    k = system.eps / (2.0 * sa[:, 1].min()) ** 2           # stiffest contact
+    return float(k * np.spacing(np.max(system.box)))
 
 
 def measured_residual(system):
@@ -122,7 +138,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
 
 
 def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
-        model="pw", vtol=V_TOL, step0=1e-3, progress=None) -> JammingResult:
+        model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto") -> JammingResult:
     """Make the onset packing and one packing per asked dphi (paper Sec. II B)."""
     t0 = time.perf_counter()
     pk0 = random_packing(N, dim, alpha, phi0, seed=seed, ratio=ratio,
@@ -140,7 +156,7 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
         phi = phi_J + dphi
         semi = _scaled(onset.semi_axes, phi_J, phi, dim)   # one scaling from the onset sizes
         sysd = _system(pos, mu, semi, onset.box, model)
-        r = relax(sysd, onset.mass, onset.inertia)
+        r = relax(sysd, onset.mass, onset.inertia, minimizer=minimizer)
         if progress is not None:
             progress(-1, phi, r.energy / N, 0, dphi)
         pk = to_packing(sysd, onset.mass, onset.inertia, phi_J, dphi, seed,

@@ -366,11 +366,10 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40):
     chart is exact there; mu = shift_rel * max|diag M| regularises the exact zero modes:
     translations, contact-free rattlers).  M is positive on the non-trivial subspace of a stable
     packing, so du is a descent direction; the step t du (t = 1, 1/2, ...) is accepted when the
-    energy satisfies Armijo's condition, or when the energy does not rise and ||F|| falls (near
-    onset energy decreases approach round-off).  Near onset the quartic directions are soft and
+    energy satisfies Armijo's condition while the predicted decrease is above the round-off of V,
+    and when ||F|| falls below that (near onset, energy decreases approach round-off).  Near onset the quartic directions are soft and
     Newton converges only linearly along them: the line search keeps it safe.
-    When no step passes the energy test, a step that lowers ||F|| is taken instead (energy
-    round-off).  Stops at residual <= ftol, when no step is accepted (the round-off floor), or
+    Stops at residual <= ftol, when no step is accepted (the round-off floor), or
     after maxit.
     Returns (residual max_i max(|F_i|, |T_i|/B_i), iterations).
     """
@@ -386,23 +385,27 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40):
         if res <= ftol or gnorm == 0.0:
             break
         M = assemble(system, which=("M",))["M"].tocsc()
-        mu = shift_rel * max(float(np.abs(M.diagonal()).max()), 1e-300)
-        du = spla.spsolve(M + mu * sp.identity(M.shape[0], format="csc"), F)
-        slope = float(F @ du)          # -dV/dt at t = 0 (> 0 for a descent direction)
-        if not np.isfinite(slope) or slope <= 0.0:
-            du, slope = F, gnorm ** 2  # fall back to steepest descent
+        scale = max(float(np.abs(M.diagonal()).max()), 1e-300)
+        du = spla.spsolve(M + shift_rel * scale * sp.identity(M.shape[0], format="csc"), F)
+        if not np.all(np.isfinite(du)) or float(F @ du) <= 0.0:
+            du = F / scale
         V0 = fr.energy
+        # round-off of V: each overlap 1 - s carries an absolute error ~ eps_mach
+        ov = 1.0 - fr.s[fr.s < 1.0]
+        noise = 1e2 * np.finfo(float).eps * system.eps * (float(ov.sum()) + 1e-300)
         pos0, mu0 = system.position.copy(), system.orientation.copy()
         accepted = False
-        # first an energy line search; at the round-off floor of V, the gradient norm decides
-        for energy_merit in (True, False):
+        # Newton direction, then steepest descent (soft quartic directions at onset); Armijo on
+        # the energy while the predicted decrease is above its round-off, else ||F|| decides
+        for direction in (du, F / scale):
+            slope = float(F @ direction)
             t = 1.0
-            for _ in range(max_halvings if energy_merit else 8):
-                apply_displacement(system, t * du)
+            for _ in range(max_halvings):
+                apply_displacement(system, t * direction)
                 r1, f1 = residual(system)
                 g1 = float(np.linalg.norm(f1.force))
-                if energy_merit:
-                    ok = f1.energy <= V0 - 1e-4 * t * slope or (f1.energy <= V0 and g1 < gnorm)
+                if t * slope > noise:
+                    ok = f1.energy <= V0 - 1e-4 * t * slope
                 else:
                     ok = g1 < gnorm
                 if ok:

@@ -31,7 +31,8 @@ first, with options prefix ``pre_`` (``-pre_tao_*``), so that -tao_type etc. add
 method only.
 
 All ``-tao_*`` options in the PETSc options database apply (``setFromOptions`` after the
-defaults); ``-tao_max_it`` is the total iteration budget over all rounds and replaces `maxit`.
+defaults); ``-tao_max_it`` is the total iteration budget over all rounds and replaces `maxit`;
+``-tao_max_funcs`` (default: unlimited) counts all objective/gradient evaluations of the call.
 
 Under MPI every rank holds the whole configuration (the same System on every rank); the TAO
 vectors and the Hessian are distributed by particles (:func:`ellipslepc.assembly.particle_rows`),
@@ -50,7 +51,6 @@ from .assembly import assemble, particle_rows
 
 NEWTON_PREFIX = {"bnls": "tao_bnk_", "bntr": "tao_bnk_", "bntl": "tao_bnk_", "nls": "tao_nls_",
                  "ntr": "tao_ntr_", "ntl": "tao_ntl_"}
-FIRST_ORDER = ("bncg", "cg", "lmvm", "blmvm", "bqnls")
 NEWTON_DEFAULTS = (("pc_type", "jacobi"), ("ksp_rtol", "1e-12"))
 
 # marks for why our convergence test ended a round (TAO itself only sees CONVERGED_USER)
@@ -167,7 +167,7 @@ class _Problem:
             w = U[:, 3:4] * self.ea[:, 0] + U[:, 4:5] * self.ea[:, 1]
             J = left_jacobian(w)
             en = np.stack(geo.tangent_basis(self.system.orientation), axis=1)   # (N, 2, 3)
-            self._T = np.einsum("kai,kij,kbj->kab", en, J, self.ea)
+            self._T = en @ J @ self.ea.transpose(0, 2, 1)
         return self._T
 
     def evaluate(self, v):
@@ -179,7 +179,7 @@ class _Problem:
             g = -self._fr.force
             if self.d == 3:
                 g = g.copy()
-                g[:, 3:] = np.einsum("kab,ka->kb", self._transform(), g[:, 3:])
+                g[:, 3:] = (g[:, None, 3:] @ self._transform())[:, 0]
             self._grad = g.reshape(-1) / self.scale
         return self._fr.energy, self._grad
 
@@ -259,7 +259,9 @@ def tao_minimize(system, method="bncg", ftol=1e-12, maxit=10000, options=None, c
                 saved[k] = opts.getString(k)
             else:
                 added.append(k)
-            opts.setValue(k, "" if v is None else (str(v).lower() if isinstance(v, bool) else str(v)))
+            if v is None:
+                v = ""
+            opts.setValue(k, str(v).lower() if isinstance(v, bool) else str(v))
     method = opts.getString("tao_type", method).lower()       # -tao_type wins
     newton = method in NEWTON_PREFIX
     if newton:
@@ -338,6 +340,8 @@ def tao_minimize(system, method="bncg", ftol=1e-12, maxit=10000, options=None, c
             reason = R.CONVERGED_GTTOL
         elif total >= state["budget"]:
             reason, mark = R.DIVERGED_MAXITS, _BUDGET
+        elif 0 <= state["max_funcs"] <= prob.n_evals:
+            reason = R.DIVERGED_MAXFCN
         elif state["round_its"] and its >= state["round_its"]:
             reason, mark = R.CONVERGED_USER, _ROUND
         elif prob.d == 3 and prob.rotation_max() > max_rotation:
@@ -366,6 +370,7 @@ def tao_minimize(system, method="bncg", ftol=1e-12, maxit=10000, options=None, c
         tao.setMaximumFunctionEvaluations(-1)
         tao.setFromOptions()
         actual = tao.getType()
+        max_funcs = tao.getMaximumFunctionEvaluations()    # -1 unless -tao_max_funcs is given
         stale = 0
         try:
             while True:
@@ -381,7 +386,7 @@ def tao_minimize(system, method="bncg", ftol=1e-12, maxit=10000, options=None, c
                     return finish("DIVERGED_USER", f"max_rounds {max_rounds} used")
                 state.update(stage=stage, method=actual, target=target, round_its=r_its,
                              g0=None, mark=None, budget=budget, best=np.inf, best_it=0,
-                             stall=stall)
+                             stall=stall, max_funcs=max_funcs)
                 x.set(0.0)
                 tao.setSolution(x)
                 tao.setMaximumIterations(max(budget - state["its0"], 1))
@@ -413,13 +418,13 @@ def tao_minimize(system, method="bncg", ftol=1e-12, maxit=10000, options=None, c
                     return finish(rname, f"TAO {actual}: {rname} without a step")
                 if stale >= (1 if mark == _STALL else 2):
                     return finish("DIVERGED_USER", f"no progress in {stale} round(s) (round-off "
-                                  f"floor?); last TAO reason {rname}")
+                                  f"floor?); last round: {state['history'][-1][2]}")
         finally:
             tao.destroy()
 
     state.update(its0=0, round=0, history=[], stage="", method=method, target=0.0,
                  round_its=0, g0=None, mark=None, budget=budget, best=np.inf, best_it=0,
-                 stall=0, reason=None, message="")
+                 stall=0, max_funcs=-1, reason=None, message="")
     try:
         if newton:
             prob.evaluate(prob._v)

@@ -1,0 +1,108 @@
+"""Packing sweeps over seeds: spread over MPI ranks, resumable after kill -9.
+
+Each finished seed is written atomically to its own shard, OUT.parts/seed<S>.h5; a restarted sweep
+skips seeds whose shard exists.  When every seed is done, one rank merges the shards into OUT
+(atomically) and removes them, so OUT is complete and identical whatever the rank count.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+from .io import list_packings, read_packings, write_packings
+from .jamming import jam
+
+
+def group_name(alpha, seed, dphi):
+    tail = "onset" if dphi == 0 else f"dphi{dphi:.3g}"
+    return f"/alpha{alpha:g}/seed{seed}/{tail}"
+
+
+def parse_seeds(text):
+    """'1-16', '3', '1,4,9-11' -> sorted list of ints."""
+    out = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "-" in part:
+            a, b = (int(x) for x in part.split("-", 1))
+            if b < a:
+                raise ValueError(f"--seeds: empty range {part!r}")
+            out.update(range(a, b + 1))
+        else:
+            out.add(int(part))
+    if not out:
+        raise ValueError("--seeds: no seed given")
+    return sorted(out)
+
+
+def _progress(rank, seed, every=2.0):
+    last = [0.0]
+
+    def cb(k, phi, vn, direction, step):
+        now = time.perf_counter()
+        if k < 0 or now - last[0] >= every:
+            last[0] = now
+            what = f"dphi={step:.1e}" if k < 0 else f"step {k} {'compress' if direction > 0 else 'decompress'} dphi_step={step:.2e}"
+            print(f"[rank {rank}] seed {seed}: {what} phi={phi:.10f} V/N={vn:.3e}",
+                  file=sys.stderr, flush=True)
+    return cb
+
+
+def run_sweep(out, seeds, N, dim, alpha, dphis, comm=None, quiet=False, **jam_kw):
+    """Make the packings of every seed; rank r takes seeds r, r+size, ...  Returns #packings."""
+    rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
+    parts = out + ".parts"
+    if rank == 0:
+        os.makedirs(parts, exist_ok=True)
+    if comm is not None:
+        comm.Barrier()
+    failed = []
+    for seed in seeds[rank::size]:
+        shard = os.path.join(parts, f"seed{seed}.h5")
+        if os.path.exists(shard):
+            if not quiet:
+                print(f"[rank {rank}] seed {seed}: done already ({shard})", file=sys.stderr)
+            continue
+        try:
+            res = jam(N, dim, alpha, dphis=dphis, seed=seed,
+                      progress=None if quiet else _progress(rank, seed), **jam_kw)
+        except RuntimeError as e:
+            failed.append((seed, str(e)))
+            print(f"[rank {rank}] seed {seed}: FAILED: {e}", file=sys.stderr, flush=True)
+            continue
+        bad = [d for d, pk in res.packings.items()
+               if d > 0 and not pk.extra_attrs.get("converged", 1)]
+        if bad:
+            failed.append((seed, f"minimisation did not converge at dphi {bad}"))
+            print(f"[rank {rank}] seed {seed}: NOT CONVERGED at dphi {bad}; not stored",
+                  file=sys.stderr, flush=True)
+            continue
+        write_packings(shard, {group_name(alpha, seed, d): pk for d, pk in res.packings.items()},
+                       overwrite=True)
+        if not quiet:
+            print(f"[rank {rank}] seed {seed}: phi_J = {res.onset.phi_J:.10f}, "
+                  f"{len(res.packings)} packings, {res.wall_time:.1f} s", file=sys.stderr,
+                  flush=True)
+    if comm is not None:
+        failed = sum(comm.allgather(failed), [])
+    n = 0
+    if rank == 0:
+        shards = [os.path.join(parts, f"seed{s}.h5") for s in seeds]
+        missing = [s for s, p in zip(seeds, shards) if not os.path.exists(p)]
+        if not missing:
+            merged = {}
+            for p in shards:
+                merged.update(read_packings(p))
+            write_packings(out, merged, overwrite=True)
+            for p in shards:
+                os.remove(p)
+            os.rmdir(parts)
+            n = len(list_packings(out))
+    if comm is not None:
+        n = comm.bcast(n, root=0)
+    if failed:
+        raise RuntimeError("; ".join(f"seed {s}: {m}" for s, m in failed))
+    return n

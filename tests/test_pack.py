@@ -1,0 +1,199 @@
+"""Jammed packings from the protocol of Sec. II B, through the CLI and the API."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import mpi_env
+from ellipslepc.cli import main
+from ellipslepc.contacts import contact_stats
+from ellipslepc.io import read_packings
+from ellipslepc.packing import packing_fraction
+from ellipslepc.potential import system_from_packing
+
+DPHI = (1e-6, 1e-3)
+
+
+def pack_cli(tmp_path, name, *extra, dim=2, n=16, alpha=1.3, seed="1"):
+    out = tmp_path / name
+    args = ["pack", "--dim", str(dim), "--n", str(n), "--alpha", str(alpha),
+            "--dphi", *[str(d) for d in DPHI], "--out", str(out), "--quiet", *extra]
+    args += ["--seeds", seed] if "-" in seed or "," in seed else ["--seed", seed]
+    assert main(args) == 0
+    return out
+
+
+def recursive_rattlers(pairs, N, dim):
+    """Independent oracle of the paper's rule: drop particles with < d+1 contacts, repeat."""
+    alive = set(range(N))
+    cs = [tuple(p) for p in pairs]
+    while True:
+        deg = {i: 0 for i in alive}
+        for i, j in cs:
+            deg[i] += 1
+            deg[j] += 1
+        drop = {i for i, k in deg.items() if k < dim + 1}
+        if not drop:
+            return N - len(alive), len(cs)
+        alive -= drop
+        cs = [(i, j) for i, j in cs if i in alive and j in alive]
+
+
+@pytest.fixture(scope="module")
+def packs2d(tmp_path_factory):
+    out = pack_cli(tmp_path_factory.mktemp("p2"), "p.h5")
+    return out, read_packings(str(out))
+
+
+@pytest.fixture(scope="module")
+def packs3d(tmp_path_factory):
+    out = pack_cli(tmp_path_factory.mktemp("p3"), "p.h5", dim=3, n=24, alpha=1.2)
+    return out, read_packings(str(out))
+
+
+@pytest.mark.parametrize("which", ["packs2d", "packs3d"])
+def test_packings_are_balanced_at_onset_and_compressed(request, which):
+    _, packs = request.getfixturevalue(which)
+    assert len(packs) == 1 + len(DPHI)
+    onset = [pk for pk in packs.values() if pk.dphi == 0]
+    assert len(onset) == 1
+    onset = onset[0]
+    # the protocol's window at onset: V_tol < V/N < 2 V_tol
+    assert 1e-16 < onset.energy / onset.N < 2e-16
+    for g, pk in packs.items():
+        # phi recomputed from the semi-axes and box equals the stored phi; dphi = phi - phi_J
+        assert pk.phi == pytest.approx(packing_fraction(pk.semi_axes, pk.box, pk.dim), abs=1e-15)
+        assert pk.phi - pk.phi_J == pytest.approx(pk.dphi, abs=1e-13)
+        assert pk.phi_J == onset.phi_J
+        # force and torque balance, recomputed from the stored configuration
+        system = system_from_packing(pk)
+        fr = system.forces()
+        assert fr.energy == pytest.approx(pk.energy, rel=1e-6)
+        f = fr.force
+        d = pk.dim
+        res = np.maximum(np.linalg.norm(f[:, :d], axis=1),
+                         np.linalg.norm(f[:, d:], axis=1) / pk.semi_axes[:, 1]).max()
+        s = fr.s[fr.s < 1]
+        fmean = np.mean((1 - s) / (2 * pk.semi_axes[:, 1].mean()))
+        if pk.dphi >= 1e-6:
+            assert pk.extra_attrs["residual"] <= 1e-8, (g, pk.extra_attrs["residual"])
+        assert res < 1e-12, (g, res)
+        assert res / fmean < 1e-5
+        # contacts and rattlers follow the recursive rule of Sec. II E
+        nr, nc = recursive_rattlers(fr.contacts, pk.N, d)
+        assert pk.extra_attrs["n_rattlers"] == nr
+        assert pk.extra_attrs["n_contacts"] == nc
+        st = contact_stats(fr.contacts, pk.N, d)
+        assert pk.extra_attrs["z"] == pytest.approx(st.z)
+        # stable: no non-trivial negative curvature beyond round-off
+        from ellipslepc.assembly import assemble
+        M = assemble(system, which=("M",), mass=pk.mass, inertia=pk.inertia,
+                     mass_weighted=True)["M"].toarray()
+        w = np.linalg.eigvalsh(M)
+        assert w.min() > -1e-9 * w.max()
+
+
+def test_same_seed_same_packing(tmp_path, packs2d):
+    out2 = pack_cli(tmp_path, "again.h5")
+    a = packs2d[1]
+    b = read_packings(str(out2))
+    assert list(a) == list(b)
+    for g in a:
+        assert np.array_equal(a[g].position, b[g].position)
+        assert np.array_equal(a[g].orientation, b[g].orientation)
+        assert a[g].phi_J == b[g].phi_J
+
+
+def test_contact_stats_rattler_chain():
+    # a particle with 2 contacts in 2D is a rattler; removing it leaves its partner with 2
+    pairs = np.array([[0, 1], [1, 2], [1, 3], [2, 3], [0, 4], [4, 5], [5, 6], [4, 6], [5, 7]])
+    st = contact_stats(pairs, 8, 2)
+    nr, nc = recursive_rattlers(pairs, 8, 2)
+    assert (st.n_rattlers, st.n_contacts) == (nr, nc) == (8, 0)
+    assert np.isnan(st.z)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--n", "1"], "--n"),
+    (["--alpha", "0.9"], "--alpha"),
+    (["--alpha", "inf"], "--alpha"),
+    (["--dphi", "0"], "--dphi"),
+    (["--dphi", "0.5"], "--dphi"),
+    (["--dphi", "-1e-3"], "--dphi"),
+    (["--n", "3"], "box"),
+])
+def test_pack_bad_input(tmp_path, args, needle):
+    out = tmp_path / "x.h5"
+    p = subprocess.run([sys.executable, "-m", "ellipslepc", "pack", "--dim", "2", "--n", "16",
+                        *args, "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and needle in p.stderr, p.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pack_refuses_existing_and_unwritable(tmp_path, packs2d):
+    out, _ = packs2d
+    p = subprocess.run([sys.executable, "-m", "ellipslepc", "pack", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "exists" in p.stderr
+    # a parent that is not a directory cannot be written, whoever we are
+    blocker = tmp_path / "plainfile"
+    blocker.write_text("x")
+    p = subprocess.run([sys.executable, "-m", "ellipslepc", "pack", "--out",
+                        str(blocker / "x.h5")], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "does not exist" in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_relax_cli(tmp_path):
+    raw = tmp_path / "raw.h5"
+    assert main(["random", "--n", "40", "--alpha", "1.5", "--phi", "0.95", "--out", str(raw)]) == 0
+    out = tmp_path / "relaxed.h5"
+    assert main(["relax", str(raw), "--out", str(out), "--ftol", "1e-12"]) == 0
+    pk = list(read_packings(str(out)).values())[0]
+    f = system_from_packing(pk).forces().force
+    assert np.abs(f).max() < 1e-12
+    assert pk.energy > 0
+
+
+@pytest.mark.mpi
+def test_sweep_on_two_ranks_equals_serial_and_resumes_after_kill(tmp_path):
+    """Seeds spread over 2 ranks give the serial packings bit for bit; kill -9 loses nothing."""
+    serial = pack_cli(tmp_path, "serial.h5", seed="1-3")
+    out = tmp_path / "mpi.h5"
+    cmd = ["mpirun", "-n", "2", sys.executable, "-m", "ellipslepc", "pack", "--dim", "2",
+           "--n", "16", "--alpha", "1.3", "--dphi", *[str(d) for d in DPHI], "--seeds", "1-3",
+           "--out", str(out), "--quiet"]
+    p = subprocess.Popen(cmd, env=mpi_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         start_new_session=True)
+    parts = str(out) + ".parts"
+    t0 = time.time()
+    while time.time() - t0 < 300:
+        if os.path.isdir(parts) and any(f.endswith(".h5") for f in os.listdir(parts)):
+            break
+        if p.poll() is not None:
+            break
+        time.sleep(0.05)
+    killed = p.poll() is None
+    if killed:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+        done_before = sorted(f for f in os.listdir(parts) if f.endswith(".h5"))
+        assert done_before and not out.exists()
+        mtimes = {f: os.path.getmtime(os.path.join(parts, f)) for f in done_before}
+    q = subprocess.run(cmd, env=mpi_env(), capture_output=True, text=True, timeout=600)
+    assert q.returncode == 0, q.stderr
+    if killed:
+        assert "done already" not in q.stderr or all(
+            f"seed {f[4:-3]}: done already" in q.stderr for f in done_before)
+    assert not os.path.exists(parts)
+    a = read_packings(str(serial))
+    b = read_packings(str(out))
+    assert sorted(a) == sorted(b)
+    for g in a:
+        assert np.array_equal(a[g].position, b[g].position), g
+        assert np.array_equal(a[g].semi_axes, b[g].semi_axes), g
