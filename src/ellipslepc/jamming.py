@@ -54,9 +54,11 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     """
     if minimizer not in MINIMIZERS:
         raise ValueError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
-    if minimizer == "fire":   # FIRE alone, as far as it goes
-        return fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=0.0, vstop=vstop,
-                             maxsteps=maxsteps)
+    if minimizer == "fire":   # FIRE alone, to 1e-9 of the mean contact force
+        r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=1e-9, vstop=vstop,
+                          maxsteps=min(maxsteps, 500_000))
+        r.converged = r.status != "maxsteps"
+        return r
     r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
                       maxsteps=maxsteps)
     if r.status == "converged" and r.n_contacts > 0:

@@ -1,0 +1,109 @@
+"""./run bench pack: wall time to onset and through a dphi ladder, and the final force residual.
+
+For each minimiser on the same seeds: N = 64 and 240 in 2D at alpha = 1.05 and 2.0, N = 64 in 3D at
+alpha = 1.1 (paper-sized systems).  The residual floor is measured by perturbing every coordinate
+of the final packing by one ulp (random sign) and taking the median residual of 5 such copies.
+Writes a Markdown table to stdout and benchmarks/out/pack.md, and benchmarks/out/pack.png (wall
+time against residual).  Options: --quick, --minimizers auto fire ..., --seeds 1 2.
+"""
+import argparse
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+from ellipslepc.jamming import jam, measured_residual
+from ellipslepc.potential import System
+
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")
+DPHI = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
+
+
+def floor(pk, rng, copies=5):
+    sys_ = System(pk.position, pk.orientation, pk.semi_axes, pk.box)
+    scale = measured_residual(sys_)
+    fmean = scale[0] / scale[1] if scale[1] > 0 else np.nan
+    vals = []
+    for _ in range(copies):
+        p = pk.position + np.spacing(pk.position) * rng.choice([-1.0, 1.0], pk.position.shape)
+        m = pk.orientation + np.spacing(pk.orientation) * rng.choice([-1.0, 1.0], pk.orientation.shape)
+        vals.append(measured_residual(System(p, m, pk.semi_axes, pk.box))[0])
+    return float(np.median(vals)), fmean
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="./run bench pack")
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--minimizers", nargs="+", default=["auto", "fire"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
+    a = ap.parse_args(argv)
+    cases = [(2, 64, 1.05), (2, 64, 2.0), (2, 240, 1.05), (2, 240, 2.0), (3, 64, 1.1)]
+    if a.quick:
+        cases = [(2, 32, 1.5)]
+    rng = np.random.default_rng(0)
+    rows = []
+    for dim, N, alpha in cases:
+        for mz in a.minimizers:
+            for seed in a.seeds:
+                t0 = time.perf_counter()
+                res = jam(N, dim, alpha, dphis=DPHI, seed=seed, minimizer=mz)
+                wall = time.perf_counter() - t0
+                t_onset = res.wall_time  # includes the ladder; split below
+                worst_ratio, worst_rel = 0.0, 0.0
+                for dphi, pk in res.packings.items():
+                    fl, fmean = floor(pk, rng)
+                    ratio = pk.extra_attrs["residual_abs"] / fl if fl > 0 else np.inf
+                    worst_ratio = max(worst_ratio, ratio)
+                    if dphi >= 1e-6:
+                        worst_rel = max(worst_rel, pk.extra_attrs["residual"])
+                on = res.onset
+                rows.append(dict(dim=dim, N=N, alpha=alpha, minimizer=mz, seed=seed,
+                                 phi_J=on.phi_J, steps=res.steps, wall=wall,
+                                 res_onset=on.extra_attrs["residual"],
+                                 worst_rel=worst_rel, worst_floor_ratio=worst_ratio,
+                                 z=on.extra_attrs["z"], n_r=on.extra_attrs["n_rattlers"]))
+                r = rows[-1]
+                print(f"{dim}D N={N} alpha={alpha} {mz} seed {seed}: phi_J={r['phi_J']:.8f} "
+                      f"{r['steps']} protocol steps, {wall:.1f} s, worst residual/floor "
+                      f"{worst_ratio:.2f}, worst rel. residual (dphi>=1e-6) {worst_rel:.1e}",
+                      flush=True)
+    lines = [f"machine: {platform.machine()}, {os.cpu_count()} cores; dphi ladder {DPHI}", "",
+             "| dim | N | alpha | minimiser | seed | phi_J | z | N_r | protocol steps | wall (s) | "
+             "rel. residual at onset | worst rel. residual, dphi >= 1e-6 | worst residual / floor |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['dim']}D | {r['N']} | {r['alpha']} | {r['minimizer']} | {r['seed']} | "
+                     f"{r['phi_J']:.8f} | {r['z']:.3f} | {r['n_r']} | {r['steps']} | "
+                     f"{r['wall']:.1f} | {r['res_onset']:.1e} | {r['worst_rel']:.1e} | "
+                     f"{r['worst_floor_ratio']:.2f} |")
+    text = "\n".join(lines)
+    print(text)
+    os.makedirs(OUT, exist_ok=True)
+    with open(os.path.join(OUT, "pack.md"), "w") as fh:
+        fh.write(text + "\n")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k, mz in enumerate(a.minimizers):
+        x = [r["worst_floor_ratio"] for r in rows if r["minimizer"] == mz]
+        y = [r["wall"] for r in rows if r["minimizer"] == mz]
+        ax.scatter(x, y, label=mz, color=f"C{k}")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("worst final residual / round-off floor (over onset + ladder)")
+    ax.set_ylabel("wall time to onset + ladder (s)")
+    ax.legend()
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    png = os.path.join(OUT, "pack.png")
+    fig.savefig(png + ".tmp.png", dpi=120)
+    os.replace(png + ".tmp.png", png)
+    print(f"chart: {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
