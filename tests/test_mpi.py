@@ -19,3 +19,18 @@ def test_petsc_aij_on_two_ranks_equals_serial_csr():
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout + p.stderr
     assert "MPI-ASSEMBLY ranks=2" in p.stdout, p.stdout + p.stderr
+
+
+@pytest.mark.skipif(MPIRUN is None, reason="mpirun not installed")
+def test_default_scene_on_two_ranks(tmp_path):
+    """`./run` runs this: packings made on 2 ranks, table printed, N_z = N_iso - N_c."""
+    p = subprocess.run([MPIRUN, "-n", "2", sys.executable, "-m", "ellipslepc"], env=mpi_env(),
+                       capture_output=True, text=True, timeout=900, cwd=str(tmp_path))
+    assert p.returncode == 0, p.stdout + p.stderr
+    rows = [ln.split() for ln in p.stdout.splitlines()
+            if ln.strip() and ln.split()[0] in ("1.05", "2")]
+    assert len(rows) == 6, p.stdout
+    for r in rows:
+        assert r[7] == r[8], r          # N_z(H) == N_iso - N_c
+        assert r[-1] == "True"          # M symmetric
+    assert (tmp_path / "out" / "default" / "packings.h5").exists()

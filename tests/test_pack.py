@@ -89,6 +89,12 @@ def test_packings_are_balanced_at_onset_and_compressed(request, which):
         assert pk.extra_attrs["n_contacts"] == nc
         st = contact_stats(fr.contacts, pk.N, d)
         assert pk.extra_attrs["z"] == pytest.approx(st.z)
+        # the paper's count (Sec. III B): H has N_iso - N_c non-trivial zero modes,
+        # separated from the rest of its spectrum by a wide gap
+        from ellipslepc.scenes import zero_modes_of_H
+        nz, gap = zero_modes_of_H(pk)
+        assert nz == st.n_iso - st.n_contacts, (g, nz, st.n_iso, st.n_contacts)
+        assert gap > 1e6
         # stable: no non-trivial negative curvature beyond round-off
         from ellipslepc.assembly import assemble
         M = assemble(system, which=("M",), mass=pk.mass, inertia=pk.inertia,

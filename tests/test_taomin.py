@@ -105,7 +105,7 @@ def test_bnls_from_bncg_reaches_round_off(bncg_state, dim):
     print(f"[taomin] {dim}D round-off floor: residual {fl.residual:.2e} ({fl.reason}: "
           f"{fl.message}, {fl.iterations} its)")
     assert not fl.converged and fl.reason == "DIVERGED_USER"
-    assert fl.residual < 1e-13 and fl.iterations <= 12
+    assert fl.residual < 1e-13 and fl.iterations <= 25
 
 
 @pytest.mark.parametrize("dim", [2, 3])

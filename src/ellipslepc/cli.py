@@ -115,7 +115,9 @@ def build_parser():
     pk.add_argument("--seed", type=int, default=1)
     pk.add_argument("--seeds", default=None, help="a sweep: e.g. 1-16 or 1,3,5 (spread over MPI ranks)")
     pk.add_argument("--contact", choices=("pw", "gb"), default="pw")
-    pk.add_argument("--minimizer", choices=("auto", "fire", "newton"), default="auto")
+    pk.add_argument("--minimizer", choices=("auto", "fire", "cg", "newton"), default="auto",
+                    help="final minimiser of each dphi: auto (FIRE + Newton on the exact "
+                         "Hessian), fire, cg (TAO nonlinear CG), newton (TAO bnls)")
     pk.add_argument("--vtol", type=_finite("--vtol"), default=1e-16)
     pk.add_argument("--ratio", type=_finite("--ratio"), default=None,
                     help="size ratio of the bidisperse mix (default 1.4 in 2D, 1 in 3D)")
@@ -128,7 +130,7 @@ def build_parser():
     rl = sub.add_parser("relax", help="minimise packings at fixed box and sizes")
     rl.add_argument("file")
     rl.add_argument("--out", required=True)
-    rl.add_argument("--minimizer", choices=("auto", "fire", "newton"), default="auto")
+    rl.add_argument("--minimizer", choices=("auto", "fire", "cg", "newton"), default="auto")
     rl.add_argument("--ftol", type=_finite("--ftol"), default=1e-12,
                     help="target of max_i max(|F_i|, |T_i|/B_i), absolute, in the file's units")
     rl.add_argument("--contact", choices=("pw", "gb"), default=None)

@@ -42,7 +42,8 @@ def _system(pos, mu, semi, box, model):
     return System(pos, mu, semi, box, model=model)
 
 
-MINIMIZERS = ("auto", "fire", "newton")
+MINIMIZERS = ("auto", "fire", "cg", "newton")
+TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-search Newton
 
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
@@ -54,6 +55,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     """
     if minimizer not in MINIMIZERS:
         raise ValueError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
+    if minimizer in TAO_METHOD and vstop < 0:
+        return _tao_relax(system, TAO_METHOD[minimizer], ftol, maxsteps)
     if minimizer == "fire":   # FIRE alone, to 1e-9 of the mean contact force
         r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=1e-9, vstop=vstop,
                           maxsteps=min(maxsteps, 500_000))
@@ -67,6 +70,21 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         r.energy = system.energy()
         r.converged = res <= max(ftol, 1e3 * _floor(system))
     return r
+
+
+def _tao_relax(system, method, ftol, maxit):
+    """PETSc TAO on this rank alone (COMM_SELF: a sweep runs one packing per rank)."""
+    from .minimize import MinResult
+    from .parallel import init
+    from .taomin import tao_minimize
+    PETSc = init()
+    target = max(ftol, 10.0 * _floor(system))
+    r = tao_minimize(system, method=method, ftol=target, maxit=min(maxit, 200_000),
+                     comm=PETSc.COMM_SELF)
+    nc = int(np.sum(system.contacts()[1] < 1.0))
+    ok = bool(r.converged) or r.residual <= max(ftol, 1e3 * _floor(system))
+    return MinResult(str(r.reason), ok, int(r.iterations), float(r.energy), float(r.residual),
+                     nc, 0, float(r.wall_time))
 
 
 def _floor(system):

@@ -14,6 +14,8 @@ from . import geometry as geo
 from .neighbours import VerletList
 
 _CHUNK = 256
+#: below this many candidate pairs the pair loop runs on the calling thread
+SERIAL_BELOW = 4096
 
 
 @njit(cache=True, inline="always")
@@ -156,8 +158,13 @@ class System:
         s = np.empty(P)
         grad = np.empty((P, 2 * self.d_f)) if order >= 1 else np.empty((P, 0))
         fr = self.frames
-        evaluate_pairs(self.position, self.box, fr.Q, fr.dQ, fr.d2Q, self.pairs, self.lam,
-                       self.model, order, cutoff, s, grad)
+        if P < SERIAL_BELOW:   # thread start-up costs more than the work for small systems
+            chunk = _eval_chunk_2d if self.dim == 2 else _eval_chunk_3d
+            chunk(0, P, self.position, self.box, fr.Q, fr.dQ, fr.d2Q, self.pairs, self.lam,
+                  self.model, min(order, 1), cutoff, s, grad)
+        else:
+            evaluate_pairs(self.position, self.box, fr.Q, fr.dQ, fr.d2Q, self.pairs, self.lam,
+                           self.model, order, cutoff, s, grad)
         return s, grad
 
     def contact_values(self):

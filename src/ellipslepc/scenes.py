@@ -47,57 +47,96 @@ def random_packing(N, dim, alpha, phi, seed=1, ratio=None, large_fraction=1 / 3,
     return Packing.from_arrays(pos, mu, semi, L, seed=int(seed), contact_model="pw")
 
 
-def default_scene(petsc_args=(), out_dir=None):
-    """Small end-to-end run: 2D ellipses, N = 64, alpha = 1.05 and 2 (foundation version).
+def zero_modes_of_H(packing, gap_min=1e3):
+    """Non-trivial zero modes of the mass-weighted H, from a dense eigendecomposition.
 
-    For each alpha: a random overlapping configuration, its energy, forces, torques, pressure,
-    contacts, and the dynamical matrix assembled on the MPI ranks (each its own rows); prints a
-    table and writes the configurations to out/default/scene.h5.
+    H is built from the contacts that survive recursive rattler removal and restricted to the
+    non-rattler DOFs (d_f N' of them); its zero eigenvalues are the d translations plus the
+    quartic modes.  The zero threshold is the largest ratio gap lambda_{k+1}/lambda_k in the lower
+    half of the spectrum (0 modes if no gap exceeds gap_min).
+    Returns (N_z = zeros - d, gap).
+    """
+    from .assembly import assemble
+    from .contacts import rattlers
+    system = _system(packing)
+    pairs, _, lam = system.contacts()
+    ratt, alive = rattlers(pairs, packing.N, packing.dim)
+    H = assemble(system, which=("H",), mass=packing.mass, inertia=packing.inertia,
+                 mass_weighted=True, contacts=(pairs[alive], lam[alive]))["H"]
+    keep = np.repeat(~ratt, packing.d_f)
+    w = np.abs(np.linalg.eigvalsh(H[keep][:, keep].toarray()))
+    w = np.sort(np.maximum(w, 1e-300 * w.max()))
+    ratios = w[1:] / w[:-1]
+    k = int(np.argmax(ratios[: len(ratios) // 2]))
+    if ratios[k] < gap_min:
+        return 0, float(ratios[k])
+    return k + 1 - packing.dim, float(ratios[k])
+
+
+def _system(packing):
+    from .potential import system_from_packing
+    return system_from_packing(packing)
+
+
+def default_scene(petsc_args=(), out_dir=None, N=64, alphas=(1.05, 2.0), dphis=(1e-6, 1e-4)):
+    """Small end-to-end run: 2D ellipses, N = 64, alpha = 1.05 and 2, a few dphi.
+
+    Each MPI rank makes the packings of its share of the alphas (paper protocol, Sec. II B); then
+    every packing's dynamical matrix is assembled on all ranks (PETSc AIJ, each rank its rows) and
+    checked, and rank 0 counts the zero modes of H against N_iso - N_c (MATH.md, Counting).
+    Prints a table and writes the packings to out/default/packings.h5.
     """
     from .parallel import init
     PETSc = init(["ellipslepc"] + list(petsc_args))
     from .assembly import assemble_petsc
-    from .io import write_packings
-    from .potential import system_from_packing
+    from .io import read_packings, write_packings
+    from .jamming import jam
 
     comm = PETSc.COMM_WORLD
-    rank = comm.getRank()
+    mpi = comm.tompi4py()
+    rank, size = comm.getRank(), comm.getSize()
     out_dir = out_dir or os.path.join(os.getcwd(), "out", "default")
-    rows = []
-    packs = {}
     t0 = time.perf_counter()
-    for alpha in (1.05, 2.0):
-        pk = random_packing(64, 2, alpha, 0.95, seed=1)
-        system = system_from_packing(pk)
-        fr = system.forces()
+    mine = {}
+    for k, alpha in enumerate(alphas):
+        if k % size != rank:
+            continue
+
+        def progress(step, phi, vn, direction, dstep, alpha=alpha):
+            if step < 0 or step % 100 == 0:
+                print(f"[rank {rank}] alpha={alpha:g}: "
+                      + (f"dphi={dstep:.0e}" if step < 0 else f"step {step}")
+                      + f" phi={phi:.8f} V/N={vn:.2e}", flush=True)
+        res = jam(N, 2, alpha, dphis=dphis, seed=1, progress=progress)
+        for dphi, pk in res.packings.items():
+            mine[f"/alpha{alpha:g}/{'onset' if dphi == 0 else f'dphi{dphi:g}'}"] = pk
+    packs = {}
+    for part in mpi.allgather(mine):
+        packs.update(part)
+    rows = []
+    for g in sorted(packs, key=lambda g: (packs[g].alpha, packs[g].dphi)):
+        pk = packs[g]
+        system = _system(pk)
         M = assemble_petsc(system, which=("M",), mass=pk.mass, inertia=pk.inertia,
                            mass_weighted=True)["M"]
-        t = M.createVecRight()
-        # uniform x translation: an exact zero mode of M
-        lo, hi = M.getOwnershipRange()
-        idx = np.arange(lo, hi)
-        t.setArray(np.where(idx % 3 == 0, 1.0, 0.0))
-        y = M.createVecLeft()
-        M.mult(t, y)
-        res = y.norm() / max(M.norm(PETSc.NormType.FROBENIUS), 1e-300)
         sym = M.isSymmetric(1e-12)
-        info = M.getInfo()
-        rows.append((alpha, pk.phi, fr.energy / pk.N, len(fr.contacts), fr.pressure,
-                     np.abs(fr.force).max(), int(info["nz_used"]), sym, res))
-        packs[f"/alpha{alpha:g}"] = pk
-        if rank == 0:
-            print(f"[scene] alpha={alpha:g}: phi={pk.phi:.4f} V/N={fr.energy / pk.N:.3e} "
-                  f"contacts={len(fr.contacts)}", flush=True)
+        nz, gap = zero_modes_of_H(pk) if rank == 0 else (0, 0.0)
+        ea = pk.extra_attrs
+        rows.append((g, pk.alpha, pk.dphi, pk.phi_J, ea["z"], 6, ea["n_contacts"], ea["n_iso"],
+                     nz, gap, ea["residual"], sym))
     if rank == 0:
         os.makedirs(out_dir, exist_ok=True)
-        path = os.path.join(out_dir, "scene.h5")
+        path = os.path.join(out_dir, "packings.h5")
         write_packings(path, packs, overwrite=True)
-        print(f"\nDefault scene (2D, N=64, random overlapping configurations; {comm.getSize()} "
-              f"rank(s), {time.perf_counter() - t0:.1f} s)")
-        print(f"{'alpha':>6} {'phi':>7} {'V/N':>10} {'N_c':>5} {'P':>10} {'max|f|':>10} "
-              f"{'nnz(M)':>8} {'sym':>5} {'|M t|/|M|':>10}")
-        for r in rows:
-            print(f"{r[0]:>6g} {r[1]:>7.4f} {r[2]:>10.3e} {r[3]:>5d} {r[4]:>10.3e} {r[5]:>10.3e} "
-                  f"{r[6]:>8d} {str(bool(r[7])):>5} {r[8]:>10.1e}")
-        print(f"configurations written to {path}")
+        print(f"\nDefault scene: 2D bidisperse ellipses, N={N}, {size} rank(s), "
+              f"{time.perf_counter() - t0:.1f} s")
+        print(f"{'alpha':>6} {'dphi':>7} {'phi_J':>11} {'z':>6} {'z_iso':>5} {'N_c':>4} "
+              f"{'N_iso':>5} {'N_z(H)':>6} {'N_iso-N_c':>9} {'gap':>8} {'residual':>9} {'M sym':>5}")
+        for g, al, dp, pj, z, ziso, nc, niso, nz, gap, res, sym in rows:
+            print(f"{al:>6g} {dp:>7.0e} {pj:>11.8f} {z:>6.3f} {ziso:>5d} {nc:>4d} {niso:>5d} "
+                  f"{nz:>6d} {niso - nc:>9d} "
+                  f"{gap:>8.1e} {res:>9.1e} {str(bool(sym)):>5}")
+        print("N_z(H): zero eigenvalues of H (rattlers removed) below the largest spectral gap, "
+              "without the 2 translations;\nN_iso - N_c: the paper's count (Sec. III B).")
+        print(f"packings written to {path}")
     return 0
