@@ -341,14 +341,18 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
                      system.n_builds - builds0, time.perf_counter() - t0)
 
 
-def residual(system, force=None):
-    """max_i max(|F_i|, |T_i| / B_i) and the mean contact-force magnitude."""
+def force_residual(force, semi_axes, dim):
+    """max_i max(|F_i|, |T_i| / B_i), B_i the minor semi-axis: the residual used everywhere."""
+    f = np.asarray(force)
+    F = np.linalg.norm(f[:, :dim], axis=1)
+    T = np.linalg.norm(f[:, dim:], axis=1) / semi_axes[:, 1]
+    return float(max(F.max(initial=0.0), T.max(initial=0.0)))
+
+
+def residual(system):
+    """(force_residual of the current configuration, its ForceResult)."""
     fr = system.forces()
-    f = fr.force if force is None else force
-    d = system.dim
-    r = np.maximum(np.linalg.norm(f[:, :d], axis=1),
-                   np.linalg.norm(f[:, d:], axis=1) / system.semi_axes[:, 1])
-    return float(r.max()), fr
+    return force_residual(fr.force, system.semi_axes, system.dim), fr
 
 
 def apply_displacement(system, u):

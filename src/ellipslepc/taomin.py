@@ -76,11 +76,9 @@ class TaoResult:
 
 def generalised_residual(system, force=None):
     """max_i max(|F_i|, |T_i| / B_i) (B_i: minor semi-axis); `force` (N, d_f) default forces()."""
-    f = system.forces().force if force is None else np.asarray(force)
-    d = system.dim
-    F = np.linalg.norm(f[:, :d], axis=1)
-    T = np.linalg.norm(f[:, d:], axis=1) / system.semi_axes[:, 1]
-    return float(max(F.max(initial=0.0), T.max(initial=0.0)))
+    from .minimize import force_residual
+    f = system.forces().force if force is None else force
+    return force_residual(f, system.semi_axes, system.dim)
 
 
 def left_jacobian(w):
