@@ -185,17 +185,19 @@ def test_sweep_on_two_ranks_equals_serial_and_resumes_after_kill(tmp_path):
             break
         time.sleep(0.05)
     killed = p.poll() is None
+    assert killed, "the sweep finished before a shard was seen: nothing was killed"
     if killed:
         os.killpg(p.pid, signal.SIGKILL)
         p.wait()
         done_before = sorted(f for f in os.listdir(parts) if f.endswith(".h5"))
         assert done_before and not out.exists()
-        mtimes = {f: os.path.getmtime(os.path.join(parts, f)) for f in done_before}
-    q = subprocess.run(cmd, env=mpi_env(), capture_output=True, text=True, timeout=600)
+    # the rerun (with progress shown) must skip every seed finished before the kill
+    q = subprocess.run([c for c in cmd if c != "--quiet"], env=mpi_env(), capture_output=True,
+                       text=True, timeout=600)
     assert q.returncode == 0, q.stderr
     if killed:
-        assert "done already" not in q.stderr or all(
-            f"seed {f[4:-3]}: done already" in q.stderr for f in done_before)
+        for f in done_before:
+            assert f"seed {f[4:-3]}: done already" in q.stderr, (f, q.stderr[-2000:])
     assert not os.path.exists(parts)
     a = read_packings(str(serial))
     b = read_packings(str(out))
