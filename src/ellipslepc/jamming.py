@@ -172,15 +172,28 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     onset = to_packing(system, pk0.mass, pk0.inertia, phi_J, 0.0, seed, extra)
     out = {0.0: onset}
     pos, mu = onset.position, onset.orientation
+    done = 0.0
     for dphi in sorted(float(x) for x in dphis):
-        phi = phi_J + dphi
-        semi = _scaled(onset.semi_axes, phi_J, phi, dim)   # one scaling from the onset sizes
-        sysd = _system(pos, mu, semi, onset.box, model)
-        r = relax(sysd, onset.mass, onset.inertia, minimizer=minimizer)
+        # compress in geometric sub-steps (ratio <= sqrt(10)) so that the packing follows its
+        # basin: one jump from 1e-3 to 1e-2 let a 64-particle packing rearrange and unjam
+        rungs = []
+        x = dphi
+        while done > 0 and x / done > np.sqrt(10.0) * (1 + 1e-12):
+            x /= np.sqrt(10.0)
+            rungs.append(x)
+        rungs = sorted(rungs) + [dphi]
+        for x in rungs:
+            semi = _scaled(onset.semi_axes, phi_J, phi_J + x, dim)   # from the onset sizes
+            sysd = _system(pos, mu, semi, onset.box, model)
+            r = relax(sysd, onset.mass, onset.inertia,
+                      minimizer=minimizer if x == dphi else "auto")
+            pos, mu = sysd.position, sysd.orientation
+        done = dphi
+        unjammed = r.energy / N < vtol
         if progress is not None:
-            progress(-1, phi, r.energy / N, 0, dphi)
+            progress(-1, phi_J + dphi, r.energy / N, 0, dphi)
         pk = to_packing(sysd, onset.mass, onset.inertia, phi_J, dphi, seed,
-                        dict(extra, converged=int(r.converged)))
+                        dict(extra, converged=int(r.converged and not unjammed),
+                             unjammed=int(unjammed)))
         out[dphi] = pk
-        pos, mu = sysd.position, sysd.orientation
     return JammingResult(onset, out, len(history), history, time.perf_counter() - t0)

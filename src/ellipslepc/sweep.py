@@ -76,7 +76,8 @@ def run_sweep(out, seeds, N, dim, alpha, dphis, comm=None, quiet=False, **jam_kw
         bad = [d for d, pk in res.packings.items()
                if d > 0 and not pk.extra_attrs.get("converged", 1)]
         if bad:
-            failed.append((seed, f"minimisation did not converge at dphi {bad}"))
+            failed.append((seed, f"minimisation did not converge (or the packing unjammed) "
+                                 f"at dphi {bad}"))
             print(f"[rank {rank}] seed {seed}: NOT CONVERGED at dphi {bad}; not stored",
                   file=sys.stderr, flush=True)
             continue
