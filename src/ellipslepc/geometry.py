@@ -444,13 +444,6 @@ def pair_kernel(r, Q, dQ, d2Q, lam0, model, order, cutoff, grad, hess):
                          3, 2)
 
 
-def workspace(dim):
-    """Scratch arrays (W, V, wf) for :func:`pair_kernel_d`."""
-    dr = dof_per_particle(dim) - dim
-    return (np.empty((5, dim, dim)), np.empty((6 + 2 * dr, dim)),
-            np.empty(2 * dof_per_particle(dim)))
-
-
 @dataclass
 class PairResult:
     s: float            # r / sigma

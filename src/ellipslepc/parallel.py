@@ -24,6 +24,3 @@ def init(argv=None):
     from petsc4py import PETSc
     return PETSc
 
-
-def comm_world():
-    return init().COMM_WORLD

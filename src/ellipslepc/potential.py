@@ -18,14 +18,6 @@ _CHUNK = 256
 SERIAL_BELOW = 4096
 
 
-@njit(cache=True, inline="always")
-def _min_image(pos, box, i, j, r):
-    d = r.shape[0]
-    for p in range(d):
-        x = pos[j, p] - pos[i, p]
-        r[p] = x - box[p] * np.rint(x / box[p])
-
-
 def _make_eval_chunk(d, dr):
     """Serial loop over pairs k0..k1 with the kernel inlined for the literal dimension d."""
     n = 2 * (d + dr)
@@ -73,7 +65,7 @@ def _accumulate(pos, box, pairs, s, grad, eps, N, df, d):
     f = np.zeros((N, df))
     vir = np.zeros((d, d))
     V = 0.0
-    r = np.empty(d)
+    sep = np.empty((6, d))
     for k in range(pairs.shape[0]):
         sk = s[k]
         if sk < 1.0:
@@ -84,11 +76,11 @@ def _accumulate(pos, box, pairs, s, grad, eps, N, df, d):
             for m in range(df):
                 f[i, m] += w * grad[k, m]
                 f[j, m] += w * grad[k, df + m]
-            _min_image(pos, box, i, j, r)
+            geo.load_separation(pos, box, i, j, sep, d)
             # -r_a dV/dr_b with dV/dr = dV/dx_j = -w ds/dx_j
             for a in range(d):
                 for b in range(d):
-                    vir[a, b] += w * r[a] * grad[k, df + b]
+                    vir[a, b] += w * sep[5, a] * grad[k, df + b]
     return V, f, vir
 
 
