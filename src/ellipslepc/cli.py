@@ -115,9 +115,12 @@ def build_parser():
     pk.add_argument("--seed", type=int, default=1)
     pk.add_argument("--seeds", default=None, help="a sweep: e.g. 1-16 or 1,3,5 (spread over MPI ranks)")
     pk.add_argument("--contact", choices=("pw", "gb"), default="pw")
-    pk.add_argument("--minimizer", choices=("auto", "fire", "cg", "newton"), default="auto",
+    pk.add_argument("--minimizer", choices=("auto", "fire", "cg", "newton", "md"), default="auto",
                     help="final minimiser of each dphi: auto (FIRE + Newton on the exact "
-                         "Hessian), fire, cg (TAO nonlinear CG), newton (TAO bnls)")
+                         "Hessian), fire, cg (TAO nonlinear CG), newton (TAO bnls), md (damped "
+                         "MD, Eqs. 3-4, to K/N < --ktol)")
+    pk.add_argument("--ktol", type=_finite("--ktol"), default=1e-20,
+                    help="kinetic-energy tolerance K/N of --minimizer md")
     pk.add_argument("--vtol", type=_finite("--vtol"), default=1e-16)
     pk.add_argument("--ratio", type=_finite("--ratio"), default=None,
                     help="size ratio of the bidisperse mix (default 1.4 in 2D, 1 in 3D)")
@@ -130,7 +133,8 @@ def build_parser():
     rl = sub.add_parser("relax", help="minimise packings at fixed box and sizes")
     rl.add_argument("file")
     rl.add_argument("--out", required=True)
-    rl.add_argument("--minimizer", choices=("auto", "fire", "cg", "newton"), default="auto")
+    rl.add_argument("--minimizer", choices=("auto", "fire", "cg", "newton", "md"), default="auto")
+    rl.add_argument("--ktol", type=_finite("--ktol"), default=1e-20)
     rl.add_argument("--ftol", type=_finite("--ftol"), default=1e-12,
                     help="target of max_i max(|F_i|, |T_i|/B_i), absolute, in the file's units")
     rl.add_argument("--contact", choices=("pw", "gb"), default=None)
@@ -199,7 +203,7 @@ def cmd_pack(a):
     try:
         n = run_sweep(a.out, seeds, a.n, a.dim, a.alpha, sorted(set(a.dphi)), comm=comm,
                       quiet=a.quiet, model=a.contact, vtol=a.vtol, ratio=ratio,
-                      large_fraction=a.large_fraction, minimizer=a.minimizer)
+                      large_fraction=a.large_fraction, minimizer=a.minimizer, ktol=a.ktol)
     except RuntimeError as e:
         if rank == 0:
             print(f"ellipslepc pack: {e}", file=sys.stderr)
@@ -220,7 +224,7 @@ def cmd_relax(a):
     out, failed = {}, []
     for g, pk in packs.items():
         system = system_from_packing(pk, model=a.contact)
-        r = relax(system, pk.mass, pk.inertia, ftol=a.ftol, minimizer=a.minimizer)
+        r = relax(system, pk.mass, pk.inertia, ftol=a.ftol, minimizer=a.minimizer, ktol=a.ktol)
         if not r.residual <= a.ftol:
             failed.append(f"{g}: residual {r.residual:.3e} > ftol {a.ftol:.1e} ({r.status})")
             continue

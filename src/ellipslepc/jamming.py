@@ -17,7 +17,7 @@ from typing import Callable, Dict, List, Optional
 import numpy as np
 
 from .contacts import contact_stats
-from .minimize import fire_minimize, newton_polish, residual
+from .minimize import fire_minimize, md_minimize, newton_polish, residual
 from .packing import Packing, packing_fraction
 from .potential import System
 from .scenes import random_packing
@@ -42,12 +42,12 @@ def _system(pos, mu, semi, box, model):
     return System(pos, mu, semi, box, model=model)
 
 
-MINIMIZERS = ("auto", "fire", "cg", "newton")
+MINIMIZERS = ("auto", "fire", "cg", "newton", "md")
 TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-search Newton
 
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
-          minimizer="auto"):
+          minimizer="auto", ktol=1e-20):
     """FIRE to ftol_rel (relative to the mean contact force), then Newton to the floor.
 
     FIRE alone slows down badly near onset (flat, quartic directions); Newton with the exact
@@ -57,6 +57,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         raise ValueError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
     if minimizer in TAO_METHOD and vstop < 0:
         return _tao_relax(system, TAO_METHOD[minimizer], ftol, maxsteps)
+    if minimizer == "md" and vstop < 0:   # damped MD (Eqs. 3-4) to K/N < ktol
+        return md_minimize(system, mass, inertia, ktol=ktol)
     if minimizer == "fire":   # FIRE alone, to 1e-9 of the mean contact force
         r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=1e-9, vstop=vstop,
                           maxsteps=min(maxsteps, 500_000))
@@ -158,7 +160,8 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
 
 
 def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
-        model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto") -> JammingResult:
+        model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto",
+        ktol=1e-20) -> JammingResult:
     """Make the onset packing and one packing per asked dphi (paper Sec. II B)."""
     t0 = time.perf_counter()
     pk0 = random_packing(N, dim, alpha, phi0, seed=seed, ratio=ratio,
@@ -186,7 +189,7 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
             semi = _scaled(onset.semi_axes, phi_J, phi_J + x, dim)   # from the onset sizes
             sysd = _system(pos, mu, semi, onset.box, model)
             r = relax(sysd, onset.mass, onset.inertia,
-                      minimizer=minimizer if x == dphi else "auto")
+                      minimizer=minimizer if x == dphi else "auto", ktol=ktol)
             pos, mu = sysd.position, sysd.orientation
         done = dphi
         unjammed = r.energy / N < vtol

@@ -275,10 +275,83 @@ def _make_fire(d, dr):
         st[3] = steps
         return status, E, res, nc
 
-    return run
+    @njit(cache=True)
+    def run_md(pos, mu, semi, box, pairs, lam, minv, ref, skin, model, eps, vel, st, maxsteps,
+               ktol, gamma, dt, F):
+        """Damped MD, paper Eqs. 3-4 (m r'' = F - b_r v, I theta'' = T - b_theta theta', with
+        b = gamma m, gamma I), by velocity Verlet with the damping treated implicitly.  Stops when
+        K/N < ktol.  st: [unused, unused, unused, steps].  Returns (status, V, residual, nc)."""
+        N = pos.shape[0]
+        Q = np.empty((N, d, d))
+        dQ = np.empty((N, dr, d, d))
+        d2Q = np.zeros((1, dr, dr, d, d))
+        grad = np.empty((1, n))
+        h = np.empty((n, n))
+        W = np.empty((5, d, d))
+        V = np.empty((6 + 2 * dr, d))
+        wf = np.empty(n)
+        e1 = np.empty(3)
+        e2 = np.empty(3)
+        wbuf = np.empty(2)
+        om = np.empty(3)
+        ax = np.empty(3)
+        steps = int(st[3])
+        half2 = (0.5 * skin) ** 2
+        frames(mu, semi, Q, dQ)
+        E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf)
+        status = MAXSTEPS
+        damp = 1.0 / (1.0 + 0.5 * dt * gamma)
+        while steps < maxsteps:
+            for k in range(N):
+                for m in range(df):
+                    vel[k, m] += 0.5 * dt * (F[k, m] * minv[k, m] - gamma * vel[k, m])
+            move(pos, mu, vel, dt, e1, e2, wbuf, om, ax)
+            frames(mu, semi, Q, dQ)
+            E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V,
+                                 wf)
+            K = 0.0
+            for k in range(N):
+                for m in range(df):
+                    vel[k, m] = (vel[k, m] + 0.5 * dt * F[k, m] * minv[k, m]) * damp
+                    K += 0.5 * vel[k, m] ** 2 / minv[k, m]
+            steps += 1
+            if K / N < ktol:
+                status = CONVERGED
+                break
+            far = False
+            for k in range(N):
+                dd = 0.0
+                for p in range(d):
+                    x = pos[k, p] - ref[k, p]
+                    x -= box[p] * np.rint(x / box[p])
+                    dd += x * x
+                if dd > half2:
+                    far = True
+                    break
+            if far:
+                status = REBUILD
+                break
+        res = 0.0
+        for k in range(N):
+            ft = 0.0
+            for p in range(d):
+                ft += F[k, p] ** 2
+            tt = 0.0
+            for u in range(dr):
+                tt += F[k, d + u] ** 2
+            r1 = max(np.sqrt(ft), np.sqrt(tt) / semi[k, 1])
+            if r1 > res:
+                res = r1
+        st[3] = steps
+        return status, E, res, nc
+
+    return run, run_md
 
 
-_FIRE = {2: _make_fire(2, 1), 3: _make_fire(3, 2)}
+_FIRE = {}
+_MD = {}
+_FIRE[2], _MD[2] = _make_fire(2, 1)
+_FIRE[3], _MD[3] = _make_fire(3, 2)
 
 
 @dataclass
@@ -347,6 +420,43 @@ def force_residual(force, semi_axes, dim):
     F = np.linalg.norm(f[:, :dim], axis=1)
     T = np.linalg.norm(f[:, dim:], axis=1) / semi_axes[:, 1]
     return float(max(F.max(initial=0.0), T.max(initial=0.0)))
+
+
+def md_minimize(system, mass=None, inertia=None, ktol=1e-20, gamma=None, dt=None,
+                maxsteps=5_000_000):
+    """Damped molecular dynamics (paper Eqs. 3-4) until the kinetic energy per particle K/N < ktol.
+
+    The paper integrates with a fifth-order Gear predictor-corrector; this uses velocity Verlet
+    with implicit damping.  Defaults: t_c = 2 B_min sqrt(m_min / eps) (the contact time scale),
+    dt = 0.05 t_c, damping rate gamma = 1 / t_c (b_r = gamma m, b_theta = gamma I).
+    """
+    t0 = time.perf_counter()
+    N, dim = system.N, system.dim
+    if mass is None:
+        mass = np.ones(N)
+    if inertia is None:
+        from .packing import default_inertia
+        inertia = default_inertia(mass, system.semi_axes, dim)
+    minv = inverse_masses(mass, inertia, dim)
+    tc = 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
+    dt = 0.05 * tc if dt is None else dt
+    gamma = 1.0 / tc if gamma is None else gamma
+    st = np.zeros(4)
+    vel = np.zeros((N, system.d_f))
+    F = np.empty((N, system.d_f))
+    pos, mu = system.position.copy(), system.orientation.copy()
+    builds0 = system.n_builds
+    while True:
+        status, E, res, nc = _MD[dim](pos, mu, system.semi_axes, system.box, system.pairs,
+                                      system.lam, minv, system.verlet.position_at_build,
+                                      system.skin, system.model, system.eps, vel, st,
+                                      int(maxsteps), float(ktol), float(gamma), float(dt), F)
+        system.set_configuration(pos % system.box, mu)
+        pos, mu = system.position.copy(), system.orientation.copy()
+        if status != REBUILD:
+            break
+    return MinResult(STATUS[status], status == CONVERGED, int(st[3]), float(E), float(res),
+                     int(nc), system.n_builds - builds0, time.perf_counter() - t0)
 
 
 def residual(system):

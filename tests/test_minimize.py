@@ -1,0 +1,56 @@
+"""Minimisers on small random overlapping configurations: FIRE, Newton polish, damped MD."""
+import numpy as np
+import pytest
+
+from ellipslepc.minimize import fire_minimize, md_minimize, newton_polish, residual
+from ellipslepc.potential import system_from_packing
+from ellipslepc.scenes import random_packing
+
+
+def config(dim, seed=4):
+    pk = random_packing(24 if dim == 2 else 40, dim, 1.5, 0.9 if dim == 2 else 0.72, seed=seed)
+    return pk, system_from_packing(pk)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_fire_then_newton_reach_the_floor_and_agree_with_md(dim):
+    pk, s = config(dim)
+    V0 = s.energy()
+    r = fire_minimize(s, pk.mass, pk.inertia, ftol=1e-8)
+    assert r.converged and r.residual <= 1e-8 and r.energy < V0
+    res, it = newton_polish(s)
+    assert res < 1e-13, res          # the double-precision floor, ~1e-14 here
+    assert it < 30
+    # balance recomputed from scratch: forces and torques
+    f = s.forces().force
+    assert np.abs(f[:, :dim]).max() < 1e-13 and np.abs(f[:, dim:]).max() < 1e-13
+    # damped MD from the same FIRE start lands in the same minimum
+    pk2, s2 = config(dim)
+    fire_minimize(s2, pk2.mass, pk2.inertia, ftol=1e-8)
+    m = md_minimize(s2, pk2.mass, pk2.inertia, ktol=1e-26)
+    assert m.converged
+    dx = s2.position - s.position
+    dx -= s.box * np.rint(dx / s.box)
+    dx -= dx.mean(axis=0)                 # a uniform translation is a zero mode
+    assert np.abs(dx).max() < 1e-6 * s.semi_axes[:, 1].min()
+    assert s2.energy() == pytest.approx(s.energy(), rel=1e-8)
+
+
+def test_md_residual_scales_as_sqrt_of_kinetic_tolerance():
+    """Fig. 18b's knob: force accuracy ~ sqrt(K_tol)."""
+    out = []
+    for ktol in (1e-16, 1e-20):
+        pk, s = config(2)
+        r = md_minimize(s, pk.mass, pk.inertia, ktol=ktol)
+        assert r.converged
+        out.append(residual(s)[0])
+    ratio = out[0] / out[1]
+    assert 20 < ratio < 500, out      # sqrt(1e4) = 100
+
+
+def test_fire_vstop_reports_unjammed():
+    pk = random_packing(24, 2, 1.5, 0.4, seed=1)
+    s = system_from_packing(pk)
+    r = fire_minimize(s, pk.mass, pk.inertia, ftol=0.0, vstop=1e-16)
+    assert r.status in ("energy below vstop", "converged")
+    assert s.energy() / pk.N <= 1e-16
