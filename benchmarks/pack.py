@@ -38,7 +38,10 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--minimizers", nargs="+", default=["auto", "fire"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
+    ap.add_argument("--dphi", nargs="+", type=float, default=list(DPHI))
+    ap.add_argument("--tag", default="", help="suffix of the output files (pack<tag>.md/.png)")
     a = ap.parse_args(argv)
+    dphis = tuple(a.dphi)
     cases = [(2, 64, 1.05), (2, 64, 2.0), (2, 240, 1.05), (2, 240, 2.0), (3, 64, 1.1)]
     if a.quick:
         cases = [(2, 32, 1.5)]
@@ -48,12 +51,14 @@ def main(argv=None):
         for mz in a.minimizers:
             for seed in a.seeds:
                 t0 = time.perf_counter()
-                res = jam(N, dim, alpha, dphis=DPHI, seed=seed, minimizer=mz)
+                res = jam(N, dim, alpha, dphis=dphis, seed=seed, minimizer=mz)
                 wall = time.perf_counter() - t0
                 t_onset = res.wall_time  # includes the ladder; split below
                 worst_ratio, worst_rel = 0.0, 0.0
                 for dphi, pk in res.packings.items():
                     fl, fmean = floor(pk, rng)
+                    if pk.extra_attrs.get("unjammed", 0):
+                        continue          # lost its contacts: flagged, never stored by `pack`
                     ratio = pk.extra_attrs["residual_abs"] / fl if fl > 0 else np.inf
                     worst_ratio = max(worst_ratio, ratio)
                     if dphi >= 1e-6:
@@ -69,7 +74,7 @@ def main(argv=None):
                       f"{r['steps']} protocol steps, {wall:.1f} s, worst residual/floor "
                       f"{worst_ratio:.2f}, worst rel. residual (dphi>=1e-6) {worst_rel:.1e}",
                       flush=True)
-    lines = [f"machine: {platform.machine()}, {os.cpu_count()} cores; dphi ladder {DPHI}", "",
+    lines = [f"machine: {platform.machine()}, {os.cpu_count()} cores; dphi ladder {dphis}", "",
              "| dim | N | alpha | minimiser | seed | phi_J | z | N_r | protocol steps | wall (s) | "
              "rel. residual at onset | worst rel. residual, dphi >= 1e-6 | worst residual / floor |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -81,7 +86,7 @@ def main(argv=None):
     text = "\n".join(lines)
     print(text)
     os.makedirs(OUT, exist_ok=True)
-    with open(os.path.join(OUT, "pack.md"), "w") as fh:
+    with open(os.path.join(OUT, f"pack{a.tag}.md"), "w") as fh:
         fh.write(text + "\n")
     import matplotlib
     matplotlib.use("Agg")
@@ -98,7 +103,7 @@ def main(argv=None):
     ax.legend()
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    png = os.path.join(OUT, "pack.png")
+    png = os.path.join(OUT, f"pack{a.tag}.png")
     fig.savefig(png + ".tmp.png", dpi=120)
     os.replace(png + ".tmp.png", png)
     print(f"chart: {png}")

@@ -55,8 +55,9 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     """
     if minimizer not in MINIMIZERS:
         raise ValueError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
-    if minimizer in TAO_METHOD and vstop < 0:
-        return _tao_relax(system, TAO_METHOD[minimizer], ftol, maxsteps)
+    if minimizer in TAO_METHOD:
+        return _tao_relax(system, TAO_METHOD[minimizer], ftol, maxsteps, vstop,
+                          ftol_rel if vstop >= 0 else 0.0)
     if minimizer == "md" and vstop < 0:   # damped MD (Eqs. 3-4) to K/N < ktol
         return md_minimize(system, mass, inertia, ktol=ktol)
     if minimizer == "fire":   # FIRE alone, to 1e-9 of the mean contact force
@@ -74,19 +75,27 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     return r
 
 
-def _tao_relax(system, method, ftol, maxit):
-    """PETSc TAO on this rank alone (COMM_SELF: a sweep runs one packing per rank)."""
+def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0):
+    """PETSc TAO on this rank alone (COMM_SELF: a sweep runs one packing per rank).
+
+    In the protocol (vstop >= 0) it stops at V/N <= vstop or at ftol_rel of the contact force,
+    like FIRE; on the ladder it runs to the floor (10x the floor scale) or until it stalls.
+    """
     from .minimize import MinResult
     from .parallel import init
     from .taomin import tao_minimize
     PETSc = init()
     target = max(ftol, 10.0 * _floor(system))
     r = tao_minimize(system, method=method, ftol=target, maxit=min(maxit, 200_000),
-                     comm=PETSc.COMM_SELF)
+                     comm=PETSc.COMM_SELF, vstop=vstop, ftol_rel=ftol_rel)
     nc = int(np.sum(system.contacts()[1] < 1.0))
-    ok = bool(r.converged) or r.residual <= max(ftol, 1e3 * _floor(system))
-    return MinResult(str(r.reason), ok, int(r.iterations), float(r.energy), float(r.residual),
-                     nc, 0, float(r.wall_time))
+    status = "converged"
+    if vstop >= 0 and r.energy / system.N <= vstop:
+        status = "energy below vstop"
+    ok = bool(r.converged) or r.residual <= max(ftol, 1e3 * _floor(system)) or (
+        vstop >= 0 and "user" in r.message)
+    return MinResult(status if ok else str(r.reason), ok, int(r.iterations), float(r.energy),
+                     float(r.residual), nc, 0, float(r.wall_time))
 
 
 def _floor(system):
@@ -126,8 +135,12 @@ def to_packing(system, mass, inertia, phi_J, dphi, seed, extra=None):
 
 
 def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
-               progress: Optional[Callable] = None):
-    """Compress/decompress pk (at its phi) until vtol < V/N < 2 vtol; returns (system, phi, log)."""
+               progress: Optional[Callable] = None, minimizer="auto"):
+    """Compress/decompress pk (at its phi) until vtol < V/N < 2 vtol; returns (system, phi, log).
+
+    minimizer: "cg" or "newton" run the protocol's minimisations with TAO too (the paper used CG
+    throughout); anything else uses FIRE + Newton ("md" and "fire" only change the ladder).
+    """
     dim, N = pk.dim, pk.N
     pos, mu, semi = pk.position.copy(), pk.orientation.copy(), pk.semi_axes.copy()
     phi = pk.phi
@@ -139,7 +152,8 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
         semi = _scaled(semi, phi, phi_new, dim)
         phi = phi_new
         system = _system(pos, mu, semi, pk.box, model)
-        r = relax(system, pk.mass, pk.inertia, vstop=vtol, ftol=1e-15 * semi[:, 1].min())
+        r = relax(system, pk.mass, pk.inertia, vstop=vtol, ftol=1e-15 * semi[:, 1].min(),
+                  minimizer=minimizer if minimizer in ("cg", "newton") else "auto")
         vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
         history.append((phi, vn, direction, step))
@@ -167,7 +181,7 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     pk0 = random_packing(N, dim, alpha, phi0, seed=seed, ratio=ratio,
                          large_fraction=large_fraction)
     system, _, history = find_onset(pk0, vtol=vtol, step0=step0, model=model,
-                                    progress=progress)
+                                    progress=progress, minimizer=minimizer)
     # phi_J is the packing fraction of the onset packing, computed from its sizes and box
     phi_J = packing_fraction(system.semi_axes, system.box, dim)
     extra = dict(alpha_nominal=float(alpha), protocol="compress-decompress", v_tol=vtol,

@@ -213,12 +213,15 @@ def _set_default(opts, name, value, added):
 
 
 def tao_minimize(system, method="bncg", ftol=1e-12, maxit=10000, options=None, comm=None,
+                 vstop=-1.0, ftol_rel=0.0,
                  monitor=None, round_its=None, max_rotation=1.0, newton_switch=None,
                  first_order="bncg", shift=0.0, max_rounds=200, rotation_scale=None,
                  stall_its=3):
     """Minimise the energy of `system` in place (fixed box and sizes) with PETSc TAO `method`.
 
     ftol: target of the residual max_i max(|F_i|, |T_i|/B_i) (absolute).
+    vstop: also stop when V/N <= vstop (the jamming protocol's "unjammed"); ftol_rel: also stop
+      when the residual <= ftol_rel * the mean contact-force magnitude eps (1 - s) / sigma.
     maxit: total TAO iteration budget (``-tao_max_it`` in the options database replaces it).
     options: dict of PETSc options set for this call (keys without the leading '-'), restored
       afterwards; they take precedence over the built-in defaults, as do options already in the
@@ -312,6 +315,20 @@ def tao_minimize(system, method="bncg", ftol=1e-12, maxit=10000, options=None, c
         Hm.setNullSpace(nullsp)
 
     state = {}
+    N_particles = system.N
+
+    def user_done(V, res):
+        """The caller's extra stopping rules: energy below vstop, relative residual."""
+        if vstop >= 0 and V / N_particles <= vstop:
+            return True
+        if ftol_rel > 0:
+            fr = prob._fr if getattr(prob, "_fr", None) is not None else system.forces()
+            m = fr.s < 1.0
+            if m.any():
+                fmean = system.eps * float(np.mean(1.0 - fr.s[m])) / (
+                    2.0 * float(np.mean(system.semi_axes[:, 1])))
+                return res <= ftol_rel * fmean
+        return False
 
     def converged_test(tao):
         its = tao.getIterationNumber()
@@ -328,7 +345,7 @@ def tao_minimize(system, method="bncg", ftol=1e-12, maxit=10000, options=None, c
         reason, mark = R.CONTINUE_ITERATING, None
         if not (np.isfinite(V) and np.isfinite(res)):
             reason = R.DIVERGED_NAN
-        elif res < ftol or res < state["target"]:            # target: end of the first stage
+        elif res < ftol or res < state["target"] or user_done(V, res):   # target: 1st stage end
             reason, mark = R.CONVERGED_USER, _DONE
         elif gatol > 0 and gnorm <= gatol:
             reason = R.CONVERGED_GATOL
@@ -375,9 +392,9 @@ def tao_minimize(system, method="bncg", ftol=1e-12, maxit=10000, options=None, c
                 prob.reanchor()
                 V0, _ = prob.evaluate(prob._v)
                 res0 = prob.residual()
-                if res0 < ftol or res0 < target:
+                if res0 < ftol or res0 < target or user_done(V0, res0):
                     return finish("CONVERGED_USER", "residual < ftol" if res0 < ftol else
-                                  "residual < newton_switch")
+                                  "residual < newton_switch or a user rule")
                 if state["its0"] >= budget:
                     return finish("DIVERGED_MAXITS", f"iteration budget {budget} used")
                 if state["round"] >= max_rounds:
