@@ -205,3 +205,16 @@ def test_sweep_on_two_ranks_equals_serial_and_resumes_after_kill(tmp_path):
     for g in a:
         assert np.array_equal(a[g].position, b[g].position), g
         assert np.array_equal(a[g].semi_axes, b[g].semi_axes), g
+
+
+def test_resume_with_other_parameters_is_refused(tmp_path):
+    import json
+    out = tmp_path / "s.h5"
+    parts = tmp_path / "s.h5.parts"
+    parts.mkdir()
+    (parts / "params.json").write_text(json.dumps({"dim": 2, "n": 99}))
+    p = subprocess.run([sys.executable, "-m", "ellipslepc", "pack", "--n", "16", "--alpha", "1.3",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "other parameters" in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+    assert sorted(os.listdir(parts)) == ["params.json"] and not out.exists()

@@ -193,13 +193,31 @@ def cmd_pack(a):
     rank = 0 if comm is None else comm.Get_rank()
     if not resuming:
         _check_output(a.out, a.force)
-    elif rank == 0:
-        print(f"resuming {a.out} from {a.out}.parts", file=sys.stderr)
     ratio = a.ratio if a.ratio is not None else (1.4 if a.dim == 2 else 1.0)
+    params = dict(dim=a.dim, n=a.n, alpha=a.alpha, dphi=sorted(set(a.dphi)), seeds=seeds,
+                  contact=a.contact, minimizer=a.minimizer, vtol=a.vtol, ratio=ratio,
+                  large_fraction=a.large_fraction, ktol=a.ktol)
+    manifest = os.path.join(a.out + ".parts", "params.json")
+    if resuming and os.path.exists(manifest):
+        import json
+        with open(manifest) as fh:
+            old = json.load(fh)
+        if old != json.loads(json.dumps(params)):
+            diff = sorted(k for k in params if old.get(k) != json.loads(json.dumps(params))[k])
+            raise UsageError(f"ellipslepc pack: {a.out}.parts was started with other parameters "
+                             f"({', '.join(diff)}); remove it or repeat the same command")
     # a size check before any work: the box must hold 4 A_max at the onset density (phi < 1)
     from .scenes import random_packing
     random_packing(a.n, a.dim, a.alpha, 0.9 if a.dim == 2 else 0.7, seed=seeds[0], ratio=ratio,
                    large_fraction=a.large_fraction)
+    if rank == 0 and resuming:
+        print(f"resuming {a.out} from {a.out}.parts", file=sys.stderr)
+    if rank == 0 and not resuming:
+        import json
+        os.makedirs(a.out + ".parts", exist_ok=True)
+        with open(manifest + ".tmp", "w") as fh:
+            json.dump(params, fh)
+        os.replace(manifest + ".tmp", manifest)
     try:
         n = run_sweep(a.out, seeds, a.n, a.dim, a.alpha, sorted(set(a.dphi)), comm=comm,
                       quiet=a.quiet, model=a.contact, vtol=a.vtol, ratio=ratio,

@@ -100,6 +100,8 @@ def run_sweep(out, seeds, N, dim, alpha, dphis, comm=None, quiet=False, **jam_kw
             write_packings(out, merged, overwrite=True)
             for p in shards:
                 os.remove(p)
+            for extra in os.listdir(parts):          # the parameter manifest
+                os.remove(os.path.join(parts, extra))
             os.rmdir(parts)
             n = len(list_packings(out))
     if comm is not None:
