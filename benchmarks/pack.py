@@ -1,8 +1,8 @@
 """./run bench pack: wall time to onset and through a dphi ladder, and the final force residual.
 
 For each minimiser on the same seeds: N = 64 and 240 in 2D at alpha = 1.05 and 2.0, N = 64 in 3D at
-alpha = 1.1 (paper-sized systems).  The residual floor is measured by perturbing every coordinate
-of the final packing by one ulp (random sign) and taking the median residual of 5 such copies.
+alpha = 1.1 (paper-sized systems).  The residual floor is the change of the residual when every
+coordinate of the final packing moves by one ulp (random sign), median of 5 copies.
 Writes a Markdown table to stdout and benchmarks/out/pack.md, and benchmarks/out/pack.png (wall
 time against residual).  Options: --quick, --minimizers auto fire ..., --seeds 1 2.
 """
@@ -22,15 +22,19 @@ DPHI = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 
 
 def floor(pk, rng, copies=5):
-    sys_ = System(pk.position, pk.orientation, pk.semi_axes, pk.box)
-    scale = measured_residual(sys_)
-    fmean = scale[0] / scale[1] if scale[1] > 0 else np.nan
+    """Round-off floor of the residual: max_i of the change of (F_i, T_i/B_i) when every
+    coordinate moves by one ulp (random sign), median over copies.  (A first version took the
+    residual of the perturbed copy itself, which equals the residual whenever that is above
+    round-off: its ratio 1.00 meant "above the floor", not "at it".)"""
+    from ellipslepc.minimize import force_residual
+    f0 = System(pk.position, pk.orientation, pk.semi_axes, pk.box).forces().force
     vals = []
     for _ in range(copies):
         p = pk.position + np.spacing(pk.position) * rng.choice([-1.0, 1.0], pk.position.shape)
         m = pk.orientation + np.spacing(pk.orientation) * rng.choice([-1.0, 1.0], pk.orientation.shape)
-        vals.append(measured_residual(System(p, m, pk.semi_axes, pk.box))[0])
-    return float(np.median(vals)), fmean
+        f1 = System(p, m, pk.semi_axes, pk.box).forces().force
+        vals.append(force_residual(f1 - f0, pk.semi_axes, pk.dim))
+    return float(np.median(vals)), None
 
 
 def main(argv=None):
