@@ -48,10 +48,13 @@ TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-sea
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
           minimizer="auto", ktol=1e-20):
-    """FIRE to ftol_rel (relative to the mean contact force), then Newton to the floor.
+    """Minimise `system` in place with `minimizer` (docs/packing.md):
 
-    FIRE alone slows down badly near onset (flat, quartic directions); Newton with the exact
-    Hessian converges in a few iterations from a 1e-4 relative residual.
+    auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
+    floor (FIRE alone slows down badly near onset, along the flat quartic directions; Newton
+    converges in a few iterations from 1e-4); fire: FIRE alone to 1e-9 of the contact force;
+    cg / newton: TAO bncg / bnls; md: damped MD to K/N < ktol.  vstop >= 0 (protocol steps):
+    also stop once V/N <= vstop.  Returns a MinResult.
     """
     if minimizer not in MINIMIZERS:
         raise ValueError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
