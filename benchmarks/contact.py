@@ -179,18 +179,24 @@ def main(argv=None):
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, dim in zip(axes, (2, 3)):
-        e_gb = max(m for d, lab, al, m, mx in err if d == dim and lab == "bi 1.4")
-        e_gb_mono = max(m for d, lab, al, m, mx in err if d == dim and lab == "mono")
         for lab, mk in (("s + grad", "o"), ("s + grad + hess", "s")):
             for name, col in (("PW cold", "C0"), ("PW warm", "C1"), ("GB", "C2")):
                 ps = [p for d, l2, n2, p, ns in thr if d == dim and l2 == lab and n2 == name][0]
-                es = [1e-15] if name != "GB" else [e_gb_mono, e_gb]
-                for e in es:
-                    ax.scatter(e, ps, marker=mk, color=col,
-                               label=f"{name}, {lab}" if e == es[0] else None)
+                if name != "GB":
+                    ax.scatter(1e-15, ps, marker=mk, color=col, label=f"{name}, {lab}")
+                    continue
+                # one point per size mix and alpha: GB's mean error there, at GB's speed
+                for (d, sizes, al, m, mx) in err:
+                    if d != dim:
+                        continue
+                    ax.scatter(m, ps, marker=mk, color=col if sizes == "mono" else "C3",
+                               label=(f"GB ({sizes}), {lab}" if al == 2.0 else None))
+                    if lab == "s + grad":
+                        ax.annotate(f"{al:g}", (m, ps), fontsize=6, textcoords="offset points",
+                                    xytext=(2, 3))
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel("mean relative error of sigma (PW exact plotted at 1e-15)")
+        ax.set_xlabel("GB mean rel. error of sigma (labels: alpha); PW at 1e-15")
         ax.set_ylabel("pair evaluations per second (1 thread)")
         ax.set_title(f"{dim}D contact function: speed vs error")
         ax.grid(True, which="both", alpha=0.3)
