@@ -167,6 +167,35 @@ def _make_fire(d, dr):
                 rotate(mu, k, wbuf, e1, e2, ax)
 
     @njit(cache=True)
+    def max_residual(F, semi):
+        """max_i max(|F_i|, |T_i| / B_i)."""
+        res = 0.0
+        for k in range(F.shape[0]):
+            ft = 0.0
+            for p in range(d):
+                ft += F[k, p] ** 2
+            tt = 0.0
+            for u in range(dr):
+                tt += F[k, d + u] ** 2
+            r1 = max(np.sqrt(ft), np.sqrt(tt) / semi[k, 1])
+            if r1 > res:
+                res = r1
+        return res
+
+    @njit(cache=True)
+    def moved_far(pos, ref, box, half2):
+        """Has any particle moved by more than sqrt(half2) since the Verlet list was built?"""
+        for k in range(pos.shape[0]):
+            dd = 0.0
+            for p in range(d):
+                x = pos[k, p] - ref[k, p]
+                x -= box[p] * np.rint(x / box[p])
+                dd += x * x
+            if dd > half2:
+                return True
+        return False
+
+    @njit(cache=True)
     def run(pos, mu, semi, box, pairs, lam, minv, ref, skin, model, eps, vel, st, maxsteps,
             ftol, ftol_rel, vstop, dtmax, F):
         """FIRE steps until a stopping rule or a needed rebuild.
@@ -201,18 +230,7 @@ def _make_fire(d, dr):
             frames(mu, semi, Q, dQ)
             E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V,
                                  wf)
-            # residual: max |F_i|, |T_i| / B_i
-            res = 0.0
-            for k in range(N):
-                ft = 0.0
-                for p in range(d):
-                    ft += F[k, p] ** 2
-                tt = 0.0
-                for u in range(dr):
-                    tt += F[k, d + u] ** 2
-                r1 = max(np.sqrt(ft), np.sqrt(tt) / semi[k, 1])
-                if r1 > res:
-                    res = r1
+            res = max_residual(F, semi)
             fmean = fsum / nc if nc > 0 else 0.0
             if res <= max(ftol, ftol_rel * fmean):
                 status = CONVERGED
@@ -255,18 +273,7 @@ def _make_fire(d, dr):
                         vel[k, m] = (1.0 - alpha) * vel[k, m] + c * F[k, m] * minv[k, m]
             move(pos, mu, vel, dt, e1, e2, wbuf, om, ax)
             steps += 1
-            # Verlet list still valid?
-            far = False
-            for k in range(N):
-                dd = 0.0
-                for p in range(d):
-                    x = pos[k, p] - ref[k, p]
-                    x -= box[p] * np.rint(x / box[p])
-                    dd += x * x
-                if dd > half2:
-                    far = True
-                    break
-            if far:
+            if moved_far(pos, ref, box, half2):     # the Verlet list must be rebuilt
                 status = REBUILD
                 break
         st[0] = dt
@@ -318,30 +325,10 @@ def _make_fire(d, dr):
             if K / N < ktol:
                 status = CONVERGED
                 break
-            far = False
-            for k in range(N):
-                dd = 0.0
-                for p in range(d):
-                    x = pos[k, p] - ref[k, p]
-                    x -= box[p] * np.rint(x / box[p])
-                    dd += x * x
-                if dd > half2:
-                    far = True
-                    break
-            if far:
+            if moved_far(pos, ref, box, half2):
                 status = REBUILD
                 break
-        res = 0.0
-        for k in range(N):
-            ft = 0.0
-            for p in range(d):
-                ft += F[k, p] ** 2
-            tt = 0.0
-            for u in range(dr):
-                tt += F[k, d + u] ** 2
-            r1 = max(np.sqrt(ft), np.sqrt(tt) / semi[k, 1])
-            if r1 > res:
-                res = r1
+        res = max_residual(F, semi)
         st[3] = steps
         return status, E, res, nc
 
