@@ -218,3 +218,16 @@ def test_resume_with_other_parameters_is_refused(tmp_path):
     assert p.returncode == 2 and "other parameters" in p.stderr, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
     assert sorted(os.listdir(parts)) == ["params.json"] and not out.exists()
+
+
+def test_relax_that_cannot_converge_writes_nothing_and_exits_1(tmp_path):
+    raw = tmp_path / "raw.h5"
+    assert main(["random", "--n", "30", "--alpha", "1.5", "--phi", "0.95", "--out", str(raw)]) == 0
+    out = tmp_path / "relaxed.h5"
+    # 1e-30 is far below the double-precision floor (~1e-14): it cannot be met
+    p = subprocess.run([sys.executable, "-m", "ellipslepc", "relax", str(raw), "--out", str(out),
+                        "--ftol", "1e-30"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 1, p.stderr
+    assert "did not converge" in p.stderr and "Traceback" not in p.stderr
+    assert not out.exists()
+    assert sorted(os.listdir(tmp_path)) == ["raw.h5"]
