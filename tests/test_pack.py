@@ -231,3 +231,14 @@ def test_relax_that_cannot_converge_writes_nothing_and_exits_1(tmp_path):
     assert "did not converge" in p.stderr and "Traceback" not in p.stderr
     assert not out.exists()
     assert sorted(os.listdir(tmp_path)) == ["raw.h5"]
+
+
+def test_ladder_where_newton_once_stalled_reaches_the_floor():
+    """2D N=64 alpha=2 seed 1: at dphi = 1e-3 a contact changes and Newton stalled at 2e-4 of
+    the contact force; FIRE/Newton cycles now take it to the round-off floor."""
+    from ellipslepc.jamming import jam
+    res = jam(64, 2, 2.0, dphis=(1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3), seed=1)
+    for dphi, pk in res.packings.items():
+        assert pk.extra_attrs["residual_abs"] < 1e-13, (dphi, pk.extra_attrs["residual_abs"])
+        if dphi > 0:
+            assert pk.extra_attrs["converged"] == 1

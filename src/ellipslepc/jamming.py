@@ -71,10 +71,19 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
                       maxsteps=maxsteps)
     if r.status == "converged" and r.n_contacts > 0:
-        res, _ = newton_polish(system, ftol=ftol)
+        target = max(ftol, 1e3 * _floor(system))
+        for cycle in range(4):
+            res, _ = newton_polish(system, ftol=ftol)
+            if res <= target:
+                break
+            # Newton stalled (a contact opening or closing in the step, or a saddle): let FIRE
+            # move on, three decades further, then polish again
+            more = fire_minimize(system, mass, inertia, ftol=max(1e-3 * res, ftol), ftol_rel=0.0,
+                                 maxsteps=maxsteps)
+            r.steps += more.steps
         r.residual = res
         r.energy = system.energy()
-        r.converged = res <= max(ftol, 1e3 * _floor(system))
+        r.converged = res <= target
     return r
 
 
