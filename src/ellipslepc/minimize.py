@@ -167,6 +167,14 @@ def _make_fire(d, dr):
                 rotate(mu, k, wbuf, e1, e2, ax)
 
     @njit(cache=True)
+    def workspace(N):
+        """Frames and kernel scratch shared by the FIRE and MD loops."""
+        return (np.empty((N, d, d)), np.empty((N, dr, d, d)), np.zeros((1, dr, dr, d, d)),
+                np.empty((1, n)), np.empty((n, n)), np.empty((5, d, d)),
+                np.empty((6 + 2 * dr, d)), np.empty(n), np.empty(3), np.empty(3), np.empty(2),
+                np.empty(3), np.empty(3))
+
+    @njit(cache=True)
     def max_residual(F, semi):
         """max_i max(|F_i|, |T_i| / B_i)."""
         res = 0.0
@@ -204,19 +212,7 @@ def _make_fire(d, dr):
         minv (N, d_f): inverse masses/inertias.  Returns (status, V, residual, n_contacts).
         """
         N = pos.shape[0]
-        Q = np.empty((N, d, d))
-        dQ = np.empty((N, dr, d, d))
-        d2Q = np.zeros((1, dr, dr, d, d))
-        grad = np.empty((1, n))
-        h = np.empty((n, n))
-        W = np.empty((5, d, d))
-        V = np.empty((6 + 2 * dr, d))
-        wf = np.empty(n)
-        e1 = np.empty(3)
-        e2 = np.empty(3)
-        wbuf = np.empty(2)
-        om = np.empty(3)
-        ax = np.empty(3)
+        Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = workspace(N)
         dt = st[0]
         alpha = st[1]
         npos = int(st[2])
@@ -289,19 +285,7 @@ def _make_fire(d, dr):
         b = gamma m, gamma I), by velocity Verlet with the damping treated implicitly.  Stops when
         K/N < ktol.  st: [unused, unused, unused, steps].  Returns (status, V, residual, nc)."""
         N = pos.shape[0]
-        Q = np.empty((N, d, d))
-        dQ = np.empty((N, dr, d, d))
-        d2Q = np.zeros((1, dr, dr, d, d))
-        grad = np.empty((1, n))
-        h = np.empty((n, n))
-        W = np.empty((5, d, d))
-        V = np.empty((6 + 2 * dr, d))
-        wf = np.empty(n)
-        e1 = np.empty(3)
-        e2 = np.empty(3)
-        wbuf = np.empty(2)
-        om = np.empty(3)
-        ax = np.empty(3)
+        Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = workspace(N)
         steps = int(st[3])
         half2 = (0.5 * skin) ** 2
         frames(mu, semi, Q, dQ)
