@@ -153,7 +153,23 @@ def build_parser():
     m.add_argument("--out", required=True, help=".npz (scipy) or .petsc/.bin (PETSc binary)")
     m.add_argument("--force", action="store_true")
     m.add_argument("--contact", choices=("pw", "gb"), default=None)
+    for name, mod in _extra_commands().items():
+        mod.add_arguments(sub.add_parser(name, help=mod.HELP))
     return p
+
+
+# Further subcommands live in their own modules (one job each): a module defines HELP,
+# add_arguments(parser) and run(args, petsc_args) -> exit status, raising UsageError for bad
+# input.  Register it here by name.
+EXTRA_COMMANDS = {
+    "modes": "cmd_modes",
+}
+
+
+def _extra_commands():
+    import importlib
+    return {name: importlib.import_module(f".{mod}", __package__)
+            for name, mod in EXTRA_COMMANDS.items()}
 
 
 # ------------------------------------------------------------------------------ commands
@@ -343,6 +359,8 @@ def main(argv=None):
             return cmd_info(a)
         if a.command == "matrix":
             return cmd_matrix(a, petsc_args)
+        if a.command in EXTRA_COMMANDS:
+            return _extra_commands()[a.command].run(a, petsc_args)
         raise UsageError(f"ellipslepc: unknown command {a.command}")
     except UsageError as e:
         print(str(e), file=sys.stderr)
