@@ -85,7 +85,9 @@ def zero_count(w, lower_fraction=0.75, tiny=1e-8):
     a = np.sort(np.abs(np.asarray(w, dtype=float)))
     if len(a) < 2 or a[-1] == 0.0:
         return (len(a) if len(a) and a[-1] == 0.0 else 0), math.nan, 0.0
-    a = np.maximum(a, 1e-300 * a[-1])
+    # exact zeros (contact-free rows) and round-off zeros are the same thing: clamp at
+    # 1e-3 machine epsilon so the gap between them (up to 1e-3) never beats a physical gap
+    a = np.maximum(a, 1e-3 * np.finfo(float).eps * a[-1])
     kmax = max(1, int(lower_fraction * len(a)))
     ratios = a[1:kmax + 1] / a[:kmax]
     ok = a[:kmax] < tiny * a[-1]
