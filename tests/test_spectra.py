@@ -240,3 +240,57 @@ def test_modes_cli_two_ranks_equal_serial(packfile, tmp_path):
         w1, w2 = a[g]["eigenvalues"], b[g]["eigenvalues"]
         assert np.allclose(w1, w2, rtol=1e-10, atol=1e-14 * np.abs(w1).max())
         assert a[g].attrs["n_quartic"] == b[g].attrs["n_quartic"]
+
+
+@pytest.mark.parametrize("key", ["2d_1e-4", "3d", "disk"])
+def test_slepc_path_equals_dense(jammed, key):
+    """Both paths solve the same matrix: lowest 40 non-trivial modes to 1e-8 relative, the same
+    trivial modes, zero-mode counts of H, projections, and D(omega) within a bin."""
+    pk = jammed[key]
+    d = spectra.analyse(pk, solver="dense", dos=True, vectors=True)
+    s = spectra.analyse(pk, solver="slepc", nev=40, dos=True, vectors=True)
+    wd, ws = d.nontrivial()[:40], s.nontrivial()
+    assert len(ws) == 40
+    assert np.abs((ws - wd) / wd).max() < 1e-8
+    for k in ("n_trivial", "n_dropped", "n_zero_h", "n_quartic", "nz_rule", "n_contacts",
+              "n_rattlers"):
+        assert d.attrs[k] == s.attrs[k], k
+    i, j = s["vector_index"], d["vector_index"][:40]
+    for k in ("h_projection", "s_projection"):
+        assert np.abs(s[k][i] - d[k][j]).max() < 1e-8 * wd.max(), k
+    # D(omega) from inertia counts vs from the dense eigenvalues: the same modes per bin
+    e = s["dos_edges"]
+    om = np.sqrt(d.nontrivial()) * d.attrs["omega_unit"]
+    counts = np.histogram(om, bins=e)[0]
+    assert np.array_equal(np.rint(s["dos"] * np.diff(e) * len(om)).astype(int), counts)
+    for k in ("omega_1", "omega_3"):
+        a, b = d.attrs[k], s.attrs[k]
+        assert (np.isnan(a) and np.isnan(b)) or abs(np.log(a / b)) < 2 * np.log(e[1] / e[0]), k
+
+
+@pytest.mark.mpi
+def test_slepc_modes_cli_two_ranks_equal_serial(packfile, tmp_path):
+    import shutil
+    mpirun = shutil.which("mpirun")
+    if mpirun is None:
+        pytest.skip("mpirun not installed")
+    o1, o2 = tmp_path / "s.h5", tmp_path / "p.h5"
+    args = ["modes", str(packfile), "--solver", "slepc", "--nev", "30", "--dos", "--vectors",
+            "--group", "/2d_1e-4"]
+    p = _cli(*args, "--out", str(o1))
+    assert p.returncode == 0, p.stderr
+    p = subprocess.run([mpirun, "-n", "2", sys.executable, "-m", "ellipslepc", *args, "--out",
+                        str(o2), "-st_mat_mumps_icntl_13", "1"], env=mpi_env(),
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert p.returncode == 0, p.stdout + p.stderr
+    a = spectra.read_modes(str(o1))["/2d_1e-4"]
+    b = spectra.read_modes(str(o2))["/2d_1e-4"]
+    assert b.attrs["n_ranks"] == 2
+    assert np.allclose(a["eigenvalues"], b["eigenvalues"], rtol=1e-10, atol=0)
+    n_modes = a.attrs["n_dof"] - a.attrs["n_trivial"]
+    ca = np.rint(a["dos"] * np.diff(a["dos_edges"]) * n_modes)
+    cb = np.rint(b["dos"] * np.diff(b["dos_edges"]) * n_modes)
+    assert np.array_equal(ca, cb)      # the same inertia counts per bin
+    assert a.attrs["n_quartic"] == b.attrs["n_quartic"]
+    ov = np.abs(np.sum(a["eigenvectors"] * b["eigenvectors"], axis=0))
+    assert ov[:5].min() > 1 - 1e-8   # the lowest, non-degenerate modes: the same vectors
