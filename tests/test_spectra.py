@@ -294,3 +294,22 @@ def test_slepc_modes_cli_two_ranks_equal_serial(packfile, tmp_path):
     assert a.attrs["n_quartic"] == b.attrs["n_quartic"]
     ov = np.abs(np.sum(a["eigenvectors"] * b["eigenvectors"], axis=0))
     assert ov[:5].min() > 1 - 1e-8   # the lowest, non-degenerate modes: the same vectors
+
+
+def test_unstable_tiled_packing_negative_modes_counted(jammed):
+    """Periodic copies of a static packing are static but need not be stable: Bloch modes the
+    small box could not hold may be negative.  Both paths count them and D(omega) survives."""
+    from ellipslepc.packing import tile_packing
+    pk = tile_packing(jammed["2d_1e-4"], (2, 2))
+    d = spectra.analyse(pk, solver="dense", dos=True)
+    s = spectra.analyse(pk, solver="slepc", nev=20, dos=True)
+    w = d.nontrivial()
+    assert np.allclose(s.nontrivial(), w[:20], rtol=1e-8, atol=1e-12 * np.abs(w).max())
+    neg = int(np.sum(w < -1e-12 * np.abs(w).max()))
+    assert d.attrs["n_negative"] == neg and s.attrs["n_negative"] == min(neg, 20)
+    for r in (d, s):
+        assert np.all(np.isfinite(r["dos"])) and r["dos_edges"][0] > 0
+    # the original spectrum is contained in the tiled one (the k = 0 Bloch copy)
+    w0 = spectra.analyse(jammed["2d_1e-4"], solver="dense").nontrivial()
+    gap = np.abs(w[None, :] - w0[:, None]).min(axis=1)
+    assert gap.max() < 1e-9 * w.max()

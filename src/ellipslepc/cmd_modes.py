@@ -52,8 +52,7 @@ def run(a, petsc_args):
         if a.nev is not None and a.nev > n - pk.dim:
             raise UsageError(f"--nev: {a.nev} is larger than the {n - pk.dim} non-trivial modes "
                              f"of {g} (N = {pk.N})")
-        solver = a.solver if a.solver != "auto" else (
-            "dense" if n <= spectra.DENSE_MAX else "slepc")
+        solver = a.solver if a.solver != "auto" else spectra.choose_solver(n, a.nev)
         plans[g] = solver
     comm = None
     if any(s == "slepc" for s in plans.values()) or _mpi_size() > 1:

@@ -48,8 +48,8 @@ def _largest_eigenvalue(A, comm):
 
 def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm, options):
     from . import slepcsolve as ss
-    from .spectra import (ModesResult, _add_dos, _common_attrs, counting, dos_edges,
-                          omega_unit)
+    from .spectra import (NEGATIVE_REL, ModesResult, _add_dos, _common_attrs, counting,
+                          dos_edges, omega_unit)
     from .parallel import init
     PETSc = init()
     comm = PETSc.COMM_WORLD if comm is None else comm
@@ -77,7 +77,9 @@ def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm
     st = res.stats
     attrs.update(n_trivial=int(n_triv), n_dropped=n_drop,
                  max_residual=float(st.get("max_residual", math.nan)),
-                 n_ranks=int(mpi.Get_size()))
+                 n_ranks=int(mpi.Get_size()),
+                 # among the computed modes (an unstable packing's negative ones come first)
+                 n_negative=int(np.sum(w < -NEGATIVE_REL * ss._diag_scale(op.A))))
     ds = dict(eigenvalues=ev, trivial=trivial,
               dropped_dofs=np.nonzero(~op.keep)[0].astype(np.int64))
     timings = dict(assembly=t_asm, eigen=t_eig, factor=float(st.get("t_factor", math.nan)),
@@ -117,7 +119,8 @@ def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm
             t1 = time.perf_counter()
             unit = omega_unit(pk)
             lmax = _largest_eigenvalue(op.A, comm)
-            om_lo = math.sqrt(max(w[0], 1e-300)) * unit
+            wpos = w[w > 0]
+            om_lo = math.sqrt(wpos[0] if len(wpos) else lmax * 1e-12) * unit
             edges = dos_edges(om_lo, math.sqrt(lmax) * unit * 1.001, bins)
             counts = ss.inertia_counts(op.A, (edges / unit) ** 2, comm=comm) - len(op.deflation)
             attrs["_low_band_top"] = None

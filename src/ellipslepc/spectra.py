@@ -32,7 +32,9 @@ from .resultsio import packing_digest, read_results, write_results
 FORMAT = "ellipslepc-modes"
 FORMAT_VERSION = 1
 SOLVERS = ("auto", "dense", "slepc")
-DENSE_MAX = 4000          # auto: dense LAPACK up to this many degrees of freedom
+DENSE_MAX = 3000          # auto: dense LAPACK up to this many degrees of freedom (below)
+DENSE_ALWAYS = 1000       # ... and always below this many
+NEGATIVE_REL = 1e-12      # an eigenvalue below -1e-12 max|A| is negative (an unstable mode)
 D_PLATEAU_HALF = 0.15     # omega_3: largest omega < 1 with D < 0.15 (paper Sec. III A)
 
 
@@ -228,12 +230,23 @@ def analyse(packing, solver="auto", nev=None, vectors=False, dos=True, quantitie
             raise ValueError(f"nev: {nev} is larger than the {n - packing.dim} non-trivial "
                              f"modes of this packing (N = {packing.N})")
     if solver == "auto":
-        solver = "dense" if n <= DENSE_MAX else "slepc"
+        solver = choose_solver(n, nev)
     if solver == "dense":
         return _analyse_dense(packing, nev, vectors, dos, quantities, model, bins)
     from .slepcpath import analyse_slepc
     return analyse_slepc(packing, nev if nev is not None else min(100, n - packing.dim),
                          vectors, dos, quantities, model, bins, comm, options)
+
+
+def choose_solver(n, nev=None):
+    """auto: dense LAPACK for n <= 1000, or n <= 3000 when all modes (or >= n/10) are asked;
+    SLEPc otherwise.  Measured (docs/benchmarks.md, Spectra): at n = 3000 the dense path with
+    H, S and D(omega) took 53 s under load against 3.6 s for SLEPc's lowest 100 + inertia DOS."""
+    if n <= DENSE_ALWAYS:
+        return "dense"
+    if n <= DENSE_MAX and (nev is None or nev >= n // 10):
+        return "dense"
+    return "slepc"
 
 
 def _common_attrs(packing, cnt, solver, nev, quantities):
@@ -267,6 +280,7 @@ def _analyse_dense(packing, nev, vectors, want_dos, quantities, model, bins):
     nrm = max(np.abs(Md).sum(axis=1).max(), 1e-300)
     attrs = _common_attrs(packing, cnt, "dense", nev, quantities)
     attrs.update(n_trivial=int(n_triv), n_dropped=int(drop.sum()),
+                 n_negative=int(np.sum(w < -NEGATIVE_REL * nrm)),
                  translation_residual=float(np.abs(Md @ T).max() / nrm))
     ds = dict(eigenvalues=ev, trivial=trivial, dropped_dofs=np.nonzero(drop)[0].astype(np.int64))
     if V is not None:
