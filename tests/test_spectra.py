@@ -313,3 +313,17 @@ def test_unstable_tiled_packing_negative_modes_counted(jammed):
     w0 = spectra.analyse(jammed["2d_1e-4"], solver="dense").nontrivial()
     gap = np.abs(w[None, :] - w0[:, None]).min(axis=1)
     assert gap.max() < 1e-9 * w.max()
+
+
+def test_band_by_spectrum_slicing_equals_dense(jammed):
+    """--band: every mode with omega in [lo, hi] (paper units), e.g. the whole quartic band."""
+    pk = jammed["2d_1e-7"]
+    d = spectra.analyse(pk, solver="dense")
+    om = np.sqrt(d.nontrivial()) * d.attrs["omega_unit"]
+    nq = d.attrs["n_quartic"]
+    hi = np.sqrt(om[nq - 1] * om[nq])          # inside the gap above the quartic band
+    s = spectra.analyse(pk, band=(0.0, hi))
+    assert s.attrs["solver"] == "slepc"
+    ws = s.nontrivial()
+    assert len(ws) == nq
+    assert np.abs((ws - d.nontrivial()[:nq]) / ws).max() < 1e-7

@@ -28,6 +28,10 @@ def add_arguments(p):
                    help="log bins of D(omega) (default 50)")
     p.add_argument("--quantities", choices=("all", "m"), default="all",
                    help="m: only the eigenpairs of M (no H, S, D(omega), projections)")
+    p.add_argument("--band", type=_finite("--band"), nargs=2, default=None,
+                   metavar=("OMEGA_LO", "OMEGA_HI"),
+                   help="every mode with omega (paper units) in this range, by SLEPc spectrum "
+                        "slicing")
     p.add_argument("--group", default=None, help="only this packing group")
     p.add_argument("--contact", choices=("pw", "gb"), default=None,
                    help="contact model for the matrices (default: the file's)")
@@ -53,6 +57,12 @@ def run(a, petsc_args):
             raise UsageError(f"--nev: {a.nev} is larger than the {n - pk.dim} non-trivial modes "
                              f"of {g} (N = {pk.N})")
         solver = a.solver if a.solver != "auto" else spectra.choose_solver(n, a.nev)
+        if a.band is not None:
+            if not 0 <= a.band[0] < a.band[1]:
+                raise UsageError("--band: need 0 <= OMEGA_LO < OMEGA_HI")
+            if a.solver == "dense":
+                raise UsageError("--band: spectrum slicing needs --solver slepc (or auto)")
+            solver = "slepc"
         plans[g] = solver
     comm = None
     if any(s == "slepc" for s in plans.values()) or _mpi_size() > 1:
@@ -83,7 +93,7 @@ def run(a, petsc_args):
             continue
         r = spectra.analyse(packs[g], solver="slepc", nev=a.nev, vectors=a.vectors,
                             dos=a.dos, quantities=a.quantities, model=a.contact, bins=a.bins,
-                            comm=comm)
+                            comm=comm, band=a.band)
         if rank == 0:
             results[g] = r
             if not a.quiet:

@@ -46,7 +46,8 @@ def _largest_eigenvalue(A, comm):
     return float(lam)
 
 
-def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm, options):
+def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm, options,
+                  band=None):
     from . import slepcsolve as ss
     from .spectra import (NEGATIVE_REL, ModesResult, _add_dos, _common_attrs, counting,
                           dos_edges, omega_unit)
@@ -64,7 +65,16 @@ def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm
     op = ss.operator_from_packing(pk, "M", comm=comm, contacts=(pairs, lam), system=system)
     t_asm = time.perf_counter() - t0
     need_vecs = vectors or quantities == "all"
-    res = ss.lowest_modes(op.A, nev, deflation=op.deflation, vectors=need_vecs, comm=comm)
+    if band is None:
+        res = ss.lowest_modes(op.A, nev, deflation=op.deflation, vectors=need_vecs, comm=comm)
+    else:
+        # spectrum slicing: every mode with omega (paper units) in [band[0], band[1]]; the
+        # lower end stays above the translations' round-off zeros
+        unit = omega_unit(pk)
+        lo = max((band[0] / unit) ** 2, 1e-10 * ss._diag_scale(op.A))
+        lam_b, X = ss.modes_in_interval(op.A, lo, (band[1] / unit) ** 2, comm=comm,
+                                        vectors=need_vecs)
+        res = ss.ModesResult(np.asarray(lam_b), X, {})
     t_eig = time.perf_counter() - t0 - t_asm
     n_drop = int((~op.keep).sum())
     n_triv = n_drop + len(op.deflation)

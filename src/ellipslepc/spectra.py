@@ -209,13 +209,15 @@ def _h_zero_modes_dense(packing, system, cnt):
 
 
 def analyse(packing, solver="auto", nev=None, vectors=False, dos=True, quantities="all",
-            model=None, bins=50, comm=None, options=None, progress=None):
+            model=None, bins=50, comm=None, options=None, progress=None, band=None):
     """Modes of one packing (docs/format.md, "Modes files") -> :class:`ModesResult`.
 
     solver: auto (dense up to DENSE_MAX degrees of freedom), dense, slepc.
     nev: the number of lowest non-trivial modes (None: all on the dense path, 100 on SLEPc).
     vectors: store eigenvectors (dense path with nev: the lowest nev non-trivial ones).
     quantities: "all" or "m" (eigenpairs of M only: no H, S, D(omega) or projections).
+    band: (omega_lo, omega_hi) in the paper's units: every mode inside, by SLEPc spectrum
+    slicing (implies solver="slepc"; nev is then ignored).
     """
     if solver not in SOLVERS:
         raise ValueError(f"solver: must be one of {', '.join(SOLVERS)}, got {solver!r}")
@@ -229,13 +231,17 @@ def analyse(packing, solver="auto", nev=None, vectors=False, dos=True, quantitie
         if nev > n - packing.dim:
             raise ValueError(f"nev: {nev} is larger than the {n - packing.dim} non-trivial "
                              f"modes of this packing (N = {packing.N})")
+    if band is not None:
+        if not (0 <= band[0] < band[1]):
+            raise ValueError(f"band: need 0 <= omega_lo < omega_hi, got {band}")
+        solver = "slepc"
     if solver == "auto":
         solver = choose_solver(n, nev)
     if solver == "dense":
         return _analyse_dense(packing, nev, vectors, dos, quantities, model, bins)
     from .slepcpath import analyse_slepc
     return analyse_slepc(packing, nev if nev is not None else min(100, n - packing.dim),
-                         vectors, dos, quantities, model, bins, comm, options)
+                         vectors, dos, quantities, model, bins, comm, options, band=band)
 
 
 def choose_solver(n, nev=None):
