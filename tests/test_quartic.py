@@ -1,0 +1,216 @@
+"""Quartic modes (issue 5): Delta V along modes, delta*, contact changes, H/S decomposition."""
+import h5py
+import numpy as np
+import pytest
+
+from ellipslepc import quartic as q
+from ellipslepc import spectra
+from ellipslepc.cli import main
+from ellipslepc.io import read_packing, write_packings
+from ellipslepc.jamming import jam
+
+DPHI = (1e-7, 1e-5)
+
+
+@pytest.fixture(scope="module")
+def packs(tmp_path_factory):
+    """2D N = 32 packings at alpha = 1.1 and disks (alpha = 1), dphi = 1e-7 and 1e-5."""
+    d = tmp_path_factory.mktemp("quartic")
+    out = {}
+    for alpha in (1.1, 1.0):
+        r = jam(32, 2, alpha, dphis=DPHI, seed=1)
+        path = d / f"a{alpha}.h5"
+        write_packings(str(path), {f"/dphi{x:g}": r.packings[x] for x in DPHI})
+        out[alpha] = (path, {x: r.packings[x] for x in DPHI})
+    return out
+
+
+@pytest.fixture(scope="module")
+def results(packs):
+    """Analyses of the low band (ellipses) and the 3 lowest non-trivial modes (disks)."""
+    res = {}
+    for alpha, (_, pks) in packs.items():
+        for x, pk in pks.items():
+            m = q.modes_of(pk)
+            sel = "low" if alpha > 1 else m.nontrivial[:3]
+            res[alpha, x] = (pk, m, q.analyse(pk, m, select=sel))
+    return res
+
+
+def even(r):
+    D = r.datasets
+    return 0.5 * (D["dV_fixed"] + D["dV_fixed_neg"])
+
+
+def slope(r):
+    return np.gradient(np.log(np.abs(even(r))), np.log(r.datasets["delta"]), axis=1)
+
+
+def test_low_band_is_quadratic_below_delta_star_and_quartic_above(results):
+    pk, m, r = results[1.1, 1e-7]
+    D = r.datasets
+    assert m.n_quartic > 0 and D["quartic_band"].all()
+    assert len(D["mode_index"]) == m.n_quartic
+    assert np.all(D["c4"] > 0) and np.all(D["c4_resolved"])
+    d = D["delta"]
+    sl = slope(r)
+    quad = 0.5 * D["eigenvalue"][:, None] * d ** 2 / pk.N
+    for c in range(len(D["mode_index"])):
+        ds = D["delta_star"][c]
+        below = (d < ds / 30) & (d >= D["delta_trusted_min"][c])
+        assert below.sum() >= 4
+        # the harmonic limit omega^2 delta^2 / 2N, to the size of the quartic correction
+        np.testing.assert_allclose(even(r)[c, below], quad[c, below], rtol=3e-3)
+        assert np.all(np.abs(sl[c, below] - 2) < 0.01)
+        above = (d > 10 * ds) & (d <= 0.1 * r.attrs["b_s"])
+        assert above.sum() >= 3
+        assert np.all(np.abs(sl[c, above] - 4) < 0.25), sl[c, above]
+    # delta* of the band ~ dphi^1/2 (paper, Fig. 15 inset): a factor 10 for 100 in dphi
+    _, _, r5 = results[1.1, 1e-5]
+    ratio = r5.attrs["delta_star_low"] / r.attrs["delta_star_low"]
+    assert 5 < ratio < 20
+    assert np.isfinite(r.attrs["delta_star_low"])
+
+
+def test_disks_are_quadratic_throughout(results):
+    pk, m, r = results[1.0, 1e-7]
+    D = r.datasets
+    assert m.n_quartic == 0 and not D["quartic_band"].any()
+    d = D["delta"]
+    ok = (d >= np.nanmax(D["delta_trusted_min"])) & (d < 0.05 * r.attrs["b_s"])
+    assert ok.sum() > 20
+    sl = slope(r)[:, ok]
+    assert np.all(np.abs(sl - 2) < 0.3), sl
+    # disks: the stress matrix destabilises (-S_i < 0), H_i ~ omega_i^2 (paper Fig. 13)
+    assert np.all(-D["s_projection"] < 0)
+    np.testing.assert_allclose(D["h_projection"], D["eigenvalue"], rtol=1e-3)
+
+
+def test_fixed_network_cubic_term_scales_with_dphi(results):
+    """Odd part of Delta V: c3 ~ dphi (the first-order overlap changes of a quartic mode are
+    O(dphi)), so the cubic term at delta* is only ~dphi^1/2 of the quadratic one."""
+    c3 = {}
+    for x in DPHI:
+        pk, m, r = results[1.1, x]
+        D = r.datasets
+        c3[x] = np.median(np.abs(D["c3"]))
+        rel = np.abs(D["c3"]) * D["delta_star"] / (0.5 * D["eigenvalue"] / pk.N)
+        assert np.median(rel) < 10 * np.sqrt(x)
+        # the odd linear term is the residual force along the mode (to the accuracy of the
+        # force itself, ~1e-16 of the contact forces)
+        fscale = np.abs(pk.extra_attrs["pressure"]) * np.prod(pk.box) / pk.N
+        np.testing.assert_allclose(D["c1"], D["residual_force"] / pk.N, rtol=0.05,
+                                   atol=1e-13 * fscale * r.attrs["b_s"])
+    assert 20 < c3[1e-5] / c3[1e-7] < 500
+
+
+def test_decomposition_low_band_stress_stabilised(results):
+    H, S, dfc = {}, {}, {}
+    for x in DPHI:
+        pk, m, r = results[1.1, x]
+        D = r.datasets
+        w2 = D["eigenvalue"]
+        np.testing.assert_allclose(-D["s_projection"], w2, rtol=2e-3)   # -S_i ~ omega_i^2
+        assert np.all(D["h_projection"] < 2e-3 * w2)
+        H[x] = np.median(D["h_projection"])
+        dfc[x] = np.median(D["null_defect"])
+    assert 1e3 < H[1e-5] / H[1e-7] < 1e5        # H_i ~ dphi^2
+    assert 1e3 < dfc[1e-5] / dfc[1e-7] < 1e5    # 1 - |P0 m_i|^2 ~ dphi^2
+    # upper bands: H_i ~ omega_i^2, -S_i ~ dphi
+    pk, m, _ = results[1.1, 1e-7]
+    up = m.nontrivial[m.n_quartic: m.n_quartic + 10]
+    col = {int(k): c for c, k in enumerate(m.vector_index)}
+    E = np.stack([m.vectors[:, col[k]] for k in up], axis=1)
+    hp, sp_, _, _, _ = q.decomposition(pk, E)
+    np.testing.assert_allclose(hp, m.eigenvalues[up], rtol=1e-4)
+    pk5, m5, _ = results[1.1, 1e-5]
+    up5 = m5.nontrivial[m5.n_quartic: m5.n_quartic + 10]
+    col5 = {int(k): c for c, k in enumerate(m5.vector_index)}
+    _, sp5, _, _, _ = q.decomposition(pk5, np.stack([m5.vectors[:, col5[k]] for k in up5], 1))
+    assert 20 < np.median(np.abs(sp5)) / np.median(np.abs(sp_)) < 500
+
+
+def test_overlap_method_against_decimal_reference_and_direct_difference(results):
+    pk, m, r = results[1.1, 1e-7]
+    ref = q.Reference(pk, reach=0.01)
+    col = {int(k): c for c, k in enumerate(m.vector_index)}
+    bs = r.attrs["b_s"]
+    for k in (m.nontrivial[0], m.nontrivial[m.n_quartic + 3]):
+        ue = ref.mode_displacement(m.vectors[:, col[k]])
+        for x in (1e-9, 1e-7, 1e-5, 1e-3):
+            u = x * bs * ue
+            exact = q.reference_energy_change(ref, u)
+            dV, err, _, _ = ref.energy_change(u, "fixed")
+            assert abs(dV - exact) <= err          # the error estimate bounds the error
+            assert abs(dV - exact) < 1e-5 * abs(exact)
+            direct = q.direct_energy_change(pk, u, "fixed")
+            if x >= 1e-3:       # both accurate: they agree
+                assert abs(direct - dV) < 1e-8 * abs(dV)
+            if x <= 1e-7 and k == m.nontrivial[0]:
+                # the difference of totals has lost most digits, we have not
+                assert abs(direct - exact) > 100 * abs(dV - exact)
+    # the free network equals the fixed one while no contact changes
+    D = r.datasets
+    same = (D["n_new"] == 0) & (D["n_broken"] == 0)
+    assert np.all(np.abs(D["dV_free"] - D["dV_fixed"])[same]
+                  <= D["dV_error"][same] + 1e-12 * np.abs(D["dV_fixed"][same]))
+
+
+def test_network_changes_and_first_new_contact(results):
+    pk, m, r = results[1.0, 1e-7]
+    D = r.datasets
+    d = D["delta"]
+    for c in range(len(D["mode_index"])):
+        f = D["first_new_contact_delta"][c]
+        if np.isfinite(f):
+            assert np.all(D["n_new"][c, d < f * (1 - 1e-6)] == 0)
+            assert D["n_new"][c, d >= f][0] >= 1 if (d >= f).any() else True
+        o = D["first_open_delta"][c]
+        assert np.isfinite(o)
+        assert np.all(D["n_broken_fixed"][c, d < o * (1 - 1e-6)] == 0)
+        assert D["n_broken_fixed"][c, d >= o * (1 + 1e-6)].min() >= 1
+
+
+def test_relaxed_energy_is_below_unrelaxed(results):
+    pk, m, _ = results[1.1, 1e-7]
+    bs = 2 * pk.semi_axes[:, 1].min()
+    r = q.analyse(pk, m, select=[m.nontrivial[0]], deltas=np.array([1e-5, 1e-3]) * bs,
+                  networks=("fixed",), relax=True)
+    D = r.datasets
+    assert np.all(D["dV_relaxed"] <= D["dV_fixed"] * (1 + 1e-9))
+    assert np.all(D["dV_relaxed"] > 0)
+
+
+def test_cli_roundtrip_and_bad_input(packs, tmp_path, capsys):
+    path, pks = packs[1.1]
+    modes = tmp_path / "m.h5"
+    assert main(["modes", str(path), "--vectors", "--out", str(modes), "--quiet"]) == 0
+    out = tmp_path / "q.h5"
+    assert main(["quartic", str(path), "--modes-file", str(modes), "--group", "/dphi1e-07",
+                 "--deltas", "1e-8:1e-2:7", "--out", str(out), "--quiet"]) == 0
+    got = q.read_quartic(str(out), packing=pks[1e-7])
+    r = got["/dphi1e-07"]
+    for name in ("mode_index", "eigenvalue", "c4", "delta_star", "delta", "dV_fixed", "dV_free",
+                 "first_new_contact_delta"):
+        assert name in r.datasets
+    assert r["dV_fixed"].shape == (r.attrs["n_quartic"], 7)
+    np.testing.assert_allclose(r["delta"] / r.attrs["delta_unit_bs"], np.logspace(-8, -2, 7),
+                               rtol=1e-12)
+    with h5py.File(out, "r") as f:
+        assert f.attrs["format"] == "ellipslepc-quartic"
+    # bad input: one line, exit 2, nothing written
+    other = tmp_path / "other.h5"
+    dpath, _ = packs[1.0]
+    assert main(["modes", str(dpath), "--vectors", "--out", str(other), "--quiet"]) == 0
+    capsys.readouterr()
+    bad = tmp_path / "bad.h5"
+    for extra in (["--modes-file", str(other)],
+                  ["--modes-file", str(modes), "--modes", "100000"],
+                  ["--modes-file", str(modes), "--modes", "0"],
+                  ["--modes-file", str(modes), "--deltas", "0"],
+                  ["--modes-file", str(modes), "--deltas", "-1e-3"],
+                  ["--modes-file", str(modes), "--deltas", "1e-5:0:3"]):
+        assert main(["quartic", str(path), *extra, "--out", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err
+        assert not bad.exists()
