@@ -129,10 +129,7 @@ def modes_of(packing, model=None):
 def count_quartic(packing, model=None):
     """n_quartic as the modes file defines it (spectra: H on the non-rattlers)."""
     from . import spectra
-    system = spectra.system_from_packing(packing, model=model)
-    pairs, _, lam = system.contacts()
-    cnt = spectra.counting(packing, contacts=(pairs, lam))
-    nq, _, _ = spectra._h_zero_modes_dense(packing, system, cnt)
+    nq, _, _ = spectra.quartic_count(packing, model=model)
     return int(max(nq, 0))
 
 

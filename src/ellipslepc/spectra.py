@@ -208,6 +208,15 @@ def _h_zero_modes_dense(packing, system, cnt):
     return nz - packing.dim - cnt["n_trivial_rotations"], gap, thr
 
 
+def quartic_count(packing, model=None):
+    """(n_quartic, gap, threshold): the non-trivial zero modes of H on the non-rattlers, dense
+    (the modes file's `n_quartic`, `h_gap`, `h_zero_threshold`)."""
+    system = system_from_packing(packing, model=model)
+    pairs, _, lam = system.contacts()
+    cnt = counting(packing, contacts=(pairs, lam))
+    return _h_zero_modes_dense(packing, system, cnt)
+
+
 def analyse(packing, solver="auto", nev=None, vectors=False, dos=True, quantities="all",
             model=None, bins=50, comm=None, options=None, progress=None, band=None):
     """Modes of one packing (docs/format.md, "Modes files") -> :class:`ModesResult`.
