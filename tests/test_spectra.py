@@ -327,3 +327,11 @@ def test_band_by_spectrum_slicing_equals_dense(jammed):
     ws = s.nontrivial()
     assert len(ws) == nq
     assert np.abs((ws - d.nontrivial()[:nq]) / ws).max() < 1e-7
+
+
+def test_dense_path_refuses_what_does_not_fit(jammed, monkeypatch):
+    """A clear memory error before LAPACK starts, not an OOM kill (issue 7, load)."""
+    monkeypatch.setattr(spectra, "available_memory", lambda: 100 * 2**10)   # 100 KiB
+    with pytest.raises(MemoryError, match="--solver slepc"):
+        spectra.analyse(jammed["2d_1e-4"], solver="dense")
+    assert spectra.dense_memory(3000) < 0.5 * 2**30

@@ -63,6 +63,8 @@ def run(a, petsc_args):
             if a.solver == "dense":
                 raise UsageError("--band: spectrum slicing needs --solver slepc (or auto)")
             solver = "slepc"
+        if solver == "dense":
+            spectra.check_dense_memory(n, a.quantities)   # refused before any work
         plans[g] = solver
     comm = None
     if any(s == "slepc" for s in plans.values()) or _mpi_size() > 1:

@@ -99,7 +99,7 @@ def run(a, petsc_args):
                 dl = q.default_deltas(ref_units)
             else:
                 scale = ref_units.delta_unit if a.delta_unit == "bs" else 1.0
-                dl = q.check_deltas(np.asarray(deltas) * scale)
+                dl = q.check_deltas(np.asarray(deltas) * scale, pk)
         except q.QuarticInputError as e:
             raise UsageError(f"ellipslepc quartic: {g}: {e}") from None
         plans[g] = (modes, idx, dl)

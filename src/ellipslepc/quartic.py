@@ -669,13 +669,21 @@ def default_deltas(ref):
     return DEFAULT_DELTAS_BS * ref.delta_unit
 
 
-def check_deltas(deltas):
+def check_deltas(deltas, packing=None):
+    """Sorted unique deltas (file units); all finite and > 0, and with `packing` at most a
+    quarter of the smallest box length times sqrt(min mass): a unit eigenvector moves no
+    particle further than delta / sqrt(m), and the minimum image needs less than L / 2."""
     d = np.asarray(deltas, dtype=float).reshape(-1)
     if len(d) == 0:
         raise QuarticInputError("deltas: at least one delta is needed")
     if not np.all(np.isfinite(d)) or np.any(d <= 0):
         bad = d[~(np.isfinite(d) & (d > 0))][0]
         raise QuarticInputError(f"deltas: every delta must be finite and > 0, got {bad:g}")
+    if packing is not None:
+        limit = 0.25 * float(np.min(packing.box)) * math.sqrt(float(np.min(packing.mass)))
+        if d.max() > limit:
+            raise QuarticInputError(f"deltas: {d.max():g} is too large: at most {limit:g} in the "
+                                    "file's units (a quarter of the box times sqrt(m))")
     return np.unique(d)
 
 
@@ -784,7 +792,7 @@ def analyse(packing, modes: Optional[Modes] = None, select="low", deltas=None,
         modes = modes_of(packing, model=model)
     idx = select_modes(modes, select)
     ref0 = Reference(packing, reach=1e-300, model=model)   # only for the units
-    deltas = default_deltas(ref0) if deltas is None else check_deltas(deltas)
+    deltas = default_deltas(ref0) if deltas is None else check_deltas(deltas, packing)
     # the largest particle displacement over the grid (every component of u <= delta / sqrt(g))
     gm = mass_metric(packing.mass, packing.inertia, packing.dim).reshape(packing.N, -1)
     d = packing.dim

@@ -253,6 +253,33 @@ def analyse(packing, solver="auto", nev=None, vectors=False, dos=True, quantitie
                          vectors, dos, quantities, model, bins, comm, options, band=band)
 
 
+def available_memory():
+    """Bytes the kernel says are available (MemAvailable), or None if unknown."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return None
+
+
+def dense_memory(n, quantities="all"):
+    """Peak bytes of the dense path: M, its deflated copy, the eigenvectors and LAPACK's work
+    (about 4 n^2 doubles), plus the dense H and S for their spectra ("all")."""
+    return (4 + (2 if quantities == "all" else 0)) * 8 * int(n) ** 2
+
+
+def check_dense_memory(n, quantities="all"):
+    """Refuse the dense path (MemoryError, one line) before it starts swapping."""
+    need = dense_memory(n, quantities)
+    avail = available_memory()
+    if avail is not None and need > 0.8 * avail:
+        raise MemoryError(f"the dense path needs about {need / 2**30:.1f} GiB for n = {n} degrees "
+                          f"of freedom, {avail / 2**30:.1f} GiB are available: use --solver slepc")
+
+
 def choose_solver(n, nev=None):
     """auto: dense LAPACK for n <= 1000, or n <= 3000 when all modes (or >= n/10) are asked;
     SLEPc otherwise.  Measured (docs/benchmarks.md, Spectra): at n = 3000 the dense path with
@@ -276,6 +303,7 @@ def _common_attrs(packing, cnt, solver, nev, quantities):
 def _analyse_dense(packing, nev, vectors, want_dos, quantities, model, bins):
     t0 = time.perf_counter()
     dim, df, n = packing.dim, packing.d_f, packing.N * packing.d_f
+    check_dense_memory(n, quantities)
     which = ("M",) if quantities == "m" else ("H", "S", "M")
     system, contacts, mats = _matrices(packing, model, which=which)
     cnt = counting(packing, contacts=contacts)
