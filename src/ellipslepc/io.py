@@ -40,6 +40,7 @@ class PackingFormatError(ValueError):
     """A file, group or field that is not a valid packing. ``path``, ``group``, ``field`` say where."""
 
     def __init__(self, path, group: Optional[str], field: Optional[str], problem: str):
+        problem = " ".join(str(problem).split())  # one line (h5py messages hold newlines)
         self.path, self.group, self.field, self.problem = str(path), group, field, problem
         where = f"{self.path}"
         if group is not None:
@@ -95,9 +96,87 @@ def _commit(tmp: str, path: str) -> None:
         pass
 
 
+def _remove_stale(path: str) -> None:
+    """Remove ``<path>.tmp-<pid>`` left by a writer that was killed (SIGKILL, power loss):
+    only those whose process no longer exists on this machine."""
+    import glob
+    for old in glob.glob(glob.escape(path) + ".tmp-*"):
+        pid = old.rsplit(".tmp-", 1)[1]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            try:
+                os.remove(old)
+            except OSError:
+                pass
+        except (PermissionError, OverflowError, OSError):
+            pass
+
+
+# Files up to this size are built in memory and written with plain file I/O: a full disk or
+# a file-size limit (ulimit -f) is then a clean OSError.  libhdf5 meeting a write error itself
+# fails at close time, and h5py can crash (segfault) while unwinding it.
+IN_MEMORY_MAX = 1 << 30
+
+
+def _space_check(path: str, nbytes: int) -> None:
+    """OSError before writing ``nbytes`` to ``path`` if the size limit or the free space is short."""
+    import errno
+    import resource
+    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if soft != resource.RLIM_INFINITY and nbytes > soft:
+        raise OSError(errno.EFBIG, f"{os.strerror(errno.EFBIG)} (needs about {nbytes} bytes, "
+                      f"the file size limit is {soft})", path)
+    try:
+        st = os.statvfs(os.path.dirname(os.path.abspath(path)))
+    except OSError:
+        return
+    free = st.f_bavail * st.f_frsize
+    if nbytes > free:
+        raise OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)} (needs about {nbytes} bytes, "
+                      f"{free} free)", path)
+
+
+@contextmanager
+def _h5_writer(tmp: str, estimate: int, source: Optional[str] = None, **kw) -> Iterator[h5py.File]:
+    """An HDF5 file to fill; on leaving the block it is on disk at ``tmp`` (not yet fsynced).
+
+    ``source``: start from a copy of this file (append).  Up to IN_MEMORY_MAX bytes the file is
+    built in memory and written with Python's file I/O, so write errors are ordinary OSErrors."""
+    import io as _io
+    if source is not None:
+        estimate += os.path.getsize(source)
+    _space_check(tmp, estimate)
+    if estimate <= IN_MEMORY_MAX:
+        if source is not None:
+            with open(source, "rb") as fh:
+                buf = _io.BytesIO(fh.read())
+            f = h5py.File(buf, "a", **kw)
+        else:
+            buf = _io.BytesIO()
+            f = h5py.File(buf, "w", **kw)
+        with f:
+            yield f
+        with open(tmp, "wb") as fh:
+            fh.write(buf.getbuffer())
+        return
+    if source is not None:
+        shutil.copyfile(source, tmp)
+    with h5py.File(tmp, "a" if source is not None else "w", **kw) as f:
+        yield f
+
+
+def _nbytes(arrays) -> int:
+    """Rough size of an HDF5 file holding ``arrays``: data plus per-dataset overhead."""
+    return sum(int(np.asarray(a).nbytes) + 4096 for a in arrays) + 65536
+
+
 @contextmanager
 def _temporary(path: str) -> Iterator[str]:
     """Yield a temporary file name next to ``path``; remove it if the block fails."""
+    _remove_stale(path)
     tmp = f"{path}.tmp-{os.getpid()}"
     try:
         yield tmp
@@ -129,8 +208,10 @@ def write_packings(path, packings: Mapping[str, Packing], overwrite: bool = Fals
     if os.path.exists(path) and not overwrite:
         raise FileExistsError(f"{path} exists (pass overwrite=True to replace it)")
     items = _checked(packings)
+    size = _nbytes([getattr(p, k) for p in items.values()
+                    for k in REQUIRED_DATASETS + OPTIONAL_DATASETS])
     with _temporary(path) as tmp:
-        with h5py.File(tmp, "w", track_order=True) as f:
+        with _h5_writer(tmp, size, track_order=True) as f:
             for group, p in items.items():
                 _write_group(f, group, p)
         _commit(tmp, path)
@@ -151,9 +232,9 @@ def append_packing(path, group_path: str, packing: Packing) -> None:
     (packing,) = _checked({group: packing}).values()
     with _open(path):  # refuse to copy a file that is not HDF5
         pass
+    size = _nbytes([getattr(packing, k) for k in REQUIRED_DATASETS + OPTIONAL_DATASETS])
     with _temporary(path) as tmp:
-        shutil.copyfile(path, tmp)
-        with h5py.File(tmp, "a") as f:
+        with _h5_writer(tmp, size, source=path) as f:
             if group in f and (group == "/" or any(k in f[group] for k in REQUIRED_DATASETS)):
                 raise ValueError(f"{path}: group {group!r} already holds a packing")
             _write_group(f, group, packing)
@@ -167,6 +248,8 @@ def _open(path: str) -> Iterator[h5py.File]:
     """Open ``path`` read-only, turning every failure to open into PackingFormatError."""
     if not os.path.exists(path):
         raise PackingFormatError(path, None, None, "file does not exist")
+    if os.path.isdir(path):
+        raise PackingFormatError(path, None, None, "is a directory, not a packing file")
     try:
         f = h5py.File(path, "r")
     except _H5_ERRORS as exc:

@@ -19,7 +19,7 @@ from typing import Dict, Mapping, Optional, Tuple
 import h5py
 import numpy as np
 
-from .io import _H5_ERRORS, _commit, _norm_group, _plain, _temporary
+from .io import _H5_ERRORS, _commit, _h5_writer, _nbytes, _norm_group, _plain, _temporary
 
 __all__ = ["ResultsFormatError", "packing_digest", "write_results", "read_results",
            "list_results"]
@@ -29,6 +29,7 @@ class ResultsFormatError(ValueError):
     """A results file that cannot be used; the message names file, group and field."""
 
     def __init__(self, path, group, field, problem):
+        problem = " ".join(str(problem).split())  # one line (h5py messages hold newlines)
         self.path, self.group, self.field, self.problem = path, group, field, problem
         where = str(path)
         if group:
@@ -62,8 +63,10 @@ def write_results(path, fmt: str, version: int, groups: Mapping[str, Group],
     path = os.fspath(path)
     if os.path.exists(path) and not overwrite:
         raise FileExistsError(f"{path} exists (pass overwrite=True to replace it)")
+    size = _nbytes([d for datasets, _ in groups.values() for d in datasets.values()
+                    if d is not None])
     with _temporary(path) as tmp:
-        with h5py.File(tmp, "w", track_order=True) as f:
+        with _h5_writer(tmp, size, track_order=True) as f:
             f.attrs["format"] = fmt
             f.attrs["format_version"] = int(version)
             for k, v in (root_attrs or {}).items():
@@ -86,6 +89,8 @@ def write_results(path, fmt: str, version: int, groups: Mapping[str, Group],
 def _open(path, fmt):
     if not os.path.exists(path):
         raise ResultsFormatError(path, None, None, "file does not exist")
+    if os.path.isdir(path):
+        raise ResultsFormatError(path, None, None, "is a directory, not a results file")
     try:
         f = h5py.File(path, "r")
     except _H5_ERRORS as exc:

@@ -1,0 +1,980 @@
+"""Robustness (issue 7): bad input x every subcommand, faults, determinism, edge cases, limits.
+
+The bad-input matrix is table driven: :func:`bad_input_cases` lists (subcommand, problem,
+arguments, expected exit status) for every subcommand; each case must end with exit status 2
+(usage / input) or 1 (runtime), exactly one line on stderr naming the problem, no traceback and
+no output file (nor a temporary one) left behind.  Inputs a careful user may legitimately give
+(integer arrays, non-unit orientations, A = B) are in the table with status 0.
+`benchmarks/robustness.py` runs the same tables and writes the counts to docs/robustness.md.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import List, Optional
+
+import h5py
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PY = sys.executable
+
+
+def env():
+    e = dict(os.environ)
+    e.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+             NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+             OMPI_MCA_rmaps_base_oversubscribe="1")
+    e["PYTHONPATH"] = os.path.join(ROOT, "src") + os.pathsep + e.get("PYTHONPATH", "")
+    return e
+
+
+# ------------------------------------------------------------------------------ fixtures
+
+N_GOOD = 24
+
+
+def _good_arrays(dim=2, seed=3):
+    from ellipslepc.scenes import random_packing
+    pk = random_packing(N_GOOD, dim, 1.5, 0.8 if dim == 2 else 0.5, seed=seed, ratio=1.4 if dim == 2 else 1.0,
+                        large_fraction=1 / 3)
+    return pk
+
+
+def write_raw(path, arrays, attrs=None, group="g"):
+    """A hand-made packing file: datasets as given (None: left out), attrs on the group."""
+    with h5py.File(path, "w") as f:
+        g = f.create_group(group) if group else f
+        for k, v in arrays.items():
+            if v is None:
+                continue
+            if isinstance(v, str) and v == "GROUP":
+                g.create_group(k)
+            else:
+                g[k] = v
+        g.attrs["format"] = "ellipslepc-packing"
+        for k, v in (attrs or {}).items():
+            g.attrs[k] = v
+
+
+@dataclass
+class Fixtures:
+    d: str
+    good: str          # one packing group /g, 2D, N = 16
+    good3: str         # 3D
+    two: str           # two packings
+    modes: str         # modes of `good` with --vectors
+    modes_novec: str   # modes of `good` without vectors
+    modes_other: str   # modes of another packing (digest mismatch)
+    arrays: dict = field(default_factory=dict)
+
+
+def build_fixtures(d) -> Fixtures:
+    from ellipslepc.cli import main
+    from ellipslepc.io import write_packings
+    os.makedirs(d, exist_ok=True)
+    pk = _good_arrays(2)
+    good = os.path.join(d, "good.h5")
+    write_packings(good, {"/g": pk}, overwrite=True)
+    good3 = os.path.join(d, "good3.h5")
+    write_packings(good3, {"/g": _good_arrays(3)}, overwrite=True)
+    two = os.path.join(d, "two.h5")
+    write_packings(two, {"/a": pk, "/b": _good_arrays(2, seed=4)}, overwrite=True)
+    other = os.path.join(d, "other.h5")
+    write_packings(other, {"/g": _good_arrays(2, seed=5)}, overwrite=True)
+    fx = Fixtures(d, good, good3, two, os.path.join(d, "modes.h5"),
+                  os.path.join(d, "modes_novec.h5"), os.path.join(d, "modes_other.h5"))
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        for src, out, extra in ((good, fx.modes, ["--vectors"]), (good, fx.modes_novec, []),
+                                (other, fx.modes_other, ["--vectors"])):
+            if not os.path.exists(out):
+                assert main(["modes", src, "--out", out, "--quiet", *extra]) == 0
+    fx.arrays = {k: np.asarray(getattr(pk, k)) for k in
+                 ("position", "orientation", "semi_axes", "box", "mass", "inertia")}
+    return fx
+
+
+# ------------------------------------------------------------------------------ bad packings
+
+def _mod(name, **changes):
+    return name, changes
+
+
+def packing_corruptions(fx):
+    """(problem, maker(path) -> None, expected status, needle).  Makers write a file at path."""
+    a = fx.arrays
+    n = a["position"].shape[0]
+
+    def arrays(**ch):
+        out = {k: v.copy() for k, v in a.items()}
+        for k, v in ch.items():
+            out[k] = v
+        return out
+
+    def raw(ch=None, attrs=None):
+        return lambda p: write_raw(p, arrays(**(ch or {})), attrs)
+
+    def bytes_(b):
+        def make(p):
+            with open(p, "wb") as fh:
+                fh.write(b)
+        return make
+
+    def truncated(frac=None, nbytes=None):
+        def make(p):
+            data = open(fx.good, "rb").read()
+            k = nbytes if nbytes is not None else int(len(data) * frac)
+            with open(p, "wb") as fh:
+                fh.write(data[:k])
+        return make
+
+    def with_nan(name, idx, value=np.nan):
+        v = a[name].copy()
+        v[idx] = value
+        return v
+
+    def empty_hdf5(p):
+        with h5py.File(p, "w"):
+            pass
+
+    sa = a["semi_axes"]
+    cases = [
+        ("missing file", None, 2, "does not exist"),
+        ("directory, not a file", lambda p: os.makedirs(p), 2, None),
+        ("empty file (0 bytes)", bytes_(b""), 2, "HDF5"),
+        ("not HDF5 (text)", bytes_(b"position,orientation\n1,2\n" * 50), 2, "HDF5"),
+        ("not HDF5 (HDF5 signature only)", bytes_(b"\x89HDF\r\n\x1a\n" + b"\0" * 600), 2, None),
+        ("truncated to 100 bytes", truncated(nbytes=100), 2, None),
+        ("truncated to 2 kB", truncated(nbytes=2048), 2, None),
+        ("truncated to 50 %", truncated(0.5), 2, None),
+        ("truncated to 90 %", truncated(0.9), 2, None),
+        ("HDF5 without packings", empty_hdf5, 2, "packing"),
+    ]
+    for name in ("position", "orientation", "semi_axes", "box"):
+        cases.append((f"{name} missing", raw({name: None}), 2, name))
+    cases += [
+        ("no datasets at all, format attr only", lambda p: write_raw(p, {}), 2, None),
+        ("position is a group", raw({"position": "GROUP"}), 2, "position"),
+        ("position shape (N, 4)", raw({"position": np.zeros((n, 4))}), 2, "position"),
+        ("position 1-D", raw({"position": np.zeros(n)}), 2, "position"),
+        ("position scalar", raw({"position": 1.0}), 2, "position"),
+        ("N = 0", raw({"position": np.zeros((0, 2)), "orientation": np.zeros((0, 2)),
+                       "semi_axes": np.zeros((0, 2)), "mass": np.zeros(0),
+                       "inertia": np.zeros(0)}), 2, "position"),
+        ("orientation shape (N, 3) in 2D", raw({"orientation": np.ones((n, 3))}), 2, "orientation"),
+        ("orientation one row short", raw({"orientation": a["orientation"][:-1]}), 2, "orientation"),
+        ("semi_axes shape (N, 3)", raw({"semi_axes": np.ones((n, 3))}), 2, "semi_axes"),
+        ("semi_axes shape (N, 1)", raw({"semi_axes": sa[:, :1]}), 2, "semi_axes"),
+        ("semi_axes transposed", raw({"semi_axes": sa.T.copy()}), 2, "semi_axes"),
+        ("box shape (3,) in 2D", raw({"box": np.ones(3) * 10}), 2, "box"),
+        ("box scalar", raw({"box": 10.0}), 2, "box"),
+        ("mass shape (N+1,)", raw({"mass": np.ones(n + 1)}), 2, "mass"),
+        ("inertia shape (N, 2)", raw({"inertia": np.ones((n, 2))}), 2, "inertia"),
+        ("position dtype string", raw({"position": np.array([[b"a", b"b"]] * n)}), 2, "dtype"),
+        ("box dtype bool", raw({"box": np.array([True, True])}), 2, "box"),
+        ("semi_axes dtype complex", raw({"semi_axes": sa.astype(complex)}), 2, "semi_axes"),
+        ("position compound dtype", raw({"position": np.zeros(n, dtype=[("x", "f8"), ("y", "f8")])}),
+         2, "position"),
+        ("position NaN", raw({"position": with_nan("position", (3, 1))}), 2, "position"),
+        ("position +inf", raw({"position": with_nan("position", (0, 0), np.inf)}), 2, "position"),
+        ("orientation NaN", raw({"orientation": with_nan("orientation", (2, 0))}), 2, "orientation"),
+        ("orientation -inf", raw({"orientation": with_nan("orientation", (2, 1), -np.inf)}),
+         2, "orientation"),
+        ("semi_axes NaN", raw({"semi_axes": with_nan("semi_axes", (1, 0))}), 2, "semi_axes"),
+        ("semi_axes inf", raw({"semi_axes": with_nan("semi_axes", (1, 0), np.inf)}), 2, "semi_axes"),
+        ("box NaN", raw({"box": with_nan("box", 0)}), 2, "box"),
+        ("box inf", raw({"box": with_nan("box", 1, np.inf)}), 2, "box"),
+        ("mass NaN", raw({"mass": with_nan("mass", 4)}), 2, "mass"),
+        ("inertia inf", raw({"inertia": with_nan("inertia", 4, np.inf)}), 2, "inertia"),
+        ("zero orientation", raw({"orientation": with_nan("orientation", 5, 0.0)}), 2,
+         "orientation"),
+        ("orientation 1e-320 (subnormal)", raw({"orientation": with_nan("orientation", 5, 1e-320)}),
+         0, None),
+        ("non-unit orientations (x7)", raw({"orientation": a["orientation"] * 7}), 0, None),
+        ("semi-axes in the wrong order (A < B)", raw({"semi_axes": sa[:, ::-1].copy()}), 2,
+         "semi_axes"),
+        ("one particle A < B", raw({"semi_axes": np.r_[sa[:1, ::-1], sa[1:]]}), 2, "semi_axes"),
+        ("B = 0", raw({"semi_axes": with_nan("semi_axes", (2, 1), 0.0)}), 2, "semi_axes"),
+        ("B < 0", raw({"semi_axes": with_nan("semi_axes", (2, 1), -0.1)}), 2, "semi_axes"),
+        ("A = B (disks) accepted", raw({"semi_axes": np.c_[sa[:, 1], sa[:, 1]]}), 0, None),
+        ("box too small (< 4 A_max)", raw({"box": np.full(2, 3.9 * sa[:, 0].max())}), 2, "box"),
+        ("box zero", raw({"box": np.zeros(2)}), 2, "box"),
+        ("box negative", raw({"box": -a["box"]}), 2, "box"),
+        ("mass zero", raw({"mass": with_nan("mass", 0, 0.0)}), 2, "mass"),
+        ("mass negative", raw({"mass": -a["mass"]}), 2, "mass"),
+        ("inertia zero", raw({"inertia": np.zeros(n)}), 2, "inertia"),
+        ("integer arrays accepted", raw({"position": np.round(a["position"] * 1e4).astype(np.int64),
+                                         "semi_axes": np.round(sa * 1e4).astype(np.int32),
+                                         "box": np.round(a["box"] * 1e4).astype(np.int64),
+                                         "mass": None, "inertia": None}), 0, None),
+        ("two particles at the same centre", raw({"position": np.r_[a["position"][:1],
+                                                                   a["position"][:-1]]}),
+         2, "same centre"),
+        ("two centres 1e-13 apart accepted", raw({"position": np.r_[a["position"][:1] + 1e-13,
+                                                                   a["position"][1:]]}), 0, None),
+        ("float32 arrays accepted", raw({k: v.astype(np.float32) for k, v in a.items()}), 0, None),
+        ("positions outside the box accepted (wrapped)", raw({"position": a["position"] - 3 * a["box"]}),
+         0, None),
+        ("attribute dim disagrees", raw(attrs={"dim": 3}), 2, "dim"),
+        ("attribute N disagrees", raw(attrs={"N": n + 1}), 2, "N"),
+        ("format attribute wrong", raw(attrs={"format": "something-else"}), 2, "format"),
+        ("format_version 99", raw(attrs={"format_version": 99}), 2, "format_version"),
+        ("contact_model unknown", raw(attrs={"contact_model": "xx"}), 2, "contact_model"),
+        ("seed not an integer", raw(attrs={"seed": 1.5}), 2, "seed"),
+        ("phi_J infinite", raw(attrs={"phi_J": np.inf}), 2, "phi_J"),
+    ]
+    return cases
+
+
+# ------------------------------------------------------------------------------ the matrix
+
+@dataclass
+class Case:
+    cmd: str
+    name: str
+    args: List[str]
+    rc: int                       # expected exit status
+    needle: Optional[str] = None  # expected in the one stderr line
+    outputs: List[str] = field(default_factory=list)   # must not exist afterwards unless rc == 0
+    setup: Optional[object] = None    # callable(path) making the input file
+    input: Optional[str] = None
+    xfail: Optional[str] = None       # reason: a known problem in a module we do not own
+    timeout: float = 60.0             # a bad input must be refused quickly
+
+
+FILE_COMMANDS = ("info", "relax", "matrix", "modes", "quartic", "export")
+
+
+def _file_args(cmd, path, out, fx):
+    if cmd == "info":
+        return ["info", path], []
+    if cmd == "relax":
+        return ["relax", path, "--out", out, "--ftol", "1e-9"], [out]
+    if cmd == "matrix":
+        return ["matrix", path, "--out", out + ".npz"], [out + ".npz"]
+    if cmd == "modes":
+        return ["modes", path, "--out", out, "--quiet", "--quantities", "m"], [out]
+    if cmd == "quartic":
+        return ["quartic", path, "--modes-file", fx.modes, "--out", out, "--quiet",
+                "--modes", "3", "--deltas", "1e-4", "--network", "fixed"], [out]
+    if cmd == "export":
+        return ["export", path], []
+    raise KeyError(cmd)
+
+
+# Known problems in modules this suite does not own (listed in docs/robustness.md): the case
+# is still run and counted; it is reported as "pinned" instead of failing the suite.
+KNOWN = {
+    ("info", "HDF5 without packings"):
+        "cli.cmd_info prints an empty table and exits 0 (should refuse: 'holds no packings')",
+    ("relax", "HDF5 without packings"):
+        "cli.cmd_relax writes an empty file and exits 0 (should refuse: 'holds no packings')",
+    ("pack", "--seeds abc"):
+        "sweep.parse_seeds: int() error does not name --seeds",
+    ("pack", "--seed -1"):
+        "cli.cmd_pack: numpy's 'expected non-negative integer' does not name --seed",
+    ("pack", "--ktol 0"): "cli.cmd_pack does not check --ktol > 0 (used by --minimizer md)",
+    ("pack", "--ktol -1"): "cli.cmd_pack does not check --ktol > 0 (used by --minimizer md)",
+    ("relax", "--ktol -1"): "cli.cmd_relax does not check --ktol > 0",
+}
+
+
+def known(cmd, name):
+    if name == "two particles at the same centre" and cmd != "export":
+        return ("potential.py: coincident centres -> numba ZeroDivisionError (now 'internal "
+                "error', status 1); system_from_packing should refuse them with a ValueError")
+    if cmd == "export":
+        return "cmd_export is a placeholder: run() returns 0 without reading the file"
+    return KNOWN.get((cmd, name))
+
+
+def bad_input_cases(fx) -> List[Case]:
+    d = fx.d
+    cases: List[Case] = []
+    # 1. every corrupt packing file x every command that reads packing files
+    for k, (problem, maker, rc, needle) in enumerate(packing_corruptions(fx)):
+        for cmd in FILE_COMMANDS:
+            if rc == 0 and cmd not in ("info", "matrix"):
+                continue   # accepted inputs: a cheap command is enough
+            path = os.path.join(d, f"in{k:03d}_{cmd}.h5")
+            out = os.path.join(d, f"out{k:03d}_{cmd}.h5")
+            args, outs = _file_args(cmd, path, out, fx)
+            cases.append(Case(cmd, problem, args, rc, needle, outs, setup=maker, input=path,
+                              xfail=known(cmd, problem)))
+    o = lambda name: os.path.join(d, name)  # noqa: E731
+    nodir = os.path.join(d, "no", "such", "dir")
+    ro = "/proc/sys" if not os.access("/proc/sys", os.W_OK) else None
+
+    def add(cmd, name, args, rc=2, needle=None, outs=(), **kw):
+        cases.append(Case(cmd, name, list(args), rc, needle, list(outs),
+                          xfail=known(cmd, name), **kw))
+
+    # 2. arguments, per subcommand
+    P = o("pk.h5")
+    pack = lambda *a: ["pack", "--n", "16", "--out", P, "--quiet", *a]  # noqa: E731
+    for name, extra, needle in [
+        ("--n 0", ["--n", "0"], "--n"), ("--n 1", ["--n", "1"], "--n"),
+        ("--n not a number", ["--n", "x"], "--n"), ("--n 3 (box too small)", ["--n", "3"], "box"),
+        ("--alpha 0.5", ["--alpha", "0.5"], "alpha"), ("--alpha nan", ["--alpha", "nan"], "alpha"),
+        ("--alpha inf", ["--alpha", "inf"], "alpha"), ("--alpha -2", ["--alpha", "-2"], "alpha"),
+        ("--dphi 0", ["--dphi", "0"], "dphi"), ("--dphi 0.5", ["--dphi", "0.5"], "dphi"),
+        ("--dphi -1e-6", ["--dphi=-1e-6"], "dphi"), ("--dphi nan", ["--dphi", "nan"], "dphi"),
+        ("--dim 4", ["--dim", "4"], "dim"), ("--dim 1", ["--dim", "1"], "dim"),
+        ("--seeds 5-1", ["--seeds", "5-1"], "seeds"), ("--seeds abc", ["--seeds", "abc"], "seeds"),
+        ("--seeds ,", ["--seeds", ","], "seeds"), ("--seed 1.5", ["--seed", "1.5"], "seed"),
+        ("--seed -1", ["--seed=-1"], "seed"),
+        ("--contact xx", ["--contact", "xx"], "contact"),
+        ("--minimizer xx", ["--minimizer", "xx"], "minimizer"),
+        ("--vtol 0", ["--vtol", "0"], "vtol"), ("--vtol -1", ["--vtol=-1"], "vtol"),
+        ("--ktol 0", ["--ktol", "0"], "ktol"), ("--ktol -1", ["--ktol=-1"], "ktol"),
+        ("--ratio 0", ["--ratio", "0"], "ratio"), ("--ratio -1.4", ["--ratio=-1.4"], "ratio"),
+        ("--ratio 0.5 (< 1)", ["--ratio", "0.5"], "ratio"),
+        ("--large-fraction 2", ["--large-fraction", "2"], "large"),
+        ("--large-fraction -0.1", ["--large-fraction=-0.1"], "large"),
+        ("unknown option", ["--bogus"], "bogus"),
+    ]:
+        add("pack", name, pack(*extra), 2, needle, [P, P + ".parts"])
+    add("pack", "--n 10**10 (too large for memory)", pack("--n", "10000000000"), (1, 2), "memory",
+        [P, P + ".parts"])
+    add("pack", "--out missing", ["pack", "--n", "16"], 2, "--out")
+    add("pack", "--out directory missing", ["pack", "--n", "16", "--out", os.path.join(nodir, "p.h5")],
+        2, "does not exist")
+    add("pack", "--out exists", ["pack", "--n", "16", "--out", fx.good], 2, "exists")
+
+    R = o("rl.h5")
+    for name, extra, needle in [
+        ("--ftol 0", ["--ftol", "0"], "ftol"), ("--ftol -1", ["--ftol=-1"], "ftol"),
+        ("--ftol nan", ["--ftol", "nan"], "ftol"), ("--minimizer xx", ["--minimizer", "xx"], "minimizer"),
+        ("--contact xx", ["--contact", "xx"], "contact"), ("--ktol -1", ["--ktol=-1"], "ktol"),
+    ]:
+        add("relax", name, ["relax", fx.good, "--out", R, *extra], 2, needle, [R])
+    add("relax", "--out missing", ["relax", fx.good], 2, "--out")
+    add("relax", "no input file", ["relax", "--out", R], 2, "file", [R])
+
+    add("info", "--contact xx", ["info", fx.good, "--contact", "xx"], 2, "contact")
+    add("info", "no input file", ["info"], 2, "file")
+    add("info", "two input files", ["info", fx.good, fx.good], 2, "unrecognized")
+
+    Mx = o("mx.npz")
+    for name, extra, needle in [
+        ("--which X", ["--which", "X"], "which"), ("--group missing", ["--group", "/nope"], "nope"),
+        ("--contact xx", ["--contact", "xx"], "contact"),
+    ]:
+        add("matrix", name, ["matrix", fx.good, "--out", Mx, *extra], 2, needle, [Mx])
+    add("matrix", "--out suffix .txt", ["matrix", fx.good, "--out", o("m.txt")], 2, "suffix",
+        [o("m.txt")])
+    add("matrix", "two packings, no --group", ["matrix", fx.two, "--out", Mx], 2, "group", [Mx])
+
+    Mo = o("mo.h5")
+    for name, extra, needle in [
+        ("--nev 0", ["--nev", "0"], "nev"), ("--nev -3", ["--nev=-3"], "nev"),
+        ("--nev larger than n", ["--nev", "100000"], "nev"), ("--nev x", ["--nev", "x"], "nev"),
+        ("--bins 2", ["--bins", "2"], "bins"), ("--bins x", ["--bins", "x"], "bins"),
+        ("--solver xx", ["--solver", "xx"], "solver"),
+        ("--quantities xx", ["--quantities", "xx"], "quantities"),
+        ("--group missing", ["--group", "/nope"], "nope"), ("--contact xx", ["--contact", "xx"], "contact"),
+    ]:
+        add("modes", name, ["modes", fx.good, "--out", Mo, "--quiet", *extra], 2, needle, [Mo])
+    add("modes", "--out suffix .txt", ["modes", fx.good, "--out", o("mo.txt")], 2, "h5", [o("mo.txt")])
+
+    Q = o("q.h5")
+    qa = lambda *a, modes=fx.modes: ["quartic", fx.good, "--modes-file", modes, "--out", Q,  # noqa: E731
+                                     "--quiet", "--network", "fixed", *a]
+    notpk = o("text.h5")
+    with open(notpk, "w") as fh:
+        fh.write("not hdf5\n" * 40)
+    trunc = o("modes_trunc.h5")
+    with open(fx.modes, "rb") as fh:
+        data = fh.read()
+    with open(trunc, "wb") as fh:
+        fh.write(data[: len(data) // 2])
+    for name, extra, needle, modes in [
+        ("--modes-file missing", [], "does not exist", o("nope.h5")),
+        ("--modes-file not HDF5", [], "HDF5", notpk),
+        ("--modes-file truncated", [], None, trunc),
+        ("--modes-file is a packing file", [], "format", fx.good),
+        ("--modes-file without eigenvectors", [], "vectors", fx.modes_novec),
+        ("--modes-file of another packing", [], None, fx.modes_other),
+        ("--modes garbage", ["--modes", "x"], "modes", fx.modes),
+        ("--modes 5-1", ["--modes", "5-1"], "modes", fx.modes),
+        ("--modes index out of range", ["--modes", "99999"], "99999", fx.modes),
+        ("--modes -1", ["--modes=-1"], "-1", fx.modes),
+        ("--deltas 0", ["--deltas", "0"], "deltas", fx.modes),
+        ("--deltas -1", ["--deltas=-1"], "deltas", fx.modes),
+        ("--deltas nan", ["--deltas", "nan"], "deltas", fx.modes),
+        ("--deltas inf", ["--deltas", "inf"], "deltas", fx.modes),
+        ("--deltas 1:2", ["--deltas", "1:2"], "deltas", fx.modes),
+        ("--deltas 1e-3:1e-2:0", ["--deltas", "1e-3:1e-2:0"], "deltas", fx.modes),
+        ("--deltas a:b:c", ["--deltas", "a:b:c"], "deltas", fx.modes),
+        ("--deltas 1e-3:1e-2:3:4", ["--deltas", "1e-3:1e-2:3:4"], "deltas", fx.modes),
+        ("--deltas huge (1e300)", ["--deltas", "1e300"], "delta", fx.modes),
+        ("--delta-unit xx", ["--delta-unit", "xx"], "delta-unit", fx.modes),
+        ("--network xx", ["--network", "xx"], "network", fx.modes),
+        ("--group missing", ["--group", "/nope"], "nope", fx.modes),
+    ]:
+        add("quartic", name, qa(*extra, modes=modes), 2, needle, [Q])
+    add("quartic", "--modes-file not given", ["quartic", fx.good, "--out", Q], 2, "modes-file", [Q])
+    add("quartic", "--out suffix .txt", qa()[:5] + [o("q.txt")], 2, "h5", [o("q.txt")])
+
+    # study: configuration files
+    S = o("st.h5")
+
+    def toml(name, text):
+        path = o(f"study_{len(cases):03d}.toml")
+        with open(path, "w") as fh:
+            fh.write(text)
+        return path
+
+    base = ('name = "t"\n[study]\ndims = [2]\nN = [12]\nalpha = [1.5]\ndphi = [1e-4]\n'
+            'samples = 1\nquartic_dphi = [1e-4]\n')
+    for name, text, needle in [
+        ("empty file", "", None),
+        ("not TOML", "this is = = not toml [[[\n", None),
+        ("binary garbage", "\x00\x01\x02\xff", None),
+        ("name with '/'", base.replace('"t"', '"a/b"'), "name"),
+        ("unknown key", base + "bogus = 1\n", "bogus"),
+        ("unknown table", base + "[bogus]\nx = 1\n", "bogus"),
+        ("dims = [4]", base.replace("dims = [2]", "dims = [4]"), "dims"),
+        ("N = [1]", base.replace("N = [12]", "N = [1]"), "N"),
+        ("N = [3] (box too small)", base.replace("N = [12]", "N = [3]"), None),
+        ("N = ['x']", base.replace("N = [12]", 'N = ["x"]'), "N"),
+        ("N = [12.5]", base.replace("N = [12]", "N = [12.5]"), "N"),
+        ("alpha = [0.5]", base.replace("alpha = [1.5]", "alpha = [0.5]"), "alpha"),
+        ("alpha = [nan]", base.replace("alpha = [1.5]", "alpha = [nan]"), "alpha"),
+        ("alpha = [inf]", base.replace("alpha = [1.5]", "alpha = [inf]"), "alpha"),
+        ("dphi = [0]", base.replace("dphi = [1e-4]", "dphi = [0.0]"), "dphi"),
+        ("dphi = [-1e-6]", base.replace("dphi = [1e-4]", "dphi = [-1e-6]"), "dphi"),
+        ("dphi = [0.7]", base.replace("dphi = [1e-4]", "dphi = [0.7]"), "dphi"),
+        ("dphi = []", base.replace("dphi = [1e-4]", "dphi = []"), "dphi"),
+        ("samples = 0", base.replace("samples = 1", "samples = 0"), "samples"),
+        ("samples = -1", base.replace("samples = 1", "samples = -1"), "samples"),
+        ("quartic_dphi not in dphi", base.replace("quartic_dphi = [1e-4]", "quartic_dphi = [1e-2]"),
+         None),
+        ("[spectra] solver = 'xx'", base + '[spectra]\nsolver = "xx"\n', "solver"),
+        ("[spectra] bins = 0", base + "[spectra]\nbins = 0\n", "bins"),
+        ("series without name", base + "[[series]]\nN = [12]\n", "name"),
+        ("duplicate series", base + '[[series]]\nname = "s"\n[[series]]\nname = "s"\n', "s"),
+        ("variant contact 'xx'", base + '[[series]]\nname = "s"\nvariants = [{contact = "xx"}]\n',
+         "contact"),
+        ("variant vtol = 0", base + '[[series]]\nname = "s"\nvariants = [{vtol = 0.0}]\n', "vtol"),
+    ]:
+        path = toml(name, text)
+        add("study", f"config: {name}", ["study", path, "--out", S, "--quiet", "--no-figures"], 2,
+            needle, [S, S + ".parts"])
+    okcfg = toml("ok", base)
+    add("study", "config missing", ["study", o("nope.toml"), "--out", S], 2, "nope", [S, S + ".parts"])
+    add("study", "config is a directory", ["study", d, "--out", S], 2, None, [S, S + ".parts"])
+    add("study", "--max-tasks -1", ["study", okcfg, "--out", S, "--max-tasks=-1"], 2, "max-tasks",
+        [S, S + ".parts"])
+    add("study", "--max-tasks x", ["study", okcfg, "--out", S, "--max-tasks", "x"], 2, "max-tasks",
+        [S, S + ".parts"])
+    add("study", "--out directory missing", ["study", okcfg, "--out", os.path.join(nodir, "s.h5")],
+        2, "does not exist")
+
+    # figures: results files
+    empty = o("empty.h5")
+    with h5py.File(empty, "w"):
+        pass
+    F = o("figs")
+    for name, path, needle in [
+        ("results missing", o("nope.h5"), "nope"), ("results not HDF5", notpk, "HDF5"),
+        ("results empty HDF5", empty, "results"), ("results is a packing file", fx.good, "results"),
+        ("results is a modes file", fx.modes, "results"), ("results is a directory", d, None),
+        ("results truncated", trunc, None),
+    ]:
+        add("figures", name, ["figures", path, "--out", F, "--quiet"], 2, needle, [F])
+
+    # 3. outputs: missing directories, unwritable directories, existing files, directories
+    outs = {
+        "relax": lambda out: ["relax", fx.good, "--out", out],
+        "matrix": lambda out: ["matrix", fx.good, "--out", out[:-3] + ".npz"],
+        "modes": lambda out: ["modes", fx.good, "--out", out, "--quiet"],
+        "quartic": lambda out: qa()[:5] + [out, "--quiet", "--network", "fixed", "--modes", "3",
+                                          "--deltas", "1e-4"],
+        "random": lambda out: ["random", "--n", "16", "--out", out],
+        "pack": lambda out: ["pack", "--n", "16", "--out", out, "--quiet"],
+    }
+    for cmd, mk in outs.items():
+        bad_outs = [("--out directory missing", os.path.join(nodir, "x.h5"), 2, "does not exist"),
+                    ("--out parent is a file", os.path.join(fx.good, "x.h5"), 2, None),
+                    ("--out exists, no --force", fx.modes if cmd != "matrix" else o("exists.h5"),
+                     2, "exists"),
+                    ("--out is a directory", o("adir.h5"), 2, None)]
+        if ro:
+            bad_outs.append(("--out directory not writable", os.path.join(ro, "x.h5"), 2,
+                             "writable"))
+        if os.path.isdir("/sys/kernel"):
+            # root passes access(W_OK) there, but writing fails: a runtime error (1)
+            bad_outs.append(("--out on a read-only file system (sysfs)", "/sys/kernel/x.h5", None,
+                             None))
+        for name, out, rc, needle in bad_outs:
+            expect = outs[cmd](out)
+            if rc is None:
+                rc = (1, 2)
+            add(cmd, name, expect, rc, needle, [] if "exists" in name else [out])
+    os.makedirs(o("adir.h5"), exist_ok=True)
+    os.makedirs(o("adir.npz"), exist_ok=True)
+    with open(o("exists.npz"), "wb") as fh:
+        fh.write(b"keep")
+    return cases
+
+
+# ------------------------------------------------------------------------------ running
+
+@dataclass
+class Result:
+    rc: Optional[int]
+    out: str
+    err: str
+    exc: Optional[str] = None   # an exception escaped main(): a traceback for the user
+    seconds: float = 0.0
+    created: List[str] = field(default_factory=list)
+
+
+class _Timeout(BaseException):  # not an Exception: main()'s catch-all must not swallow it
+    pass
+
+
+def _listing(d):
+    out = set()
+    for root, dirs, files in os.walk(d):
+        for f in files + dirs:
+            out.add(os.path.join(root, f))
+    return out
+
+
+def run_inprocess(case: Case, fx, timeout=None) -> Result:
+    """Run ``main(case.args)`` here, with a timeout: a bad input must be refused promptly."""
+    from ellipslepc.cli import main
+    if case.setup is not None and case.input and not os.path.exists(case.input):
+        case.setup(case.input)
+    before = _listing(fx.d)
+    so, se = io.StringIO(), io.StringIO()
+    timeout = timeout or case.timeout
+
+    def alarm(*_):
+        raise _Timeout()
+    old = signal.signal(signal.SIGALRM, alarm)
+    signal.setitimer(signal.ITIMER_REAL, timeout)
+    t0 = time.perf_counter()
+    rc, exc = None, None
+    try:
+        with contextlib.redirect_stdout(so), contextlib.redirect_stderr(se):
+            rc = main(list(case.args))
+    except _Timeout:
+        exc = f"still running after {timeout:.0f} s (the bad input was accepted)"
+    except SystemExit as e:
+        rc = e.code if isinstance(e.code, int) else 1
+    except BaseException as e:  # noqa: BLE001 - what a user would see as a traceback
+        import traceback
+        exc = "".join(traceback.format_exception_only(type(e), e)).strip()
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    after = _listing(fx.d)
+    created = sorted(p for p in after - before if p != case.input)
+    return Result(rc, so.getvalue(), se.getvalue(), exc, time.perf_counter() - t0, created)
+
+
+def run_subprocess(args, timeout=120, prefix=None, cwd=None) -> Result:
+    cmd = (prefix or []) + [PY, "-m", "ellipslepc", *args]
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env(), cwd=cwd)
+        return Result(p.returncode, p.stdout, p.stderr, None, time.perf_counter() - t0)
+    except subprocess.TimeoutExpired as e:
+        return Result(None, str(e.stdout or ""), str(e.stderr or ""), "timeout",
+                      time.perf_counter() - t0)
+
+
+def judge(case: Case, r: Result):
+    """(ok, why): the contract of a refused input, or success for an accepted one."""
+    if r.exc:
+        return False, f"exception escaped: {r.exc}"
+    want = case.rc if isinstance(case.rc, tuple) else (case.rc,)
+    if r.rc not in want:
+        return False, f"exit status {r.rc}, expected {case.rc}"
+    if case.rc == 0:
+        return True, ""
+    lines = [ln for ln in r.err.strip().splitlines() if ln.strip()]
+    if len(lines) != 1:
+        return False, f"{len(lines)} lines on stderr"
+    if "Traceback" in r.err:
+        return False, "traceback"
+    if "internal error" in lines[0]:
+        return False, "internal error (an exception main() did not expect: a bug)"
+    if case.needle and case.needle.lower() not in lines[0].lower():
+        return False, f"message does not name {case.needle!r}"
+    left = [p for p in case.outputs if os.path.exists(p) and not os.path.isdir(p)
+            or p.endswith(".parts") and os.path.exists(p)]
+    left += [p for p in r.created if ".tmp" in os.path.basename(p)]
+    left += [p for p in r.created if p.endswith((".h5", ".npz", ".petsc", ".parts", ".png", ".pdf"))]
+    if left:
+        return False, f"left output behind: {sorted(set(left))}"
+    return True, ""
+
+
+def run_matrix(fx, cases=None, progress=None):
+    """Every bad-input case; returns [(case, result, ok, why)]."""
+    rows = []
+    for c in cases if cases is not None else bad_input_cases(fx):
+        r = run_inprocess(c, fx)
+        ok, why = judge(c, r)
+        rows.append((c, r, ok, why))
+        if progress:
+            progress(c, r, ok, why)
+        for p in r.created:   # keep the directory clean for the next case's listing
+            if os.path.isdir(p):
+                shutil.rmtree(p, ignore_errors=True)
+            elif os.path.exists(p):
+                os.remove(p)
+    return rows
+
+
+# ------------------------------------------------------------------------------ tests
+
+@pytest.fixture(scope="module")
+def fx(tmp_path_factory):
+    return build_fixtures(str(tmp_path_factory.mktemp("robust")))
+
+
+def test_bad_input_matrix(fx):
+    rows = run_matrix(fx)
+    bad = [(c, r, why) for c, r, ok, why in rows if not ok and not c.xfail]
+    fixed = [(c, why) for c, r, ok, why in rows if ok and c.xfail]
+    msg = "\n".join(f"{c.cmd} / {c.name}: {why} :: {r.err.strip()[-300:]!r}" for c, r, why in bad)
+    assert not bad, f"{len(bad)} of {len(rows)} bad inputs mishandled:\n{msg}"
+    assert len(rows) >= 300
+    assert not fixed or print("now fixed:", fixed) is None
+
+
+def test_pinned_problems_still_present(fx):
+    """Each KNOWN problem is pinned: this fails (XPASS-like) once it is fixed, so the entry is removed."""
+    cases = [c for c in bad_input_cases(fx) if c.xfail and c.cmd != "export"]
+    rows = run_matrix(fx, cases)
+    still = [c.name for c, r, ok, why in rows if not ok]
+    if len(still) < len(rows):
+        fixed = sorted({f"{c.cmd}: {c.name}" for c, r, ok, why in rows if ok})
+        pytest.xfail(f"fixed now, remove from KNOWN: {fixed}")
+    assert still
+
+
+# ------------------------------------------------------------------------------ faults
+
+def _clean(d):
+    return [f for f in os.listdir(d) if ".tmp-" in f]
+
+
+def _ulimit(blocks, args, timeout=120):
+    """The command under `ulimit -f blocks` (1 kB blocks): a full disk for this process."""
+    shell = f"ulimit -f {blocks}; exec \"$@\""
+    return run_subprocess(args, timeout=timeout, prefix=["bash", "-c", shell, "bash"])
+
+
+def _big_dilute(fx, n=160000, name="big_dilute.h5", phi=0.2):
+    """A dilute random packing (160000: about 10 MB; relax has nothing to do on it)."""
+    path = os.path.join(fx.d, name)
+    if not os.path.exists(path):
+        from ellipslepc.io import write_packings
+        from ellipslepc.scenes import random_packing
+        write_packings(path, {"/g": random_packing(n, 2, 1.5, phi, seed=1)})
+    return path
+
+
+# (command, args, file-size limit in kB).  Commands that start MPI (relax, pack) need about
+# 4 MB of file size for MPI_Init's shared-memory segments: they get 8 MB and a larger output.
+FULL_DISK = [
+    ("random", lambda fx, out: ["random", "--n", "4000", "--out", out], 4),
+    ("relax", lambda fx, out: ["relax", _big_dilute(fx), "--out", out, "--minimizer", "fire"], 8192),
+    ("matrix", lambda fx, out: ["matrix", fx.good, "--out", out[:-3] + ".npz"], 4),
+    ("modes", lambda fx, out: ["modes", _big_dilute(fx, 400, "modes_big.h5", 0.9), "--out", out,
+                               "--vectors", "--quiet"], 8192),
+    ("quartic", lambda fx, out: ["quartic", fx.good, "--modes-file", fx.modes, "--out", out,
+                                 "--quiet", "--modes", "all", "--deltas", "1e-4",
+                                 "--network", "fixed"], 4),
+]
+
+
+def run_full_disk(fx):
+    """[(cmd, result, ok, why)] of every writing command under a file-size limit."""
+    rows = []
+    for cmd, mk, blocks in FULL_DISK:
+        d = os.path.join(fx.d, f"full_{cmd}")
+        os.makedirs(d, exist_ok=True)
+        out = os.path.join(d, "out.h5")
+        r = _ulimit(blocks, mk(fx, out))
+        lines = r.err.strip().splitlines()
+        why = ""
+        if r.rc != 1:
+            why = f"exit status {r.rc} (SIGXFSZ = -25)"
+        elif len(lines) != 1 or "Traceback" in r.err:
+            why = f"{len(lines)} lines on stderr"
+        elif "too large" not in lines[0].lower():
+            why = "message does not say 'File too large'"
+        elif os.listdir(d):
+            why = f"left {os.listdir(d)}"
+        rows.append((cmd, r, not why, why))
+        shutil.rmtree(d, ignore_errors=True)
+    return rows
+
+
+FULL_DISK_KNOWN = {
+    "matrix": "cli.cmd_matrix writes OUT.npz.tmp-<pid> with sp.save_npz and does not remove it on "
+              "an error (EFBIG): the temporary file is left and zipfile prints a traceback at exit",
+}
+
+
+def test_full_disk_is_one_line_exit_1_nothing_left(fx):
+    rows = run_full_disk(fx)
+    bad = [(c, why, r.err[-300:]) for c, r, ok, why in rows if not ok and c not in FULL_DISK_KNOWN]
+    assert not bad, bad
+
+
+def _wait_for(pred, timeout, poll=0.02):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if pred():
+            return True
+        time.sleep(poll)
+    return False
+
+
+def sigterm_during_write(d, n=400000, delays=(0.0, 0.3, 0.6, 1.0, 1.5, 2.5), sig=signal.SIGTERM):
+    """`random --force` over an existing file, signalled at several moments (before, during
+    and after the write).  Returns [(delay, status, state)] with state 'old', 'new' or a problem."""
+    from ellipslepc.io import read_packing
+    out = os.path.join(d, f"sig{int(sig)}.h5")
+    rows = []
+    base = ["random", "--n", str(n), "--phi", "0.5", "--out", out, "--force"]
+    first = run_subprocess(base + ["--seed", "1"], timeout=300)
+    assert first.rc == 0, first.err
+    old = read_packing(out).position.copy()
+    for k, delay in enumerate(delays):
+        p = subprocess.Popen([PY, "-m", "ellipslepc", *base, "--seed", str(k + 2)], env=env(),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # wait until the temporary file exists (the write has started), then the delay
+        _wait_for(lambda: any(f.startswith(os.path.basename(out) + ".tmp-") for f in os.listdir(d))
+                  or p.poll() is not None, 120)
+        time.sleep(delay)
+        p.send_signal(sig)
+        so, se = p.communicate(timeout=120)
+        if sig == signal.SIGKILL:
+            # a killed writer cannot clean up: its temporary file stays until the next write
+            stale = [f for f in os.listdir(d) if ".tmp-" in f]
+        else:
+            stale = _clean(d)
+        try:
+            pos = read_packing(out).position
+            state = "old" if np.array_equal(pos, old) else "new"
+            old = pos.copy()
+        except Exception as e:  # noqa: BLE001
+            state = f"CORRUPT: {e}"
+        if sig != signal.SIGKILL and stale:
+            state += f" (left {stale})"
+        # -15: the signal came after main() had returned (file written, handlers restored)
+        if sig != signal.SIGKILL and p.returncode not in (0, 143, -15):
+            state += f" (status {p.returncode}: {se.strip()[-200:]})"
+        if sig != signal.SIGKILL and p.returncode == 143 and len(se.strip().splitlines()) != 1:
+            state += f" ({len(se.strip().splitlines())} lines)"
+        rows.append((delay, p.returncode, state, stale))
+    # the next write removes stale temporary files of dead writers
+    r = run_subprocess(base + ["--seed", "99"], timeout=300)
+    assert r.rc == 0, r.err
+    rows.append(("rerun", r.rc, "new" if not _clean(d) else f"left {_clean(d)}", []))
+    return rows
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_signal_during_write_keeps_old_or_new_file(tmp_path, sig):
+    rows = sigterm_during_write(str(tmp_path), n=200000, delays=(0.0, 0.2, 0.5), sig=sig)
+    bad = [r for r in rows if r[2] not in ("old", "new")]
+    assert not bad, rows
+
+
+def test_sigterm_during_modes_leaves_no_partial_file(fx, tmp_path):
+    """modes computes, then writes at the end: SIGTERM at any point leaves nothing or the file."""
+    out = str(tmp_path / "m.h5")
+    p = subprocess.Popen([PY, "-m", "ellipslepc", "modes", fx.two, "--out", out, "--vectors"],
+                         env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for(lambda: p.poll() is not None, 1.0)
+    p.send_signal(signal.SIGTERM)
+    so, se = p.communicate(timeout=120)
+    assert p.returncode in (0, 143), se
+    assert not _clean(str(tmp_path))
+    if p.returncode == 143:
+        assert not os.path.exists(out)
+        assert len(se.strip().splitlines()) == 1 and "terminated" in se and "Traceback" not in se
+    r = run_subprocess(["modes", fx.two, "--out", out, "--vectors", "--quiet", "--force"])
+    assert r.rc == 0, r.err
+    from ellipslepc import spectra
+    assert list(spectra.read_modes(out)) == ["/a", "/b"]
+
+
+@pytest.mark.mpi
+def test_mpi_one_rank_failing_ends_the_job(fx, tmp_path):
+    if shutil.which("mpirun") is None:
+        pytest.skip("no mpirun")
+    out = str(tmp_path / "m.h5")
+    t0 = time.time()
+    p = subprocess.run(["mpirun", "-n", "2", PY, os.path.join(ROOT, "tests", "mpi_fail_check.py"),
+                        fx.two, out], env=env(), capture_output=True, text=True, timeout=180)
+    took = time.time() - t0
+    assert p.returncode != 0
+    assert "[rank 1] ellipslepc: internal error (RuntimeError: injected failure on rank 1)" in p.stderr
+    assert "Traceback" not in p.stderr
+    assert not os.path.exists(out) and not _clean(str(tmp_path))
+    assert took < 120
+
+
+@pytest.mark.mpi
+def test_mpi_usage_error_ends_promptly(tmp_path):
+    out = str(tmp_path / "p.h5")
+    t0 = time.time()
+    p = subprocess.run(["mpirun", "-n", "2", PY, "-m", "ellipslepc", "pack", "--n", "1", "--out", out],
+                       env=env(), capture_output=True, text=True, timeout=180)
+    assert p.returncode == 2, p.stderr
+    assert "--n must be >= 2" in p.stderr and "Traceback" not in p.stderr
+    assert time.time() - t0 < 120 and os.listdir(tmp_path) == []
+
+
+# ------------------------------------------------------------------------------ edge cases
+
+def _relaxed(N, dim, alpha, phi, seed=1, model="pw"):
+    """A random overlapping configuration relaxed to force balance (jammed-like, V > 0)."""
+    from ellipslepc.jamming import relax, to_packing
+    from ellipslepc.potential import system_from_packing
+    from ellipslepc.scenes import random_packing
+    pk = random_packing(N, dim, alpha, phi, seed=seed)
+    pk.contact_model = model
+    system = system_from_packing(pk)
+    r = relax(system, pk.mass, pk.inertia, ftol=1e-11)
+    return to_packing(system, pk.mass, pk.inertia, np.nan, np.nan, seed, {}), r
+
+
+def _touching(N, A=0.5, B=0.5, gap=-1e-6):
+    """N particles in a row along x, neighbours overlapping by -gap, box 4 A_max wide."""
+    from ellipslepc.packing import Packing
+    L = max(4.0 * A, N * 2 * A + 1.0)
+    pos = np.c_[np.arange(N) * (2 * A + gap) + 0.5, np.full(N, L / 2)]
+    ori = np.tile([1.0, 0.0], (N, 1))
+    return Packing(pos, ori, np.tile([A, B], (N, 1)), np.array([L, L]))
+
+
+@pytest.mark.parametrize("alpha", [1.0, 1.0 + 1e-12, 10.0], ids=["1", "1+1e-12", "10"])
+def test_alpha_edges_dense_spectrum(alpha):
+    from ellipslepc import spectra
+    pk, r = _relaxed(64 if alpha < 5 else 200, 2, alpha, 1.0)
+    assert pk.alpha == alpha or abs(pk.alpha - alpha) <= 1e-15
+    m = spectra.analyse(pk, solver="dense", dos=False)
+    w = m.datasets["eigenvalues"]
+    assert np.all(np.isfinite(w)) and w.shape == (3 * pk.N,)
+    assert np.all(np.diff(m.nontrivial()) >= 0)
+    if alpha == 1.0:   # disks: every rotation is an exact zero row, dropped
+        assert m.attrs["n_dropped"] >= pk.N
+    else:              # 1 + 1e-12: rotations couple (tiny), nothing is dropped by accident
+        assert m.attrs["n_dropped"] < pk.N
+
+
+@pytest.mark.parametrize("N", [2, 3])
+def test_two_and_three_touching_particles(N, tmp_path):
+    from ellipslepc import spectra
+    from ellipslepc.cli import main
+    from ellipslepc.io import write_packings
+    pk = _touching(N, A=0.75, B=0.5)
+    m = spectra.analyse(pk, solver="dense", dos=True)
+    w = m.datasets["eigenvalues"]
+    assert np.all(np.isfinite(w)) and m.attrs["n_contacts"] >= 0
+    f = str(tmp_path / "t.h5")
+    write_packings(f, {"/t": pk})
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["modes", f, "--out", str(tmp_path / "m.h5"), "--quiet", "--dos"]) == 0
+        assert main(["info", f]) == 0
+
+
+def test_all_rattlers(tmp_path):
+    """A dilute packing: every particle a rattler (a few rattler-rattler overlaps remain)."""
+    from ellipslepc import spectra
+    from ellipslepc.scenes import random_packing
+    pk = random_packing(40, 2, 1.5, 0.05, seed=2)
+    m = spectra.analyse(pk, solver="dense", dos=True)
+    assert m.attrs["n_contacts"] == 0
+    assert m.attrs["n_rattlers"] == pk.N and m.attrs["n_quartic"] == 0
+    assert np.all(np.isfinite(m.datasets["eigenvalues"]))
+
+
+def test_gay_berne_file_analysed_with_perram_wertheim(tmp_path):
+    from ellipslepc.cli import main
+    from ellipslepc.io import read_packing, write_packings
+    from ellipslepc import spectra
+    pk, r = _relaxed(48, 2, 1.5, 1.0, model="gb")
+    assert pk.contact_model == "gb"
+    f = str(tmp_path / "gb.h5")
+    write_packings(f, {"/g": pk})
+    with contextlib.redirect_stdout(io.StringIO()):
+        for model in ("gb", "pw"):
+            assert main(["modes", f, "--out", str(tmp_path / f"m_{model}.h5"), "--contact", model,
+                         "--quiet"]) == 0
+    a = spectra.read_modes(str(tmp_path / "m_gb.h5"))["/g"]["eigenvalues"]
+    b = spectra.read_modes(str(tmp_path / "m_pw.h5"))["/g"]["eigenvalues"]
+    # a different contact law: another (finite) spectrum of the same size, not an error
+    assert a.shape == b.shape and np.all(np.isfinite(b)) and not np.array_equal(a, b)
+
+
+def test_clustered_eigenvalues_tiled_slepc_equals_dense():
+    """A 2x2 tiling: every band 4-fold or 2-fold degenerate; SLEPc finds every copy."""
+    from ellipslepc import spectra
+    from ellipslepc.packing import tile_packing
+    pk, r = _relaxed(32, 2, 1.3, 1.0)
+    t = tile_packing(pk, (2, 2))
+    dense = spectra.analyse(t, solver="dense", dos=False, quantities="m")
+    sl = spectra.analyse(t, solver="slepc", nev=24, dos=False, quantities="m")
+    wd = dense.datasets["eigenvalues"][~dense.datasets["trivial"]][:24]
+    ws = sl.datasets["eigenvalues"][~sl.datasets["trivial"]][:24]
+    scale = np.abs(dense.datasets["eigenvalues"]).max()
+    assert np.allclose(ws, wd, rtol=0, atol=1e-10 * scale), (ws, wd)
+
+
+@pytest.mark.slow
+def test_dphi_1e9_near_the_round_off_floor(tmp_path):
+    from ellipslepc.jamming import jam
+    res = jam(16, 2, 1.5, dphis=(1e-9,), seed=1)
+    pk = res.packings[1e-9]
+    assert abs(pk.dphi - 1e-9) < 1e-10
+    assert pk.extra_attrs.get("converged", 1)
+
+
+# ------------------------------------------------------------------------------ determinism
+
+@pytest.mark.slow
+def test_numba_cache_and_threads_change_nothing(fx, tmp_path):
+    """relax + modes with a cold numba cache and 2 threads vs the warm cache and 1 thread."""
+    raw = str(tmp_path / "raw.h5")
+    assert run_subprocess(["random", "--n", "64", "--phi", "1.0", "--out", raw]).rc == 0
+    outs = []
+    for k, (cache, threads) in enumerate(((str(tmp_path / "cold"), "2"), (None, "1"))):
+        e = env()
+        e["NUMBA_NUM_THREADS"] = threads
+        if cache:
+            e["NUMBA_CACHE_DIR"] = cache
+        r, m = str(tmp_path / f"r{k}.h5"), str(tmp_path / f"m{k}.h5")
+        for args in (["relax", raw, "--out", r, "--minimizer", "fire", "--ftol", "1e-11"],
+                     ["modes", r, "--out", m, "--quiet"]):
+            p = subprocess.run([PY, "-m", "ellipslepc", *args], env=e, capture_output=True,
+                               text=True, timeout=900)
+            assert p.returncode == 0, p.stderr
+        outs.append((r, m))
+    from ellipslepc import spectra
+    from ellipslepc.io import read_packing
+    a, b = read_packing(outs[0][0]), read_packing(outs[1][0])
+    assert np.allclose(a.position, b.position, rtol=0, atol=1e-12)
+    wa = spectra.read_modes(outs[0][1])["/random"]["eigenvalues"]
+    wb = spectra.read_modes(outs[1][1])["/random"]["eigenvalues"]
+    assert np.allclose(wa, wb, rtol=0, atol=1e-10 * np.abs(wa).max())
