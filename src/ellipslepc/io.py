@@ -243,19 +243,25 @@ def append_packing(path, group_path: str, packing: Packing) -> None:
 
 # ----------------------------------------------------------------------------- reading
 
+def open_readonly(path: str, error=None, what="packing file") -> h5py.File:
+    """``h5py.File(path, "r")``, every failure to open raised as ``error(path, None, None, msg)``
+    (default PackingFormatError): missing, a directory, not HDF5, truncated or corrupt."""
+    error = PackingFormatError if error is None else error
+    if not os.path.exists(path):
+        raise error(path, None, None, "file does not exist")
+    if os.path.isdir(path):
+        raise error(path, None, None, f"is a directory, not a {what}")
+    try:
+        return h5py.File(path, "r")
+    except _H5_ERRORS as exc:
+        raise error(path, None, None,
+                    f"not a readable HDF5 file (not HDF5, truncated or corrupt: {exc})") from None
+
+
 @contextmanager
 def _open(path: str) -> Iterator[h5py.File]:
     """Open ``path`` read-only, turning every failure to open into PackingFormatError."""
-    if not os.path.exists(path):
-        raise PackingFormatError(path, None, None, "file does not exist")
-    if os.path.isdir(path):
-        raise PackingFormatError(path, None, None, "is a directory, not a packing file")
-    try:
-        f = h5py.File(path, "r")
-    except _H5_ERRORS as exc:
-        raise PackingFormatError(path, None, None,
-                                 f"not a readable HDF5 file (not HDF5, truncated or corrupt: {exc})") from None
-    with f:
+    with open_readonly(path) as f:
         yield f
 
 

@@ -918,11 +918,7 @@ def write_quartic(path, results: Dict[str, QuarticResult], packing_file=None, mo
 
 def read_quartic(path, group=None, packing=None):
     """{group: QuarticResult}; with `packing`, check the digest."""
+    from .resultsio import check_digest
     _, groups = read_results(path, FORMAT, group=group)
     out = {g: QuarticResult(dict(d), dict(a)) for g, (d, a) in groups.items()}
-    if packing is not None:
-        for g, r in out.items():
-            if r.attrs.get("packing_digest") != packing_digest(packing):
-                raise ResultsFormatError(path, g, "packing_digest",
-                                         "these results were computed for another packing")
-    return out
+    return out if packing is None else check_digest(path, out, packing)

@@ -19,7 +19,8 @@ from typing import Dict, Mapping, Optional, Tuple
 import h5py
 import numpy as np
 
-from .io import _H5_ERRORS, _commit, _h5_writer, _nbytes, _norm_group, _plain, _temporary
+from .io import (_H5_ERRORS, _commit, _h5_writer, _nbytes, _norm_group, _plain, _temporary,
+                 open_readonly)
 
 __all__ = ["ResultsFormatError", "packing_digest", "write_results", "read_results",
            "list_results"]
@@ -87,15 +88,7 @@ def write_results(path, fmt: str, version: int, groups: Mapping[str, Group],
 
 
 def _open(path, fmt):
-    if not os.path.exists(path):
-        raise ResultsFormatError(path, None, None, "file does not exist")
-    if os.path.isdir(path):
-        raise ResultsFormatError(path, None, None, "is a directory, not a results file")
-    try:
-        f = h5py.File(path, "r")
-    except _H5_ERRORS as exc:
-        raise ResultsFormatError(path, None, None,
-                                 f"not a readable HDF5 file (not HDF5, truncated or corrupt: {exc})") from None
+    f = open_readonly(path, ResultsFormatError, "results file")
     got = _plain(f.attrs.get("format"))
     if got != fmt:
         f.close()
@@ -122,6 +115,16 @@ def list_results(path, fmt: str):
     finally:
         f.close()
     return found
+
+
+def check_digest(path, results, packing, what="results"):
+    """Raise ResultsFormatError unless every {group: obj with .attrs} was made for `packing`."""
+    digest = packing_digest(packing)
+    for g, r in results.items():
+        if r.attrs.get("packing_digest") != digest:
+            raise ResultsFormatError(path, g, "packing_digest",
+                                     f"these {what} were computed for another packing")
+    return results
 
 
 def read_results(path, fmt: str, group: Optional[str] = None, datasets=None):

@@ -404,12 +404,7 @@ def write_modes(path, results: Dict[str, ModesResult], packing_file=None, overwr
 
 def read_modes(path, group=None, packing=None, datasets=None):
     """{group: ModesResult} of a modes file; with `packing`, check `packing_digest` against it."""
-    from .resultsio import ResultsFormatError
+    from .resultsio import check_digest
     _, groups = read_results(path, FORMAT, group=group, datasets=datasets)
     out = {g: ModesResult(dict(d), dict(a)) for g, (d, a) in groups.items()}
-    if packing is not None:
-        for g, r in out.items():
-            if r.attrs.get("packing_digest") != packing_digest(packing):
-                raise ResultsFormatError(path, g, "packing_digest",
-                                         "these modes were computed for another packing")
-    return out
+    return out if packing is None else check_digest(path, out, packing, "modes")
