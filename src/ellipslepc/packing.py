@@ -20,7 +20,8 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
-__all__ = ["Packing", "packing_fraction", "default_inertia", "CONTACT_MODELS", "RESERVED_ATTRS"]
+__all__ = ["Packing", "packing_fraction", "default_inertia", "tile_packing", "CONTACT_MODELS",
+           "RESERVED_ATTRS"]
 
 CONTACT_MODELS = ("pw", "gb")  # exact Perram-Wertheim contact distance, Gay-Berne approximation
 
@@ -243,3 +244,67 @@ class Packing:
     def phi(self) -> float:
         """Packing fraction (see :func:`packing_fraction`)."""
         return packing_fraction(self.semi_axes, self.box, self.dim)
+
+
+# Extensive attributes written by the jamming protocol: multiplied by the number of copies.
+_EXTENSIVE_ATTRS = ("n_contacts", "n_rattlers", "n_contacts_all")
+
+
+def tile_packing(packing: "Packing", reps) -> "Packing":
+    """Periodic copies of a static packing: reps = (k1, k2) in 2D, (k1, k2, k3) in 3D.
+
+    The new box is ``box * reps``; copy c = (c_1, .., c_d) (raster order, last axis fastest)
+    holds particles ``c_index * N .. (c_index + 1) * N`` at ``position + c * box``, with the
+    same orientations, semi-axes, masses and inertias.  Every contact of the original (through
+    the periodic boundary or not) becomes k1...kd contacts between the same copies or
+    neighbouring ones, with the same geometry, so a force-balanced (static) packing stays
+    static; phi, phi_J, dphi, pressure, z and the relative residual are unchanged, energy and
+    the extensive counts (n_contacts, n_rattlers) are multiplied by K = k1...kd, n_iso is
+    recomputed (d_f N' K - d + 1); other attributes are carried over unchanged, and
+    ``tiled_from_N`` / ``tile_reps`` record the tiling.
+
+    What it does to the spectrum (any matrix X = H, S, M, mass-weighted or not): X of the tiled
+    packing is block-circulant over the copies, so it is block-diagonalised by Bloch waves:
+    its eigenvalues are the union over the K wavevectors q = 2 pi (j_1 / (k_1 L_1), ..,
+    j_d / (k_d L_d)), j_a = 0..k_a - 1, of the eigenvalues of the d_f N x d_f N Bloch matrices
+    X(q) (contacts across the cell boundary pick up the phase exp(i q . L)).  q = 0 gives the
+    original matrix: the tiled spectrum contains the original spectrum exactly (its
+    eigenvectors repeated in every copy, divided by sqrt(K)).  X(-q) is the complex conjugate
+    of X(q), so the q != -q eigenvalues are (at least) 2-fold degenerate; a dispersionless
+    (flat) band -- modes living inside one cell, e.g. contact-free DOFs, rattler modes, many
+    zero modes of H -- is K-fold degenerate.  Tiled spectra are therefore strongly clustered:
+    an eigensolver must be given room (ncv) for multiplicities.  The lowest non-trivial modes
+    of a large tiled packing are the acoustic Bloch waves of the smallest q (omega^2 ~ c^2 q^2),
+    not a new physical low-frequency band.  Zero modes of H: q = 0 has
+    d translations + (N_iso - N_c) quartic ones (the contact forces are the state of
+    self-stress); a generic q != 0 has d_f N' - N_c (no self-stress, no translation), so the
+    tiled packing has K (N_iso - N_c) + (K - 1)(d - 1) quartic modes, which again equals its
+    own N_iso - N_c: the count scales with K up to the (K-1)(d-1) term.
+    """
+    dim, N = packing.dim, packing.N
+    reps = tuple(int(r) for r in np.atleast_1d(reps))
+    if len(reps) == 1:
+        reps = reps * dim
+    if len(reps) != dim or min(reps) < 1:
+        raise ValueError(f"reps: need {dim} positive integers, got {reps}")
+    grids = np.meshgrid(*[np.arange(r) for r in reps], indexing="ij")
+    shifts = np.stack([g.reshape(-1) for g in grids], axis=1).astype(np.float64)   # (K, d)
+    K = len(shifts)
+    pos = (packing.position[None, :, :] + shifts[:, None, :] * packing.box).reshape(K * N, dim)
+    rep = lambda a: np.tile(a, (K,) + (1,) * (a.ndim - 1))  # noqa: E731
+    extra = dict(packing.extra_attrs)
+    for key in _EXTENSIVE_ATTRS:
+        if key in extra:
+            extra[key] = type(extra[key])(extra[key] * K)
+    if "n_iso" in extra and "n_rattlers" in extra:
+        n_prime = K * N - int(extra["n_rattlers"])
+        extra["n_iso"] = packing.d_f * n_prime - dim + 1 if n_prime > 0 else 0
+    extra["tiled_from_N"] = int(extra.get("tiled_from_N", N))
+    prev = str(extra.get("tile_reps", ""))
+    extra["tile_reps"] = ("x".join(str(r) for r in reps) if not prev else
+                          prev + "*" + "x".join(str(r) for r in reps))
+    energy = packing.energy * K if math.isfinite(packing.energy) else packing.energy
+    return Packing(pos, rep(packing.orientation), rep(packing.semi_axes), packing.box * np.array(reps),
+                   mass=rep(packing.mass), inertia=rep(packing.inertia), phi_J=packing.phi_J,
+                   dphi=packing.dphi, energy=energy, seed=packing.seed,
+                   contact_model=packing.contact_model, extra_attrs=extra)

@@ -256,7 +256,8 @@ def _events(names):
     return out
 
 
-_EV = ("MatSolve", "MatCholFctrSym", "MatCholFctrNum", "MatLUFactorSym", "MatLUFactorNum")
+_FACTOR_EV = ("MatCholFctrSym", "MatCholFctrNum", "MatLUFactorSym", "MatLUFactorNum")
+_EV = ("MatSolve", "BVOrthogonalizeV") + _FACTOR_EV
 
 
 def _event_delta(before, after):
@@ -347,7 +348,8 @@ def lowest_modes(A, nev, deflation=None, target=None, vectors=True, tol=1e-12, n
     Returns :class:`ModesResult`: eigenvalues ascending (all ranks), eigenvectors of the
     reduced DOFs gathered to rank 0 (None elsewhere or if vectors=False), and stats: nconv,
     its, t_total, t_factor (MUMPS analysis + numerical factorisation, max over ranks),
-    n_solves / t_solve (MatSolve calls and their time), solves_per_pair, max_residual
+    n_solves / t_solve (MatSolve calls and their time), solves_per_pair, t_orthogonalize
+    (BVOrthogonalizeV: Gram-Schmidt of each new Krylov vector against up to ncv others), max_residual
     (max ||A x - lambda x|| / ||A||_inf), residuals, numerically_zero (|lambda| <= n eps ||A||),
     target, ncv, mpd, factor info (INFOG).
     Raises RuntimeError if fewer than nev pairs converged.
@@ -436,14 +438,16 @@ def lowest_modes(A, nev, deflation=None, target=None, vectors=True, tol=1e-12, n
     except Exception:  # pragma: no cover
         finfo = {}
     nsolve, tsolve = ev["MatSolve"]
-    tfac = sum(ev[k][1] for k in _EV if k != "MatSolve")
+    tfac = sum(ev[k][1] for k in _FACTOR_EV)
     tsolve = _allreduce_max(comm, tsolve)
     tfac = _allreduce_max(comm, tfac)
+    torth = _allreduce_max(comm, ev["BVOrthogonalizeV"][1])
     zero_tol = n * np.finfo(float).eps * anorm
     stats = dict(nconv=int(nconv), its=int(its), t_total=t_total, t_factor=tfac,
                  n_solves=int(nsolve), t_solve=tsolve,
                  solves_per_pair=nsolve / max(nev, 1),
                  t_per_solve=tsolve / nsolve if nsolve else float("nan"),
+                 t_orthogonalize=torth,
                  residuals=res[sel] / anorm, max_residual=float(np.max(res[sel]) / anorm),
                  numerically_zero=np.abs(lam_sel) <= zero_tol, zero_tol=zero_tol,
                  target=float(target_used), ncv=int(ncv_used[1]), mpd=int(ncv_used[2]),
