@@ -242,3 +242,85 @@ def test_ladder_where_newton_once_stalled_reaches_the_floor():
         assert pk.extra_attrs["residual_abs"] < 1e-13, (dphi, pk.extra_attrs["residual_abs"])
         if dphi > 0:
             assert pk.extra_attrs["converged"] == 1
+
+
+@pytest.mark.mpi
+def test_relax_on_two_ranks_equals_serial(tmp_path):
+    """`mpirun -n 2 ellipslepc relax` (pair forces split over the ranks) gives the serial packing."""
+    raw = tmp_path / "raw.h5"
+    assert main(["random", "--n", "120", "--alpha", "1.5", "--phi", "0.92", "--seed", "3",
+                 "--out", str(raw)]) == 0
+    serial = tmp_path / "serial.h5"
+    assert main(["relax", str(raw), "--out", str(serial)]) == 0
+    out = tmp_path / "mpi.h5"
+    p = subprocess.run(["mpirun", "-n", "2", sys.executable, "-m", "ellipslepc", "relax", str(raw),
+                        "--out", str(out)], env=mpi_env(), capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert p.stdout.count("wrote") == 1, p.stdout       # rank 0 reports and writes
+    a = list(read_packings(str(serial)).values())[0]
+    b = list(read_packings(str(out)).values())[0]
+    dx = a.position - b.position
+    dx -= a.box * np.rint(dx / a.box)
+    dx -= dx.mean(axis=0)        # the same packing up to a uniform translation (a zero mode)
+    assert np.abs(dx).max() < 1e-10
+    assert np.abs(a.orientation - b.orientation).max() < 1e-10
+    assert b.energy == pytest.approx(a.energy, rel=1e-10)
+    for pk in (a, b):
+        assert pk.extra_attrs["residual"] <= 1e-8
+        fr = system_from_packing(pk).forces()
+        assert np.abs(fr.force).max() < 1e-12
+
+
+@pytest.mark.mpi
+def test_one_seed_on_two_ranks_makes_a_valid_packing(tmp_path):
+    """A single seed under mpirun -n 2: both ranks work on it; the result obeys the protocol."""
+    out = tmp_path / "one.h5"
+    p = subprocess.run(["mpirun", "-n", "2", sys.executable, "-m", "ellipslepc", "pack", "--dim",
+                        "2", "--n", "16", "--alpha", "1.3", "--dphi", "1e-4", "--seed", "2",
+                        "--out", str(out), "--quiet"], env=mpi_env(), capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    packs = read_packings(str(out))
+    assert len(packs) == 2
+    for g, pk in packs.items():
+        if pk.dphi == 0:
+            assert 1e-16 < pk.energy / pk.N < 2e-16
+        else:
+            assert pk.extra_attrs["residual"] <= 1e-8, (g, pk.extra_attrs["residual"])
+        f = system_from_packing(pk).forces().force
+        assert np.abs(f).max() < 1e-12
+
+
+def test_protocol_steps_decided_by_newton(monkeypatch):
+    """With FIRE cut into tiny chunks, Newton decides the protocol steps: same semantics."""
+    from ellipslepc import jamming
+    monkeypatch.setattr(jamming, "PROTOCOL_FIRE_CHUNK", 30)
+    res = jamming.jam(24, 2, 1.5, dphis=(1e-4,), seed=4)
+    onset = res.onset
+    assert 1e-16 < onset.energy / onset.N < 2e-16
+    # the protocol toggled and halved: every recorded step obeys the switching rule
+    for (phi0, vn0, d0, s0), (phi1, vn1, d1, s1) in zip(res.history, res.history[1:]):
+        assert phi1 == pytest.approx(phi0 + d1 * s1, abs=1e-14)
+        if d1 != d0:
+            assert s1 == s0 / 2
+            assert (vn0 > 2e-16) if d0 > 0 else (vn0 < 1e-16)
+    pk = res.packings[1e-4]
+    assert pk.extra_attrs["converged"] == 1
+    assert pk.extra_attrs["residual"] <= 1e-8
+    assert np.abs(system_from_packing(pk).forces().force).max() < 1e-12
+
+
+def test_protocol_step_without_overlap_is_exact():
+    """relax with vstop returns at once, V = 0, when no two particles overlap."""
+    from ellipslepc.jamming import relax
+    from ellipslepc.potential import System
+    g = (np.arange(5) + 0.5) / 5
+    pos = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)        # a 5 x 5 square lattice
+    mu = np.tile([1.0, 1.0], (25, 1)) / np.sqrt(2.0)    # diagonal: neighbours do not touch
+    system = System(pos, mu, np.tile([0.105, 0.05], (25, 1)), np.ones(2))
+    assert system.energy() == 0.0 and len(system.pairs) > 0
+    pos = system.position.copy()
+    r = relax(system, np.ones(25), np.ones(25), vstop=1e-16)
+    assert r.steps == 0 and r.energy == 0.0 and r.converged
+    assert np.array_equal(system.position, pos)

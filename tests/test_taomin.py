@@ -249,6 +249,14 @@ comm = PETSc.COMM_WORLD
 rank = comm.getRank()
 for dim, N, alpha, phi in ((2, 30, 1.5, 0.9), (3, 60, 1.3, 0.8)):
     pk = random_packing(N, dim, alpha, phi, seed=1)
+    # the pair kernel split over the ranks, summed with Allreduce, equals the serial forces
+    from ellipslepc.taomin import split_forces
+    s = system_from_packing(pk)
+    fa, fb = s.forces(), split_forces(s, comm.tompi4py())
+    assert abs(fa.energy - fb.energy) <= 1e-13 * fa.energy
+    assert np.abs(fa.force - fb.force).max() <= 1e-13 * np.abs(fa.force).max()
+    assert np.abs(fa.s - fb.s).max() <= 1e-14     # lambda warm starts differ: round-off
+    assert abs(fa.pressure - fb.pressure) <= 1e-12 * abs(fa.pressure)
     # a distributed first-order run (its trajectory differs from the serial one by round-off)
     s = system_from_packing(pk)
     e0 = s.energy()

@@ -23,6 +23,13 @@ from .potential import System
 from .scenes import random_packing
 
 V_TOL = 1e-16
+#: Verlet skin of the protocol's and relax's systems, in units of B_min (System's default is
+#: 0.1): FIRE moves particles far at the start of a minimisation and rebuilt the list every few
+#: steps (368 rebuilds in 2000 steps, 2D N = 1e4); 0.3 costs 1-2 % more candidate pairs.
+SKIN = 0.3
+#: protocol steps: FIRE runs in chunks of this many steps; after each chunk that did not decide
+#: the step, Newton's method on the contact network decides it (see relax)
+PROTOCOL_FIRE_CHUNK = 3000
 
 
 @dataclass
@@ -39,7 +46,7 @@ def _scaled(semi_axes, phi_from, phi_to, dim):
 
 
 def _system(pos, mu, semi, box, model):
-    return System(pos, mu, semi, box, model=model)
+    return System(pos, mu, semi, box, model=model, skin=SKIN * float(np.min(semi[:, 1])))
 
 
 MINIMIZERS = ("auto", "fire", "cg", "newton", "md")
@@ -47,47 +54,101 @@ TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-sea
 
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
-          minimizer="auto", ktol=1e-20):
+          minimizer="auto", ktol=1e-20, comm=None):
     """Minimise `system` in place with `minimizer` (docs/packing.md):
 
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
     floor (FIRE alone slows down badly near onset, along the flat quartic directions; Newton
     converges in a few iterations from 1e-4); fire: FIRE alone to 1e-9 of the contact force;
     cg / newton: TAO bncg / bnls; md: damped MD to K/N < ktol.  vstop >= 0 (protocol steps):
-    also stop once V/N <= vstop.  Returns a MinResult.
+    also stop once V/N <= vstop; a configuration without any overlap (V = 0 exactly) is
+    returned at once, and FIRE runs in chunks of PROTOCOL_FIRE_CHUNK steps, each followed by
+    Newton's method (which either finds the positive-energy minimum, or drives V/N below vstop
+    when the overlaps can be removed), so that nearly jammed states need not be relaxed by FIRE.
+    comm: an mpi4py communicator; with more than one rank the FIRE pair forces and TAO's
+    evaluations are split over the ranks (the Newton polish is replicated).  Returns a
+    MinResult.
     """
+    from .minimize import MinResult
     if minimizer not in MINIMIZERS:
         raise ValueError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
+    t0 = time.perf_counter()
+    if vstop >= 0:
+        fr = system.forces()
+        if fr.energy == 0.0:          # no overlap at all: exactly unjammed, nothing to do
+            return MinResult("energy below vstop", True, 0, 0.0, 0.0, 0, 0,
+                             time.perf_counter() - t0)
     if minimizer in TAO_METHOD:
         return _tao_relax(system, TAO_METHOD[minimizer], ftol, maxsteps, vstop,
-                          ftol_rel if vstop >= 0 else 0.0)
+                          ftol_rel if vstop >= 0 else 0.0, comm=comm)
     if minimizer == "md" and vstop < 0:   # damped MD (Eqs. 3-4) to K/N < ktol
         return md_minimize(system, mass, inertia, ktol=ktol)
     if minimizer == "fire":   # FIRE alone, to 1e-9 of the mean contact force
         r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=1e-9, vstop=vstop,
-                          maxsteps=min(maxsteps, 500_000))
+                          maxsteps=min(maxsteps, 500_000), comm=comm)
         r.converged = r.status != "maxsteps"
         return r
-    r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
-                      maxsteps=maxsteps)
+    N = system.N
+    if vstop >= 0:
+        # protocol step: FIRE in chunks, Newton decides when FIRE has not
+        total = 0
+        chunk = PROTOCOL_FIRE_CHUNK
+        while True:
+            r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
+                              maxsteps=min(chunk, maxsteps - total), comm=comm)
+            r.steps += total
+            total = r.steps
+            if r.status != "maxsteps" or total >= maxsteps:
+                break
+            res, _ = newton_polish(system, ftol=ftol, vstop=vstop, maxit=8)
+            fr = system.forces()
+            if fr.energy / N <= vstop:
+                r.status, r.converged, r.energy, r.residual = "energy below vstop", True, \
+                    fr.energy, res
+                r.wall_time = time.perf_counter() - t0
+                return r
+            if res <= max(ftol, 1e3 * _floor(system), ftol_rel * _fmean(system, fr)):
+                # a positive-energy minimum (to ftol_rel at least): the step is decided
+                r.status, r.converged, r.energy, r.residual = "converged", True, fr.energy, res
+                r.wall_time = time.perf_counter() - t0
+                return r
+            chunk *= 2
+    else:
+        r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
+                          maxsteps=maxsteps, comm=comm)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * _floor(system))
         for cycle in range(4):
-            res, _ = newton_polish(system, ftol=ftol)
-            if res <= target:
+            res, _ = newton_polish(system, ftol=ftol, vstop=vstop)
+            if res <= target or (vstop >= 0 and system.energy() / N <= vstop):
                 break
             # Newton stalled (a contact opening or closing in the step, or a saddle): let FIRE
             # move on, three decades further, then polish again
             more = fire_minimize(system, mass, inertia, ftol=max(1e-3 * res, ftol), ftol_rel=0.0,
-                                 maxsteps=maxsteps)
+                                 maxsteps=maxsteps, comm=comm, vstop=vstop)
             r.steps += more.steps
         r.residual = res
         r.energy = system.energy()
-        r.converged = res <= target
+        r.converged = res <= target or (vstop >= 0 and r.energy / N <= vstop)
+        if vstop >= 0 and r.energy / N <= vstop:
+            r.status = "energy below vstop"
+    r.wall_time = time.perf_counter() - t0
     return r
 
 
-def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0):
+def _fmean(system, fr):
+    """Mean contact-force magnitude eps (1 - s) / sigma of a ForceResult (0 without contacts)."""
+    m = fr.s < 1.0
+    if not m.any():
+        return 0.0
+    pairs = fr.pairs[m]
+    r = system.position[pairs[:, 1]] - system.position[pairs[:, 0]]
+    r -= system.box * np.rint(r / system.box)
+    sigma = np.linalg.norm(r, axis=1) / fr.s[m]
+    return float(np.mean(system.eps * (1.0 - fr.s[m]) / sigma))
+
+
+def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0, comm=None):
     """PETSc TAO on this rank alone (COMM_SELF: a sweep runs one packing per rank).
 
     In the protocol (vstop >= 0) it stops at V/N <= vstop or at ftol_rel of the contact force,
@@ -98,8 +159,11 @@ def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0):
     from .taomin import tao_minimize
     PETSc = init()
     target = max(ftol, 10.0 * _floor(system))
+    pcomm = PETSc.COMM_SELF
+    if comm is not None and comm.Get_size() > 1:
+        pcomm = PETSc.Comm(comm)
     r = tao_minimize(system, method=method, ftol=target, maxit=min(maxit, 200_000),
-                     comm=PETSc.COMM_SELF, vstop=vstop, ftol_rel=ftol_rel)
+                     comm=pcomm, vstop=vstop, ftol_rel=ftol_rel)
     nc = int(np.sum(system.contacts()[1] < 1.0))
     status = "converged"
     if vstop >= 0 and r.energy / system.N <= vstop:
@@ -120,17 +184,10 @@ def _floor(system):
 def measured_residual(system):
     """(absolute residual, residual / mean contact-force magnitude)."""
     res, fr = residual(system)
-    s = fr.s
-    m = s < 1.0
-    if not m.any():
+    if not (fr.s < 1.0).any():
         return res, 0.0 if res == 0 else math.inf
     # contact-force magnitude eps (1 - s) |ds/dx| ~ eps (1 - s) / sigma
-    pairs = fr.pairs[m]
-    r = system.position[pairs[:, 1]] - system.position[pairs[:, 0]]
-    r -= system.box * np.rint(r / system.box)
-    sigma = np.linalg.norm(r, axis=1) / s[m]
-    fmean = float(np.mean(system.eps * (1.0 - s[m]) / sigma))
-    return res, res / fmean
+    return res, res / _fmean(system, fr)
 
 
 def to_packing(system, mass, inertia, phi_J, dphi, seed, extra=None):
@@ -147,7 +204,7 @@ def to_packing(system, mass, inertia, phi_J, dphi, seed, extra=None):
 
 
 def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
-               progress: Optional[Callable] = None, minimizer="auto"):
+               progress: Optional[Callable] = None, minimizer="auto", comm=None):
     """Compress/decompress pk (at its phi) until vtol < V/N < 2 vtol; returns (system, phi, log).
 
     minimizer: "cg" or "newton" run the protocol's minimisations with TAO too (the paper used CG
@@ -165,7 +222,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
         phi = phi_new
         system = _system(pos, mu, semi, pk.box, model)
         r = relax(system, pk.mass, pk.inertia, vstop=vtol, ftol=1e-15 * semi[:, 1].min(),
-                  minimizer=minimizer if minimizer in ("cg", "newton") else "auto")
+                  minimizer=minimizer if minimizer in ("cg", "newton") else "auto", comm=comm)
         vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
         history.append((phi, vn, direction, step))
@@ -187,13 +244,16 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
 
 def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
         model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto",
-        ktol=1e-20) -> JammingResult:
-    """Make the onset packing and one packing per asked dphi (paper Sec. II B)."""
+        ktol=1e-20, comm=None) -> JammingResult:
+    """Make the onset packing and one packing per asked dphi (paper Sec. II B).
+
+    comm: an mpi4py communicator whose ranks all work on this one packing (call collectively).
+    """
     t0 = time.perf_counter()
     pk0 = random_packing(N, dim, alpha, phi0, seed=seed, ratio=ratio,
                          large_fraction=large_fraction)
     system, _, history = find_onset(pk0, vtol=vtol, step0=step0, model=model,
-                                    progress=progress, minimizer=minimizer)
+                                    progress=progress, minimizer=minimizer, comm=comm)
     # phi_J is the packing fraction of the onset packing, computed from its sizes and box
     phi_J = packing_fraction(system.semi_axes, system.box, dim)
     extra = dict(alpha_nominal=float(alpha), protocol="compress-decompress", v_tol=vtol,
@@ -215,7 +275,7 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
             semi = _scaled(onset.semi_axes, phi_J, phi_J + x, dim)   # from the onset sizes
             sysd = _system(pos, mu, semi, onset.box, model)
             r = relax(sysd, onset.mass, onset.inertia,
-                      minimizer=minimizer if x == dphi else "auto", ktol=ktol)
+                      minimizer=minimizer if x == dphi else "auto", ktol=ktol, comm=comm)
             pos, mu = sysd.position, sysd.orientation
         done = dphi
         unjammed = r.energy / N < vtol

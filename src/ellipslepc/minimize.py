@@ -5,7 +5,10 @@ al., Comput. Mater. Sci. 175, 109584 (2020)) runs on the generalised coordinates
 :mod:`ellipslepc.geometry`: translations and rotations, with masses m and moments of inertia I.
 Velocity mixing uses the mass-weighted metric (sqrt(m) v and F / sqrt(m)), so translations and
 rotations are mixed consistently.  The whole loop (frames, pair forces, integration) is one Numba
-call; it hands control back to Python only when the Verlet list must be rebuilt.
+call; it hands control back to Python only when the Verlet list must be rebuilt.  With an MPI
+communicator of several ranks (``fire_minimize(comm=...)``) the step loop runs in Python around the
+same compiled parts: each rank evaluates its block of the pair list, the forces are summed with an
+Allreduce, and every rank integrates the whole (replicated) configuration.
 
 Stopping rules (whichever comes first):
   * residual = max_i max(|F_i|, |T_i| / B_i) <= max(ftol, ftol_rel * mean contact force);
@@ -85,15 +88,16 @@ def _make_fire(d, dr):
                             dQ[k, u, p, q] = g * (t[p] * mu[k, q] + mu[k, p] * t[q])
 
     @njit(cache=True)
-    def forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf):
-        """V, generalised forces F (N, d_f), number of contacts and sum of |contact force|."""
+    def forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf, k0, k1):
+        """V, generalised forces F (N, d_f), number of contacts and sum of |contact force|,
+        from the pairs k0..k1 (an MPI rank's share; 0..P for all)."""
         for k in range(F.shape[0]):
             for m in range(df):
                 F[k, m] = 0.0
         E = 0.0
         nc = 0
         fsum = 0.0
-        for k in range(pairs.shape[0]):
+        for k in range(k0, k1):
             i = pairs[k, 0]
             j = pairs[k, 1]
             geo.load_separation(pos, box, i, j, V, d)
@@ -204,8 +208,51 @@ def _make_fire(d, dr):
         return False
 
     @njit(cache=True)
+    def fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax):
+        """One FIRE step (velocity mixing, dt/alpha update, move).  st: [dt, alpha, npos, steps];
+        prm: [N_min, f_inc, f_dec, alpha0, f_alpha]."""
+        N = pos.shape[0]
+        dt = st[0]
+        alpha = st[1]
+        npos = int(st[2])
+        P = 0.0
+        for k in range(N):
+            for m in range(df):
+                P += F[k, m] * vel[k, m]
+        if P > 0.0:
+            npos += 1
+            if npos > prm[0]:
+                dt = min(dt * prm[1], dtmax)
+                alpha *= prm[4]
+        else:
+            npos = 0
+            dt = dt * prm[2]
+            alpha = prm[3]
+            move(pos, mu, vel, -0.5 * dt, e1, e2, wbuf, om, ax)   # FIRE 2.0: undo half a step
+            for k in range(N):
+                for m in range(df):
+                    vel[k, m] = 0.0
+        vn = 0.0
+        fn = 0.0
+        for k in range(N):
+            for m in range(df):
+                vel[k, m] += dt * F[k, m] * minv[k, m]
+                vn += vel[k, m] ** 2 / minv[k, m]
+                fn += F[k, m] ** 2 * minv[k, m]
+        if fn > 0.0:
+            c = alpha * np.sqrt(vn / fn)
+            for k in range(N):
+                for m in range(df):
+                    vel[k, m] = (1.0 - alpha) * vel[k, m] + c * F[k, m] * minv[k, m]
+        move(pos, mu, vel, dt, e1, e2, wbuf, om, ax)
+        st[0] = dt
+        st[1] = alpha
+        st[2] = npos
+        st[3] += 1
+
+    @njit(cache=True)
     def run(pos, mu, semi, box, pairs, lam, minv, ref, skin, model, eps, vel, st, maxsteps,
-            ftol, ftol_rel, vstop, dtmax, F):
+            ftol, ftol_rel, vstop, dtmax, F, prm):
         """FIRE steps until a stopping rule or a needed rebuild.
 
         st (float array): [dt, alpha, npos, steps_done]; updated in place.
@@ -213,10 +260,6 @@ def _make_fire(d, dr):
         """
         N = pos.shape[0]
         Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = workspace(N)
-        dt = st[0]
-        alpha = st[1]
-        npos = int(st[2])
-        steps = int(st[3])
         half2 = (0.5 * skin) ** 2
         status = MAXSTEPS
         E = 0.0
@@ -225,7 +268,7 @@ def _make_fire(d, dr):
         while True:
             frames(mu, semi, Q, dQ)
             E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V,
-                                 wf)
+                                 wf, 0, pairs.shape[0])
             res = max_residual(F, semi)
             fmean = fsum / nc if nc > 0 else 0.0
             if res <= max(ftol, ftol_rel * fmean):
@@ -234,48 +277,13 @@ def _make_fire(d, dr):
             if E / N <= vstop:
                 status = UNJAMMED
                 break
-            if steps >= maxsteps:
+            if st[3] >= maxsteps:
                 status = MAXSTEPS
                 break
-            # FIRE
-            P = 0.0
-            for k in range(N):
-                for m in range(df):
-                    P += F[k, m] * vel[k, m]
-            if P > 0.0:
-                npos += 1
-                if npos > N_MIN:
-                    dt = min(dt * F_INC, dtmax)
-                    alpha *= F_ALPHA
-            else:
-                npos = 0
-                dt = dt * F_DEC
-                alpha = ALPHA0
-                move(pos, mu, vel, -0.5 * dt, e1, e2, wbuf, om, ax)   # FIRE 2.0: undo half a step
-                for k in range(N):
-                    for m in range(df):
-                        vel[k, m] = 0.0
-            vn = 0.0
-            fn = 0.0
-            for k in range(N):
-                for m in range(df):
-                    vel[k, m] += dt * F[k, m] * minv[k, m]
-                    vn += vel[k, m] ** 2 / minv[k, m]
-                    fn += F[k, m] ** 2 * minv[k, m]
-            if fn > 0.0:
-                c = alpha * np.sqrt(vn / fn)
-                for k in range(N):
-                    for m in range(df):
-                        vel[k, m] = (1.0 - alpha) * vel[k, m] + c * F[k, m] * minv[k, m]
-            move(pos, mu, vel, dt, e1, e2, wbuf, om, ax)
-            steps += 1
+            fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
             if moved_far(pos, ref, box, half2):     # the Verlet list must be rebuilt
                 status = REBUILD
                 break
-        st[0] = dt
-        st[1] = alpha
-        st[2] = npos
-        st[3] = steps
         return status, E, res, nc
 
     @njit(cache=True)
@@ -289,7 +297,8 @@ def _make_fire(d, dr):
         steps = int(st[3])
         half2 = (0.5 * skin) ** 2
         frames(mu, semi, Q, dQ)
-        E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf)
+        E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf,
+                             0, pairs.shape[0])
         status = MAXSTEPS
         damp = 1.0 / (1.0 + 0.5 * dt * gamma)
         while steps < maxsteps:
@@ -299,7 +308,7 @@ def _make_fire(d, dr):
             move(pos, mu, vel, dt, e1, e2, wbuf, om, ax)
             frames(mu, semi, Q, dQ)
             E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V,
-                                 wf)
+                                 wf, 0, pairs.shape[0])
             K = 0.0
             for k in range(N):
                 for m in range(df):
@@ -316,13 +325,16 @@ def _make_fire(d, dr):
         st[3] = steps
         return status, E, res, nc
 
-    return run, run_md
+    parts = dict(frames=frames, forces=forces, fire_step=fire_step, max_residual=max_residual,
+                 moved_far=moved_far, workspace=workspace)
+    return run, run_md, parts
 
 
 _FIRE = {}
 _MD = {}
-_FIRE[2], _MD[2] = _make_fire(2, 1)
-_FIRE[3], _MD[3] = _make_fire(3, 2)
+_PARTS = {}
+_FIRE[2], _MD[2], _PARTS[2] = _make_fire(2, 1)
+_FIRE[3], _MD[3], _PARTS[3] = _make_fire(3, 2)
 
 
 @dataclass
@@ -345,13 +357,33 @@ def inverse_masses(mass, inertia, dim):
     return minv
 
 
+#: default dt_max of FIRE in units of the stiffest contact's time 2 B_min sqrt(m_min / eps).
+#: 0.1 was the first choice; a scan on 2D N = 1e3 / 1e4 random overlapping starts at phi = 0.92
+#: (to 1e-4 of the mean contact force) took 25,433 / 37,231 steps at 0.1 and 3,520 / 15,577
+#: at 0.4 (0.2: 11,077, 0.5: 2,635, 0.6: 3,917, 0.8: 19,699, 1.0: 71,224 at N = 1e3);
+#: above about 0.6 the integration is near its stability limit and FIRE keeps restarting.
+DT_MAX = 0.4
+
+
+def _split(P, size, rank):
+    q, r = divmod(P, size)
+    lo = rank * q + min(rank, r)
+    return lo, lo + q + (1 if rank < r else 0)
+
+
 def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vstop=-1.0,
-                  maxsteps=1_000_000, dtmax=None, dt0=None):
+                  maxsteps=1_000_000, dtmax=None, dt0=None, comm=None, params=None):
     """Minimise the energy of a :class:`~ellipslepc.potential.System` in place with FIRE.
 
     ftol: absolute residual target; ftol_rel: relative to the mean contact force; vstop: stop
-    when V/N <= vstop.  dtmax defaults to 0.1 * 2 B_min * sqrt(m_min / eps), a tenth of the
-    period of the stiffest contact.
+    when V/N <= vstop.  dtmax defaults to DT_MAX * 2 B_min * sqrt(m_min / eps) (DT_MAX = 0.4:
+    0.4 / sqrt(k_max), k_max = eps / (2 B_min)^2 the stiffest contact).
+    params: FIRE's (N_min, f_inc, f_dec, alpha0, f_alpha), default Bitzek et al.'s.
+    comm: an mpi4py communicator with more than one rank: every rank holds the whole
+      configuration, evaluates the pair forces of its share of the candidate pairs (contiguous
+      blocks of the pair list), and the forces are summed with an Allreduce each step; the
+      integration is replicated, so every rank keeps the same configuration.  Call
+      collectively with the same system on every rank.
     """
     t0 = time.perf_counter()
     N, dim = system.N, system.dim
@@ -362,27 +394,80 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
         inertia = default_inertia(mass, system.semi_axes, dim)
     minv = inverse_masses(mass, inertia, dim)
     if dtmax is None:
-        dtmax = 0.1 * 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
-    st = np.array([dtmax / 10.0 if dt0 is None else dt0, ALPHA0, 0.0, 0.0])
+        dtmax = DT_MAX * 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
+    prm = np.array((N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA) if params is None else params,
+                   dtype=float)
+    st = np.array([dtmax / 10.0 if dt0 is None else dt0, prm[3], 0.0, 0.0])
     vel = np.zeros((N, system.d_f))
     F = np.empty((N, system.d_f))
     pos = system.position.copy()
     mu = system.orientation.copy()
-    run = _FIRE[dim]
     builds0 = system.n_builds
-    while True:
-        status, E, res, nc = run(pos, mu, system.semi_axes, system.box, system.pairs, system.lam,
-                                 minv, system.verlet.position_at_build, system.skin, system.model,
-                                 system.eps, vel, st, int(maxsteps), float(ftol), float(ftol_rel),
-                                 float(vstop), float(dtmax), F)
-        system.set_configuration(pos % system.box, mu)
-        pos = system.position.copy()
-        mu = system.orientation.copy()
-        if status != REBUILD:
-            break
+    if comm is not None and comm.Get_size() > 1:
+        status, E, res, nc = _fire_mpi(system, pos, mu, minv, vel, st, int(maxsteps),
+                                       float(ftol), float(ftol_rel), float(vstop),
+                                       float(dtmax), F, prm, comm)
+    else:
+        run = _FIRE[dim]
+        while True:
+            status, E, res, nc = run(pos, mu, system.semi_axes, system.box, system.pairs,
+                                     system.lam, minv, system.verlet.position_at_build,
+                                     system.skin, system.model, system.eps, vel, st,
+                                     int(maxsteps), float(ftol), float(ftol_rel), float(vstop),
+                                     float(dtmax), F, prm)
+            system.set_configuration(pos % system.box, mu)
+            pos = system.position.copy()
+            mu = system.orientation.copy()
+            if status != REBUILD:
+                break
     conv = status == CONVERGED or (status == UNJAMMED and vstop >= 0)
     return MinResult(STATUS[status], conv, int(st[3]), float(E), float(res), int(nc),
                      system.n_builds - builds0, time.perf_counter() - t0)
+
+
+def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, dtmax, F, prm,
+              comm):
+    """FIRE with the pair forces split over the ranks of `comm` (see fire_minimize)."""
+    from mpi4py import MPI
+    P_ = _PARTS[system.dim]
+    frames, forces, step = P_["frames"], P_["forces"], P_["fire_step"]
+    N = system.N
+    Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = P_["workspace"](N)
+    size, rank = comm.Get_size(), comm.Get_rank()
+    semi, box = system.semi_axes, system.box
+    half2 = (0.5 * system.skin) ** 2
+    red = np.empty(3)
+    status = MAXSTEPS
+    E = res = 0.0
+    nc = 0
+    k0, k1 = _split(len(system.pairs), size, rank)
+    while True:
+        frames(mu, semi, Q, dQ)
+        e, n_c, fsum = forces(pos, box, Q, dQ, d2Q, system.pairs, system.lam, system.model,
+                              system.eps, F, grad, h, W, V, wf, k0, k1)
+        comm.Allreduce(MPI.IN_PLACE, F, op=MPI.SUM)
+        red[:] = (e, n_c, fsum)
+        comm.Allreduce(MPI.IN_PLACE, red, op=MPI.SUM)
+        E, nc, fsum = float(red[0]), int(round(red[1])), float(red[2])
+        res = P_["max_residual"](F, semi)
+        fmean = fsum / nc if nc > 0 else 0.0
+        if res <= max(ftol, ftol_rel * fmean):
+            status = CONVERGED
+            break
+        if E / N <= vstop:
+            status = UNJAMMED
+            break
+        if st[3] >= maxsteps:
+            status = MAXSTEPS
+            break
+        step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
+        if P_["moved_far"](pos, system.verlet.position_at_build, box, half2):
+            system.set_configuration(pos % box, mu)     # identical on every rank
+            pos = system.position.copy()
+            mu = system.orientation.copy()
+            k0, k1 = _split(len(system.pairs), size, rank)
+    system.set_configuration(pos % box, mu)
+    return status, E, res, nc
 
 
 def force_residual(force, semi_axes, dim):
@@ -444,7 +529,7 @@ def apply_displacement(system, u):
                              geo.rotate_orientation(system.orientation, u[:, d:]))
 
 
-def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40):
+def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, vstop=-1.0):
     """Newton with the exact Hessian M and a backtracking line search, re-anchored each step.
 
     Each iteration solves (M + mu I) du = F at the current configuration (so the 3D exp-map
@@ -454,8 +539,8 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40):
     energy satisfies Armijo's condition while the predicted decrease is above the round-off of V,
     and when ||F|| falls below that (near onset, energy decreases approach round-off).  Near onset the quartic directions are soft and
     Newton converges only linearly along them: the line search keeps it safe.
-    Stops at residual <= ftol, when no step is accepted (the round-off floor), or
-    after maxit.
+    Stops at residual <= ftol, when no step is accepted (the round-off floor), when
+    V/N <= vstop (vstop >= 0: the protocol's "unjammed"), or after maxit.
     Returns (residual max_i max(|F_i|, |T_i|/B_i), iterations).
     """
     import scipy.sparse as sp
@@ -467,7 +552,7 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40):
     for it in range(1, maxit + 1):
         F = fr.force.reshape(-1)
         gnorm = float(np.linalg.norm(F))
-        if res <= ftol or gnorm == 0.0:
+        if res <= ftol or gnorm == 0.0 or (vstop >= 0 and fr.energy / system.N <= vstop):
             break
         M = assemble(system, which=("M",))["M"].tocsc()
         scale = max(float(np.abs(M.diagonal()).max()), 1e-300)
@@ -504,3 +589,4 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40):
             break
     res, fr = residual(system)
     return res, it
+

@@ -60,15 +60,20 @@ def run_sweep(out, seeds, N, dim, alpha, dphis, comm=None, quiet=False, **jam_kw
     if comm is not None:
         comm.Barrier()
     failed = []
-    for seed in seeds[rank::size]:
+    # one seed on several ranks: they all work on that packing (pair forces split over them)
+    shared = comm is not None and size > 1 and len(seeds) == 1
+    mine = seeds if shared else seeds[rank::size]
+    for seed in mine:
         shard = os.path.join(parts, f"seed{seed}.h5")
         if os.path.exists(shard):
-            if not quiet:
+            if not quiet and (rank == 0 or not shared):
                 print(f"[rank {rank}] seed {seed}: done already ({shard})", file=sys.stderr)
             continue
+        talk = not quiet and (rank == 0 or not shared)
         try:
             res = jam(N, dim, alpha, dphis=dphis, seed=seed,
-                      progress=None if quiet else _progress(rank, seed), **jam_kw)
+                      progress=_progress(rank, seed) if talk else None,
+                      comm=comm if shared else None, **jam_kw)
         except RuntimeError as e:
             failed.append((seed, str(e)))
             print(f"[rank {rank}] seed {seed}: FAILED: {e}", file=sys.stderr, flush=True)
@@ -81,14 +86,17 @@ def run_sweep(out, seeds, N, dim, alpha, dphis, comm=None, quiet=False, **jam_kw
             print(f"[rank {rank}] seed {seed}: NOT CONVERGED at dphi {bad}; not stored",
                   file=sys.stderr, flush=True)
             continue
-        write_packings(shard, {group_name(alpha, seed, d): pk for d, pk in res.packings.items()},
-                       overwrite=True)
-        if not quiet:
+        if rank == 0 or not shared:
+            write_packings(shard, {group_name(alpha, seed, d): pk
+                                   for d, pk in res.packings.items()}, overwrite=True)
+        if talk:
             print(f"[rank {rank}] seed {seed}: phi_J = {res.onset.phi_J:.10f}, "
                   f"{len(res.packings)} packings, {res.wall_time:.1f} s", file=sys.stderr,
                   flush=True)
     if comm is not None:
-        failed = sum(comm.allgather(failed), [])
+        comm.Barrier()
+        lists = comm.allgather(failed)
+        failed = lists[0] if shared else sum(lists, [])     # shared: every rank has the same
     n = 0
     if rank == 0:
         shards = [os.path.join(parts, f"seed{s}.h5") for s in seeds]

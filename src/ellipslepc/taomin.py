@@ -36,8 +36,10 @@ defaults); ``-tao_max_it`` is the total iteration budget over all rounds and rep
 
 Under MPI every rank holds the whole configuration (the same System on every rank); the TAO
 vectors and the Hessian are distributed by particles (:func:`ellipslepc.assembly.particle_rows`),
-the solution is gathered to every rank with a scatter-to-all at each evaluation, every rank
-evaluates the forces, and each assembles its own rows of M.
+the solution is gathered to every rank with a scatter-to-all at each evaluation, each rank
+evaluates the pair forces of its block of the candidate-pair list and the energies, forces and
+s values are summed with an Allreduce (:func:`split_forces`), and each rank assembles its own
+rows of M.
 """
 from __future__ import annotations
 
@@ -105,6 +107,40 @@ def _reason_names(PETSc):
     return names
 
 
+def split_forces(system, mpicomm):
+    """system.forces() with the pair kernel split over the ranks of `mpicomm` (mpi4py).
+
+    Rank r evaluates the r-th contiguous block of the candidate-pair list, accumulates the
+    energy, forces and virial of its pairs, and the parts are summed with Allreduce (the s of
+    all pairs too), so every rank returns the same complete ForceResult.  Every rank must hold
+    the same configuration.  Each rank's warm-start lambdas are updated for its own pairs only.
+    """
+    from mpi4py import MPI
+    from . import potential as pot
+    from .minimize import _split
+    size, rank = mpicomm.Get_size(), mpicomm.Get_rank()
+    P, N, df, d = len(system.pairs), system.N, system.d_f, system.dim
+    k0, k1 = _split(P, size, rank)
+    s = np.zeros(P)
+    grad = np.empty((P, 2 * df))
+    fr = system.frames
+    chunk = pot._eval_chunk_2d if d == 2 else pot._eval_chunk_3d
+    chunk(k0, k1, system.position, system.box, fr.Q, fr.dQ, fr.d2Q, system.pairs, system.lam,
+          system.model, 1, 1.0, s, grad)
+    V, f, vir = pot._accumulate(system.position, system.box, system.pairs[k0:k1], s[k0:k1],
+                                grad[k0:k1], system.eps, N, df, d)
+    buf = np.concatenate([f.reshape(-1), vir.reshape(-1), [V], s])
+    mpicomm.Allreduce(MPI.IN_PLACE, buf, op=MPI.SUM)
+    nf = N * df
+    f = buf[:nf].reshape(N, df)
+    vir = buf[nf:nf + d * d].reshape(d, d)
+    V = float(buf[nf + d * d])
+    s = buf[nf + d * d + 1:]
+    stress = vir / float(np.prod(system.box))
+    return pot.ForceResult(V, f, float(np.trace(stress)) / d, stress, s, system.pairs,
+                           system.lam.copy())
+
+
 class _Problem:
     """The chart around an anchor, with a one-point cache of the last evaluation."""
 
@@ -119,6 +155,7 @@ class _Problem:
         self.scale = S.reshape(-1)
         self.size, self.rank = comm.getSize(), comm.getRank()
         self.lo, self.hi = particle_rows(self.N, self.size, self.rank)
+        self.mpicomm = comm.tompi4py() if self.size > 1 else None
         self.shift = float(shift)
         self.n_evals = 0
         self.n_hess = 0
@@ -172,7 +209,8 @@ class _Problem:
         """(V, gradient (N*d_f,) in TAO's variables v) at v."""
         self.configure(v)
         if self._grad is None:
-            self._fr = self.system.forces()
+            self._fr = self.system.forces() if self.mpicomm is None else \
+                split_forces(self.system, self.mpicomm)
             self.n_evals += 1
             g = -self._fr.force
             if self.d == 3:
