@@ -266,33 +266,16 @@ def _file_args(cmd, path, out, fx):
         return ["quartic", path, "--modes-file", fx.modes, "--out", out, "--quiet",
                 "--modes", "3", "--deltas", "1e-4", "--network", "fixed"], [out]
     if cmd == "export":
-        return ["export", path], []
+        return ["export", path, "--out", out + ".xyz"], [out + ".xyz"]
     raise KeyError(cmd)
 
 
 # Known problems in modules this suite does not own (listed in docs/robustness.md): the case
 # is still run and counted; it is reported as "pinned" instead of failing the suite.
-KNOWN = {
-    ("info", "HDF5 without packings"):
-        "cli.cmd_info prints an empty table and exits 0 (should refuse: 'holds no packings')",
-    ("relax", "HDF5 without packings"):
-        "cli.cmd_relax writes an empty file and exits 0 (should refuse: 'holds no packings')",
-    ("pack", "--seeds abc"):
-        "sweep.parse_seeds: int() error does not name --seeds",
-    ("pack", "--seed -1"):
-        "cli.cmd_pack: numpy's 'expected non-negative integer' does not name --seed",
-    ("pack", "--ktol 0"): "cli.cmd_pack does not check --ktol > 0 (used by --minimizer md)",
-    ("pack", "--ktol -1"): "cli.cmd_pack does not check --ktol > 0 (used by --minimizer md)",
-    ("relax", "--ktol -1"): "cli.cmd_relax does not check --ktol > 0",
-}
+KNOWN = {}
 
 
 def known(cmd, name):
-    if name == "two particles at the same centre" and cmd != "export":
-        return ("potential.py: coincident centres -> numba ZeroDivisionError (now 'internal "
-                "error', status 1); system_from_packing should refuse them with a ValueError")
-    if cmd == "export":
-        return "cmd_export is a placeholder: run() returns 0 without reading the file"
     return KNOWN.get((cmd, name))
 
 
@@ -611,7 +594,12 @@ def judge(case: Case, r: Result):
         return False, "traceback"
     if "internal error" in lines[0]:
         return False, "internal error (an exception main() did not expect: a bug)"
-    if case.needle and case.needle.lower() not in lines[0].lower():
+    needles = [case.needle] if case.needle else []
+    if needles and case.cmd == "quartic" and case.input is not None:
+        # a changed packing no longer matches the modes file made for the original: the digest
+        # check may name that first, which is as precise
+        needles.append("another packing")
+    if needles and not any(n.lower() in lines[0].lower() for n in needles):
         return False, f"message does not name {case.needle!r}"
     left = [p for p in case.outputs if os.path.exists(p) and not os.path.isdir(p)
             or p.endswith(".parts") and os.path.exists(p)]
@@ -658,7 +646,9 @@ def test_bad_input_matrix(fx):
 
 def test_pinned_problems_still_present(fx):
     """Each KNOWN problem is pinned: this fails (XPASS-like) once it is fixed, so the entry is removed."""
-    cases = [c for c in bad_input_cases(fx) if c.xfail and c.cmd != "export"]
+    cases = [c for c in bad_input_cases(fx) if c.xfail]
+    if not cases:
+        pytest.skip("nothing pinned: KNOWN is empty")
     rows = run_matrix(fx, cases)
     still = [c.name for c, r, ok, why in rows if not ok]
     if len(still) < len(rows):
@@ -726,10 +716,7 @@ def run_full_disk(fx):
     return rows
 
 
-FULL_DISK_KNOWN = {
-    "matrix": "cli.cmd_matrix writes OUT.npz.tmp-<pid> with sp.save_npz and does not remove it on "
-              "an error (EFBIG): the temporary file is left and zipfile prints a traceback at exit",
-}
+FULL_DISK_KNOWN = {}
 
 
 def test_full_disk_is_one_line_exit_1_nothing_left(fx):
@@ -807,8 +794,13 @@ def test_sigterm_during_modes_leaves_no_partial_file(fx, tmp_path):
     _wait_for(lambda: p.poll() is not None, 1.0)
     p.send_signal(signal.SIGTERM)
     so, se = p.communicate(timeout=120)
-    assert p.returncode in (0, 143), se
+    # 143: our handler ran; -15: the signal came before main() installed it (start-up) or after
+    # main() returned and restored the default (shutdown): then the file is absent or complete
+    assert p.returncode in (0, 143, -signal.SIGTERM), se
     assert not _clean(str(tmp_path))
+    if p.returncode == -signal.SIGTERM and os.path.exists(out):
+        from ellipslepc import spectra
+        assert list(spectra.read_modes(out)) == ["/a", "/b"]
     if p.returncode == 143:
         assert not os.path.exists(out)
         assert len(se.strip().splitlines()) == 1 and "terminated" in se and "Traceback" not in se

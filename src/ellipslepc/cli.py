@@ -16,6 +16,8 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
+import signal
 import sys
 
 import numpy as np
@@ -135,8 +137,9 @@ def build_parser():
     rl.add_argument("--out", required=True)
     rl.add_argument("--minimizer", choices=("auto", "fire", "cg", "newton", "md"), default="auto")
     rl.add_argument("--ktol", type=_finite("--ktol"), default=1e-20)
-    rl.add_argument("--ftol", type=_finite("--ftol"), default=1e-12,
-                    help="target of max_i max(|F_i|, |T_i|/B_i), absolute, in the file's units")
+    rl.add_argument("--ftol", type=_finite("--ftol"), default=None,
+                    help="target of max_i max(|F_i|, |T_i|/B_i), absolute, in the file's units "
+                         "(default: 1e-12 or 10x the round-off floor, whichever is larger)")
     rl.add_argument("--contact", choices=("pw", "gb"), default=None)
     rl.add_argument("--force", action="store_true")
 
@@ -163,6 +166,10 @@ def build_parser():
 # input.  Register it here by name.
 EXTRA_COMMANDS = {
     "modes": "cmd_modes",
+    "study": "cmd_study",
+    "figures": "cmd_figures",
+    "export": "cmd_export",
+    "quartic": "cmd_quartic",
 }
 
 
@@ -203,6 +210,10 @@ def cmd_pack(a):
             raise UsageError(f"ellipslepc pack: --dphi must be in (0, 0.5), got {d:g}")
     if not a.vtol > 0:
         raise UsageError("ellipslepc pack: --vtol must be positive")
+    if not a.ktol > 0:
+        raise UsageError("ellipslepc pack: --ktol must be positive")
+    if a.seed < 0:
+        raise UsageError(f"ellipslepc pack: --seed must be >= 0, got {a.seed}")
     seeds = parse_seeds(a.seeds) if a.seeds is not None else [a.seed]
     resuming = os.path.isdir(a.out + ".parts")
     comm = _mpi_comm()
@@ -252,25 +263,46 @@ def cmd_relax(a):
     from .jamming import relax, to_packing
     from .potential import system_from_packing
     _check_output(a.out, a.force)
-    if not a.ftol > 0:
+    if a.ftol is not None and not a.ftol > 0:
         raise UsageError("ellipslepc relax: --ftol must be positive")
+    if not a.ktol > 0:
+        raise UsageError("ellipslepc relax: --ktol must be positive")
+    from .jamming import SKIN, _floor
     packs = read_packings(a.file)
+    if not packs:
+        raise UsageError(f"ellipslepc relax: {a.file} holds no packings")
+    # under mpirun all ranks work on each packing in turn (forces split over them); rank 0 writes
+    comm = _mpi_comm()
+    rank = 0 if comm is None else comm.Get_rank()
     out, failed = {}, []
     for g, pk in packs.items():
-        system = system_from_packing(pk, model=a.contact)
-        r = relax(system, pk.mass, pk.inertia, ftol=a.ftol, minimizer=a.minimizer, ktol=a.ktol)
-        if not r.residual <= a.ftol:
-            failed.append(f"{g}: residual {r.residual:.3e} > ftol {a.ftol:.1e} ({r.status})")
+        system = system_from_packing(pk, model=a.contact,
+                                     skin=SKIN * float(pk.semi_axes[:, 1].min()))
+        # default target: 1e-12, or 10x the double-precision floor where that is larger (large
+        # N: the floor scale k_max * ulp(L) is 3.7e-12 for 2D N = 1e4 in the unit box, and
+        # Newton ended at 3.6e-12 there); an explicit --ftol is taken as it is
+        tol = a.ftol if a.ftol is not None else max(1e-12, 10.0 * _floor(system))
+        r = relax(system, pk.mass, pk.inertia, ftol=min(tol, 1e-12), minimizer=a.minimizer,
+                  ktol=a.ktol, comm=comm)
+        if not r.residual <= tol:
+            failed.append(f"{g}: residual {r.residual:.3e} > ftol {tol:.1e} ({r.status})")
             continue
         out[g] = to_packing(system, pk.mass, pk.inertia, pk.phi_J, pk.dphi, pk.seed,
-                            dict(pk.extra_attrs, relaxed_by=a.minimizer, ftol=a.ftol))
-        print(f"{g}: V/N = {r.energy / pk.N:.4e}, residual {r.residual:.3e}, {r.steps} FIRE steps")
+                            dict(pk.extra_attrs, relaxed_by=a.minimizer, ftol=tol))
+        if rank == 0:
+            print(f"{g}: V/N = {r.energy / pk.N:.4e}, residual {r.residual:.3e} "
+                  f"(relative {out[g].extra_attrs['residual']:.2e}), {r.steps} steps, "
+                  f"{r.wall_time:.1f} s")
     if failed:
-        print("ellipslepc relax: did not converge, nothing written: " + "; ".join(failed),
-              file=sys.stderr)
+        if rank == 0:
+            print("ellipslepc relax: did not converge, nothing written: " + "; ".join(failed),
+                  file=sys.stderr)
         return 1
-    write_packings(a.out, out, overwrite=a.force)
-    print(f"wrote {a.out}: {len(out)} packing(s)")
+    if rank == 0:
+        write_packings(a.out, out, overwrite=a.force)
+        print(f"wrote {a.out}: {len(out)} packing(s)")
+    if comm is not None:
+        comm.Barrier()
     return 0
 
 
@@ -278,6 +310,8 @@ def cmd_info(a):
     from .io import read_packings
     from .potential import system_from_packing
     packs = read_packings(a.file)
+    if not packs:
+        raise UsageError(f"ellipslepc info: {a.file} holds no packings")
     print(f"{'group':<28} {'dim':>3} {'N':>7} {'alpha':>7} {'phi':>9} {'V/N':>11} {'N_c':>7} "
           f"{'max|f|':>10} {'P':>10}")
     for g, pk in packs.items():
@@ -306,9 +340,14 @@ def cmd_matrix(a, petsc_args):
         import scipy.sparse as sp
         A = assemble(system, which=(a.which,), mass=pk.mass, inertia=pk.inertia,
                      mass_weighted=a.mass_weighted)[a.which]
-        with open(tmp, "wb") as fh:
-            sp.save_npz(fh, A)
-        os.replace(tmp, out)
+        import io as _io
+        from .io import _temporary
+        buf = _io.BytesIO()               # the zip is built in memory: a failed write (disk full)
+        sp.save_npz(buf, A)               # then leaves no half-closed ZipFile behind
+        with _temporary(out) as tmp:      # removed again if the write fails
+            with open(tmp, "wb") as fh:
+                fh.write(buf.getbuffer())
+            os.replace(tmp, out)
     else:
         from .parallel import init
         PETSc = init(["ellipslepc"] + petsc_args)
@@ -342,8 +381,75 @@ def cmd_default(petsc_args):
     return default_scene(petsc_args)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (or SIGHUP) received: unwinds like Ctrl-C so temporary files are removed."""
+
+
+def _one_line(msg):
+    """Error text on one line (h5py and PETSc messages may hold newlines)."""
+    return " ".join(str(msg).split())
+
+
+def _mpi_world():
+    """(rank, size) of MPI.COMM_WORLD if MPI is running (never initialises MPI itself)."""
+    mod = sys.modules.get("mpi4py.MPI")
+    if mod is None:
+        return 0, 1
+    try:
+        if not mod.Is_initialized() or mod.Is_finalized():
+            return 0, 1
+        return mod.COMM_WORLD.Get_rank(), mod.COMM_WORLD.Get_size()
+    except Exception:  # pragma: no cover
+        return 0, 1
+
+
+def _fail(msg, status):
+    """Print one line and return ``status``; with several MPI ranks, end the whole job:
+    the other ranks may be waiting for this one in a collective call and would hang."""
+    rank, size = _mpi_world()
+    prefix = f"[rank {rank}] " if size > 1 and rank != 0 else ""
+    try:
+        print(prefix + _one_line(msg), file=sys.stderr, flush=True)
+    except Exception:  # pragma: no cover - stderr gone
+        pass
+    if size > 1:
+        from mpi4py import MPI
+        MPI.COMM_WORLD.Abort(status)
+    return status
+
+
+def _install_signals():
+    """SIGXFSZ (file size limit, `ulimit -f`) ignored: writes then fail with EFBIG (OSError),
+    reported as one line with the temporary file removed.  SIGTERM/SIGHUP raise Terminated so
+    that the atomic writers remove their temporary files.  Returns the old handlers."""
+    old = {}
+
+    def term(signum, frame):
+        raise Terminated(signal.Signals(signum).name)
+    try:
+        for sig, handler in ((getattr(signal, "SIGXFSZ", None), signal.SIG_IGN),
+                             (signal.SIGTERM, term), (getattr(signal, "SIGHUP", None), term)):
+            if sig is not None:
+                old[sig] = signal.signal(sig, handler)
+    except ValueError:  # not the main thread: leave the handlers alone
+        pass
+    return old
+
+
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
+    old = _install_signals()
+    try:
+        return _main(argv)
+    finally:
+        for sig, handler in old.items():
+            try:
+                signal.signal(sig, handler)
+            except (ValueError, TypeError):  # pragma: no cover
+                pass
+
+
+def _main(argv):
     ours, petsc_args = split_petsc_args(argv)
     try:
         a = build_parser().parse_args(ours)
@@ -363,17 +469,28 @@ def main(argv=None):
             return _extra_commands()[a.command].run(a, petsc_args)
         raise UsageError(f"ellipslepc: unknown command {a.command}")
     except UsageError as e:
-        print(str(e), file=sys.stderr)
-        return 2
+        return _fail(str(e), 2)
     except FileExistsError as e:
-        print(f"ellipslepc: {e}", file=sys.stderr)
-        return 2
+        return _fail(f"ellipslepc: {e}", 2)
     except ValueError as e:  # validation errors name their field; PackingFormatError is one
-        print(f"ellipslepc: {e}", file=sys.stderr)
-        return 2
-    except MemoryError:
-        print("ellipslepc: out of memory", file=sys.stderr)
-        return 1
+        return _fail(f"ellipslepc: {e}", 2)
+    except MemoryError as e:
+        return _fail(f"ellipslepc: out of memory{': ' + str(e) if str(e) else ''}", 1)
+    except OSError as e:  # writing: disk full, file too large (ulimit -f), read-only, I/O error
+        what = os.strerror(e.errno) if e.errno else type(e).__name__
+        name = getattr(e, "filename", None)
+        name = f" {re.sub(r'[.]tmp-[0-9]+$', '', str(name))}" if name else ""
+        text = str(e) if not name else f"{what}:{name}"
+        return _fail(f"ellipslepc: cannot write or read a file: {text}", 1)
+    except Terminated as e:
+        return _fail(f"ellipslepc: terminated ({e}); finished results are kept, rerun to resume",
+                     143)
     except KeyboardInterrupt:
-        print("ellipslepc: interrupted", file=sys.stderr)
-        return 130
+        return _fail("ellipslepc: interrupted", 130)
+    except RecursionError as e:
+        return _fail(f"ellipslepc: internal error: {e}", 1)
+    except Exception as e:  # a bug: one line for the user, the traceback with ELLIPSLEPC_DEBUG=1
+        if os.environ.get("ELLIPSLEPC_DEBUG"):
+            raise
+        return _fail(f"ellipslepc: internal error ({type(e).__name__}: {e}); "
+                     "rerun with ELLIPSLEPC_DEBUG=1 for the traceback", 1)

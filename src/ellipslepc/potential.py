@@ -186,7 +186,19 @@ class System:
 
 
 def system_from_packing(packing, model=None, **kw) -> System:
-    """A :class:`System` for a :class:`ellipslepc.packing.Packing`."""
+    """A :class:`System` for a :class:`ellipslepc.packing.Packing`.
+
+    Two particles on one centre have no contact normal (the contact function is undefined):
+    refused with a ValueError naming them."""
     model = packing.contact_model if model is None else model
+    pos = np.asarray(packing.position, dtype=float)
+    if len(pos) > 1:
+        order = np.lexsort(pos.T[::-1])
+        same = np.all(pos[order[1:]] == pos[order[:-1]], axis=1)
+        if same.any():
+            k = int(np.argmax(same))
+            i, j = sorted((int(order[k]), int(order[k + 1])))
+            raise ValueError(f"position: particles {i} and {j} have the same centre "
+                             "(the contact function is undefined there)")
     return System(packing.position, packing.orientation, packing.semi_axes, packing.box,
                   model=model, **kw)

@@ -26,15 +26,22 @@ def parse_seeds(text):
         part = part.strip()
         if not part:
             continue
-        if "-" in part:
-            a, b = (int(x) for x in part.split("-", 1))
-            if b < a:
-                raise ValueError(f"--seeds: empty range {part!r}")
-            out.update(range(a, b + 1))
-        else:
-            out.add(int(part))
+        try:
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                if b < a:
+                    raise ValueError(f"--seeds: empty range {part!r}")
+                out.update(range(a, b + 1))
+            else:
+                out.add(int(part))
+        except ValueError as e:
+            if str(e).startswith("--seeds"):
+                raise
+            raise ValueError(f"--seeds: expected seeds like 1-16 or 1,3,5, got {part!r}") from None
     if not out:
         raise ValueError("--seeds: no seed given")
+    if min(out) < 0:
+        raise ValueError(f"--seeds: seeds must be >= 0, got {min(out)}")
     return sorted(out)
 
 
