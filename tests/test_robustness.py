@@ -287,6 +287,8 @@ def bad_input_cases(fx) -> List[Case]:
         for cmd in FILE_COMMANDS:
             if rc == 0 and cmd not in ("info", "matrix"):
                 continue   # accepted inputs: a cheap command is enough
+            if cmd == "export" and problem == "two particles at the same centre":
+                continue   # export draws particles, it evaluates no contact: valid input there
             path = os.path.join(d, f"in{k:03d}_{cmd}.h5")
             out = os.path.join(d, f"out{k:03d}_{cmd}.h5")
             args, outs = _file_args(cmd, path, out, fx)
@@ -957,7 +959,7 @@ def test_numba_cache_and_threads_change_nothing(fx, tmp_path):
         if cache:
             e["NUMBA_CACHE_DIR"] = cache
         r, m = str(tmp_path / f"r{k}.h5"), str(tmp_path / f"m{k}.h5")
-        for args in (["relax", raw, "--out", r, "--minimizer", "fire", "--ftol", "1e-11"],
+        for args in (["relax", raw, "--out", r, "--minimizer", "auto", "--ftol", "1e-11"],
                      ["modes", r, "--out", m, "--quiet"]):
             p = subprocess.run([PY, "-m", "ellipslepc", *args], env=e, capture_output=True,
                                text=True, timeout=900)

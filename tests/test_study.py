@@ -1,0 +1,201 @@
+"""Studies (issue 6): configuration checks, the runner (resumable, MPI), figures, report, export."""
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, mpi_env
+
+from ellipslepc import study
+from ellipslepc.cli import main
+from ellipslepc.figures import FIGURES, fit_loglog
+
+MPIRUN = shutil.which("mpirun")
+
+TINY = """
+name = "tiny"
+[study]
+dims = [2]
+N = [16]
+alpha = [1.05, 2.0]
+dphi = [1e-5]
+samples = 1
+quartic = false
+"""
+
+
+def _cfg(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+# ------------------------------------------------------------------------------- bad input
+
+@pytest.mark.parametrize("text, msg", [
+    ("name = 'x'\n[study\n", "invalid TOML"),
+    (TINY + "\nbogus = 1\n", "unknown key"),
+    (TINY.replace("samples = 1", "samples = 1\nfoo = 2"), "unknown key foo"),
+    (TINY.replace("dims = [2]", "dims = [4]"), "must be 2 or 3"),
+    (TINY.replace("alpha = [1.05, 2.0]", "alpha = [0.5]"), "alpha"),
+    (TINY.replace("dphi = [1e-5]", "dphi = [0.7]"), "dphi"),
+    (TINY.replace("samples = 1", "samples = 0"), "samples"),
+    (TINY.replace("N = [16]", "N = ['a']"), "must be a number"),
+    (TINY + "\n[spectra]\nsolver = 'magic'\n", "solver"),
+    (TINY + "\n[[series]]\nname = 'b'\nvariants = [{contact = 'xx'}]\n", "contact"),
+    (TINY.replace("N = [16]", "N = [4]").replace("alpha = [1.05, 2.0]", "alpha = [4.0]"),
+     "too small"),
+    ("name = 'x'\n", "[study] table"),
+])
+def test_bad_config_one_line_exit_2_nothing_written(tmp_path, capsys, text, msg):
+    cfg = _cfg(tmp_path, text)
+    out = tmp_path / "r.h5"
+    assert main(["study", cfg, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and msg in err, err
+    assert os.listdir(tmp_path) == ["s.toml"]
+
+
+def test_missing_config_and_bad_results(tmp_path, capsys):
+    assert main(["study", str(tmp_path / "none.toml")]) == 2
+    assert "no such study file" in capsys.readouterr().err
+    bad = tmp_path / "bad.h5"
+    bad.write_text("not hdf5")
+    assert main(["figures", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not an HDF5 file" in err
+    assert main(["figures", str(tmp_path / "missing.h5")]) == 2
+    assert sorted(os.listdir(tmp_path)) == ["bad.h5"]
+
+
+def test_shipped_studies_parse():
+    for name in ("quick", "paper-2d", "paper-3d", "paper-2d-n64", "paper-3d-n64"):
+        cfg, _ = study.load_config(os.path.join(ROOT, "studies", f"{name}.toml"))
+        tasks = study.expand_tasks(cfg)
+        assert len(tasks) == len({t.name for t in tasks})
+        # seed-major: every sample-1 task comes before any sample-2 task of its series
+        firsts = [t.index for t in tasks if t.seed == cfg["series"][0]["seed0"]]
+        assert firsts == list(range(len(firsts)))
+
+
+def test_fit_loglog_recovers_exponents():
+    rng = np.random.default_rng(1)
+    x1 = 10 ** rng.uniform(-8, -2, 60)
+    x2 = 10 ** rng.uniform(-3, 0, 60)
+    y = 3.0 * x1 ** 0.5 * x2 ** -0.25 * np.exp(0.01 * rng.normal(size=60))
+    a, se, n, _ = fit_loglog(y, x1, x2)
+    assert n == 60
+    assert abs(a[0] - 0.5) < 4 * se[0] + 1e-3 and abs(a[1] + 0.25) < 4 * se[1] + 1e-3
+    assert 0 < se[0] < 0.01
+    a, se, n, _ = fit_loglog([1.0, 2.0], [1.0, 1.0])   # a constant regressor: no fit
+    assert math.isnan(a[0])
+
+
+# ------------------------------------------------------------------------------- runner
+
+def test_resume_after_stop_does_not_redo_tasks(tmp_path, capsys):
+    cfg = _cfg(tmp_path, TINY)
+    out = str(tmp_path / "r.h5")
+    assert main(["study", cfg, "--out", out, "--max-tasks", "1", "--no-figures",
+                 "--quiet"]) == 0
+    assert not os.path.exists(out)
+    shards = sorted(os.listdir(out + ".parts"))
+    assert shards == ["params.json", "task00000.h5"]
+    mtime = os.path.getmtime(os.path.join(out + ".parts", "task00000.h5"))
+    # a changed configuration is refused while the parts exist
+    other = _cfg(tmp_path, TINY.replace("dphi = [1e-5]", "dphi = [1e-4]"), "o.toml")
+    assert main(["study", other, "--out", out, "--quiet"]) == 2
+    assert "another configuration" in capsys.readouterr().err
+    # --partial merges what is done, marked partial
+    assert main(["study", cfg, "--out", out, "--partial", "--no-figures", "--quiet"]) == 0
+    res = study.read_study(out)
+    assert int(res.root["partial"]) == 1 and int(res.root["n_done"]) == 1
+    assert os.path.getmtime(os.path.join(out + ".parts", "task00000.h5")) == mtime
+    assert main(["study", cfg, "--out", out, "--no-figures", "--quiet"]) == 0
+    assert not os.path.exists(out + ".parts")
+    res = study.read_study(out)
+    assert int(res.root["partial"]) == 0 and int(res.root["n_done"]) == 2
+    assert len(res.records) == 4          # 2 alphas x (onset + 1 dphi)
+    for r in res.records:
+        assert r.attrs["dim"] == 2 and r.attrs["N"] == 16
+        assert "eigenvalues" in r.data and "dos" in r.data
+
+
+@pytest.mark.skipif(MPIRUN is None, reason="mpirun not installed")
+def test_quick_study_end_to_end_on_two_ranks(tmp_path):
+    """studies/quick.toml on 2 ranks: every figure (PNG + PDF), a report whose numbers come
+    from this run, the scaling-fit table, and an OVITO export of its packings."""
+    out = tmp_path / "quick" / "results.h5"
+    os.makedirs(out.parent)
+    p = subprocess.run([MPIRUN, "-n", "2", sys.executable, "-m", "ellipslepc", "study",
+                        os.path.join(ROOT, "studies", "quick.toml"), "--out", str(out)],
+                       env=mpi_env(), capture_output=True, text=True, timeout=900,
+                       cwd=str(tmp_path))
+    assert p.returncode == 0, p.stdout + p.stderr[-3000:]
+    assert "task 1/" in p.stderr and "V/N=" in p.stderr       # progress on stderr
+    figdir = out.parent / "figures"
+    for name in FIGURES:
+        for ext in ("png", "pdf"):
+            assert (figdir / f"{name}.{ext}").stat().st_size > 1000, name
+    report = (out.parent / "report.md").read_text()
+    res = study.read_study(str(out))
+    assert int(res.root["partial"]) == 0
+    n = len(res.records)
+    assert f"{n} packings" in report
+    assert "Not drawn" not in report
+    for name in FIGURES:
+        assert f"({os.path.relpath(figdir / (name + '.png'), out.parent)})" in report
+    # numbers in the report are this run's: phi_J of each 2D onset packing, mean over samples
+    for r in res.records:
+        if r.attrs["series"] == "main" and r.attrs["dphi"] == 0:
+            assert f"{r.attrs['phi_J']:.5f}" in report
+    nz = [bool(r.attrs["nz_rule"]) for r in res.records if r.attrs["alpha"] > 1]
+    assert f"{sum(nz)} of {len(nz)} ellipse/ellipsoid packings" in report
+    fits = re.findall(r"^\| omega_1 \(2D\) \| .* \| ([-0-9.]+) ± ([0-9.]+) \|", report, re.M)
+    assert fits, report
+    # every quartic record carries the curves and delta*
+    q = [r for r in res.records if "quartic_dV_fixed" in r.data]
+    assert q and all(np.isfinite(r.attrs["delta_star_low"]) or r.attrs["alpha"] == 1
+                     for r in q)
+    # the figures command on its own (a second report elsewhere)
+    p = subprocess.run([sys.executable, "-m", "ellipslepc", "figures", str(out), "--out",
+                        str(tmp_path / "f2"), "--report", str(tmp_path / "r2.md"), "--quiet",
+                        "--only", "fig09,fig15"],
+                       env=mpi_env(), capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "f2" / "fig09.pdf").exists() and (tmp_path / "r2.md").exists()
+    assert sorted(os.listdir(tmp_path / "f2")) == ["fig09.pdf", "fig09.png", "fig15.pdf",
+                                                   "fig15.png"]
+    assert "Scaling laws: ours vs the paper" in (tmp_path / "r2.md").read_text()
+    # export for OVITO: frames with the documented columns
+    xyz = tmp_path / "q.xyz"
+    assert main(["export", str(out), "--out", str(xyz), "--group", "main-3d", "--modes",
+                 "2"]) == 0
+    lines = xyz.read_text().splitlines()
+    N = int(lines[0])
+    assert 'pbc="T T T"' in lines[1] and "aspherical_shape:R:3:orientation:R:4" in lines[1]
+    assert "mode_1:R:3:mode_1_rot:R:3" in lines[1]
+    row = lines[2].split()
+    assert len(row) == 1 + 3 + 3 + 4 + 1 + 2 * 6
+    quat = np.array(row[7:11], dtype=float)
+    assert abs(np.linalg.norm(quat) - 1) < 1e-9
+    assert len(lines) % (N + 2) == 0
+
+
+def test_quaternion_maps_x_onto_axis():
+    from ellipslepc.export import quaternion_from_x
+    rng = np.random.default_rng(3)
+    mu = rng.normal(size=(20, 3))
+    mu /= np.linalg.norm(mu, axis=1)[:, None]
+    mu[0] = [-1, 0, 0]
+    q = quaternion_from_x(mu)
+    for (x, y, z, w), m in zip(q, mu):
+        v = np.array([x, y, z])
+        ex = np.array([1.0, 0, 0])
+        rot = ex + 2 * w * np.cross(v, ex) + 2 * np.cross(v, np.cross(v, ex))
+        assert np.allclose(rot, m, atol=1e-12)
