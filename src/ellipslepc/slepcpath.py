@@ -50,7 +50,7 @@ def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm
                   band=None):
     from . import slepcsolve as ss
     from .spectra import (NEGATIVE_REL, ModesResult, _add_dos, _common_attrs, counting,
-                          dos_edges, omega_unit)
+                          dos_edges, mode_projections, omega_unit)
     from .parallel import init
     PETSc = init()
     comm = PETSc.COMM_WORLD if comm is None else comm
@@ -102,17 +102,7 @@ def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm
         if rank == 0:
             mats = assemble(system, which=("H", "S"), mass=pk.mass, inertia=pk.inertia,
                             mass_weighted=True, contacts=(pairs, lam))
-            H, S = mats["H"], mats["S"]
-            hp = np.full(K, np.nan)
-            sp_ = np.full(K, np.nan)
-            tr = np.full(K, np.nan)
-            hp[n_triv:] = np.einsum("ij,ij->j", H @ Vf, Vf)
-            sp_[n_triv:] = np.einsum("ij,ij->j", S @ Vf, Vf)
-            tmask = np.zeros(n, dtype=bool)
-            for a in range(dim):
-                tmask[a::df] = True
-            tr[n_triv:] = (Vf[tmask] ** 2).sum(axis=0)
-            ds.update(h_projection=hp, s_projection=sp_, translational=tr, rotational=1.0 - tr)
+            ds.update(mode_projections(mats["H"], mats["S"], Vf, dim, n_triv))
         # zero modes of H: all of them (full H), and on the non-rattlers (their contacts)
         t1 = time.perf_counter()
         nzh = _h_zero_count(pk, system, (pairs, lam), comm)

@@ -17,6 +17,7 @@ are reported as exact zeros and flagged `trivial`.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Dict, Optional
@@ -291,6 +292,21 @@ def choose_solver(n, nev=None):
     return "slepc"
 
 
+def mode_projections(H, S, V, dim, n_trivial):
+    """H_i = e_i^T H e_i, S_i, T_i (Eq. 23: sum of e_i^2 over translational components) and
+    R_i = 1 - T_i for the unit columns e_i of V (n, k), as datasets aligned with `eigenvalues`
+    (the n_trivial leading entries NaN)."""
+    k = V.shape[1]
+    out = {name: np.full(n_trivial + k, np.nan)
+           for name in ("h_projection", "s_projection", "translational")}
+    out["h_projection"][n_trivial:] = np.einsum("ij,ij->j", H @ V, V)
+    out["s_projection"][n_trivial:] = np.einsum("ij,ij->j", S @ V, V)
+    df = dof_per_particle(dim)
+    out["translational"][n_trivial:] = (V.reshape(-1, df, k)[:, :dim, :] ** 2).sum(axis=(0, 1))
+    out["rotational"] = 1.0 - out["translational"]
+    return out
+
+
 def _common_attrs(packing, cnt, solver, nev, quantities):
     return dict(packing_digest=packing_digest(packing), solver=solver, dim=packing.dim,
                 N=packing.N, n_dof=packing.N * packing.d_f, n_contacts=cnt["n_contacts"],
@@ -332,16 +348,7 @@ def _analyse_dense(packing, nev, vectors, want_dos, quantities, model, bins):
         attrs["max_residual"] = float(np.abs(Md @ V - V * w).max() / nrm)
     if quantities == "all":
         H, S = mats["H"], mats["S"]
-        hp = np.full(n, np.nan)
-        sp_ = np.full(n, np.nan)
-        tr = np.full(n, np.nan)
-        hp[n_triv:] = np.einsum("ij,ij->j", (H @ Vf), Vf)
-        sp_[n_triv:] = np.einsum("ij,ij->j", (S @ Vf), Vf)
-        tmask = np.zeros(n, dtype=bool)
-        for a in range(dim):
-            tmask[a::df] = True
-        tr[n_triv:] = (Vf[tmask] ** 2).sum(axis=0)
-        ds.update(h_projection=hp, s_projection=sp_, translational=tr, rotational=1.0 - tr)
+        ds.update(mode_projections(H, S, Vf, dim, n_triv))
         wh = np.linalg.eigvalsh(H.toarray())
         ds["h_eigenvalues"] = wh
         ds["s_eigenvalues"] = np.linalg.eigvalsh(S.toarray())
@@ -375,7 +382,8 @@ def _add_dos(ds, attrs, w_nontrivial, packing, bins, n_quartic, counts=None, edg
         counts = np.searchsorted(np.sort(om), edges, side="left")
         n_modes = len(om)
         top = float(np.sort(om)[n_quartic - 1]) * 1.0000001 if n_quartic > 0 else None
-        # a low band only when it is separated from the next mode by more than one bin
+        # the band's top edge: halfway (geometrically) to the next mode when that mode is
+        # within one bin of it, so the band's bins do not take in the next band
         if top is not None and n_quartic < len(om):
             nxt = float(np.sort(om)[n_quartic])
             if nxt <= top * (edges[1] / edges[0]):
@@ -394,7 +402,6 @@ def _add_dos(ds, attrs, w_nontrivial, packing, bins, n_quartic, counts=None, edg
 
 def write_modes(path, results: Dict[str, ModesResult], packing_file=None, overwrite=False):
     """Write {group: ModesResult} as a modes file (atomic)."""
-    import os
     groups = {g: (r.datasets, {k: v for k, v in r.attrs.items() if not k.startswith("_")})
               for g, r in results.items()}
     write_results(path, FORMAT, FORMAT_VERSION, groups,
