@@ -271,12 +271,13 @@ def _is_packing(g: h5py.Group) -> bool:
     return all(isinstance(g.get(name), h5py.Dataset) for name in REQUIRED_DATASETS)
 
 
-def _find(f: h5py.File) -> List[str]:
-    """Group paths of every packing in ``f``, in file order (root first, depth first)."""
+def find_groups(f: h5py.File, predicate) -> List[str]:
+    """Paths of the groups of ``f`` for which ``predicate(group)`` holds, in file order (root
+    first, depth first)."""
     found: List[str] = []
 
     def walk(g: h5py.Group, prefix: str) -> None:
-        if _is_packing(g):
+        if predicate(g):
             found.append(prefix or "/")
         for key in g:
             child = g.get(key)
@@ -285,6 +286,11 @@ def _find(f: h5py.File) -> List[str]:
 
     walk(f, "")
     return found
+
+
+def _find(f: h5py.File) -> List[str]:
+    """Group paths of every packing in ``f``, in file order (root first, depth first)."""
+    return find_groups(f, _is_packing)
 
 
 def _text(value):

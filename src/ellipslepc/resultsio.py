@@ -20,7 +20,7 @@ import h5py
 import numpy as np
 
 from .io import (_H5_ERRORS, _commit, _h5_writer, _nbytes, _norm_group, _plain, _temporary,
-                 open_readonly)
+                 find_groups, open_readonly)
 
 __all__ = ["ResultsFormatError", "packing_digest", "write_results", "read_results",
            "list_results"]
@@ -100,16 +100,8 @@ def list_results(path, fmt: str):
     """Group paths of the result groups in ``path`` (file order)."""
     path = os.fspath(path)
     f = _open(path, fmt)
-    found = []
     try:
-        def walk(g, prefix):
-            if _plain(g.attrs.get("format")) == fmt + "-group":
-                found.append(prefix or "/")
-            for key in g:
-                child = g.get(key)
-                if isinstance(child, h5py.Group):
-                    walk(child, f"{prefix}/{key}")
-        walk(f, "")
+        found = find_groups(f, lambda g: _plain(g.attrs.get("format")) == fmt + "-group")
     except _H5_ERRORS as exc:
         raise ResultsFormatError(path, None, None, f"cannot read the file (corrupt? {exc})") from None
     finally:
