@@ -395,11 +395,12 @@ def run_task(task: Task, cfg, progress=None, log=None):
 # ------------------------------------------------------------------------------- files
 
 def _write_groups(path, groups, root_attrs):
-    """Atomic write of {group: (datasets, attrs)} with root attrs."""
-    import h5py
-    tmp = f"{path}.tmp-{os.getpid()}"
-    try:
-        with h5py.File(tmp, "w") as f:
+    """Atomic write of {group: (datasets, attrs)} with root attrs (io's writer: temporary
+    name, in-memory image up to 1 GiB, fsync, rename; a full disk is an OSError)."""
+    from .io import _commit, _h5_writer, _nbytes, _temporary
+    size = _nbytes([v for ds, _ in groups.values() for v in ds.values() if v is not None])
+    with _temporary(path) as tmp:
+        with _h5_writer(tmp, size) as f:
             for k, v in root_attrs.items():
                 if v is not None:
                     f.attrs[k] = v
@@ -414,12 +415,7 @@ def _write_groups(path, groups, root_attrs):
                     if isinstance(v, (bool, np.bool_)):
                         v = np.int8(bool(v))
                     grp.attrs[k] = v
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        _commit(tmp, path)
 
 
 def _packing_groups(f):
@@ -433,10 +429,12 @@ def _packing_groups(f):
 
 
 def _merge(out, shards, root_attrs):
+    """Copy the packing groups of every shard into `out`, atomically (io's writer)."""
     import h5py
-    tmp = f"{out}.tmp-{os.getpid()}"
-    try:
-        with h5py.File(tmp, "w") as fo:
+    from .io import _commit, _h5_writer, _temporary
+    size = sum(os.path.getsize(p) for p in shards) + 65536
+    with _temporary(out) as tmp:
+        with _h5_writer(tmp, size) as fo:
             for k, v in root_attrs.items():
                 if v is not None:
                     fo.attrs[k] = v
@@ -446,12 +444,7 @@ def _merge(out, shards, root_attrs):
                         parent = g.rsplit("/", 1)[0] or "/"
                         fo.require_group(parent)
                         fi.copy(fi[g], fo[parent], name=g.rsplit("/", 1)[1])
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        _commit(tmp, out)
 
 
 def shard_path(parts, task):
