@@ -54,3 +54,42 @@ def test_fire_vstop_reports_unjammed():
     r = fire_minimize(s, pk.mass, pk.inertia, ftol=0.0, vstop=1e-16)
     assert r.status in ("energy below vstop", "converged")
     assert s.energy() / pk.N <= 1e-16
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_progress_returns_do_not_change_the_fire_trajectory(dim, monkeypatch):
+    """FIRE returns to Python every PROGRESS_STEPS steps; those returns must be invisible."""
+    import ellipslepc.minimize as mn
+    pk, s1 = config(dim)
+    r1 = fire_minimize(s1, pk.mass, pk.inertia, ftol=1e-9)
+    seen = []
+    monkeypatch.setattr(mn, "PROGRESS_STEPS", 7)
+    pk, s2 = config(dim)
+    r2 = fire_minimize(s2, pk.mass, pk.inertia, ftol=1e-9,
+                       progress=lambda *a: seen.append(a))
+    assert r1.steps == r2.steps and r1.rebuilds == r2.rebuilds
+    assert np.array_equal(s1.position, s2.position)
+    assert np.array_equal(s1.orientation, s2.orientation)
+    assert len(seen) >= r2.steps // 7 - r2.rebuilds - 1
+    assert all(stage == "fire" and np.isfinite(v) and res > 0 for stage, _, v, res in seen)
+    assert [k for _, k, _, _ in seen] == sorted(k for _, k, _, _ in seen)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_newton_step_by_mumps_equals_superlu(dim, monkeypatch):
+    """Large systems solve the Newton step with MUMPS: same polish, same floor as spsolve."""
+    import ellipslepc.minimize as mn
+    out = []
+    for threshold in (10**9, 0):
+        monkeypatch.setattr(mn, "NEWTON_MUMPS_MIN_N", threshold)
+        pk, s = config(dim)
+        fire_minimize(s, pk.mass, pk.inertia, ftol=1e-6)
+        calls = []
+        res, it = newton_polish(s, progress=lambda *a: calls.append(a))
+        assert res < 1e-13, res
+        assert len(calls) == it or len(calls) == it - 1     # one line per accepted step
+        out.append(s.position.copy())
+    dx = out[1] - out[0]
+    dx -= s.box * np.rint(dx / s.box)
+    dx -= dx.mean(axis=0)
+    assert np.abs(dx).max() < 1e-9 * s.semi_axes[:, 1].min()

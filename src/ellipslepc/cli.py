@@ -19,6 +19,7 @@ import os
 import re
 import signal
 import sys
+import time
 
 import numpy as np
 
@@ -142,6 +143,7 @@ def build_parser():
                          "(default: 1e-12 or 10x the round-off floor, whichever is larger)")
     rl.add_argument("--contact", choices=("pw", "gb"), default=None)
     rl.add_argument("--force", action="store_true")
+    rl.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
     i = sub.add_parser("info", help="summary of the packings in a file")
     i.add_argument("file")
@@ -258,6 +260,20 @@ def cmd_pack(a):
     return 0
 
 
+def _relax_progress(group, N, every=10.0):
+    """A relax progress line on stderr at most every `every` s (and for each Newton step)."""
+    t0 = time.perf_counter()
+    last = [t0]
+
+    def cb(stage, step, vn, res):
+        now = time.perf_counter()
+        if stage == "newton" or now - last[0] >= every:
+            last[0] = now
+            print(f"{group}: {stage} step {step} V/N={vn:.6e} residual={res:.3e} "
+                  f"[{now - t0:.0f} s]", file=sys.stderr, flush=True)
+    return cb
+
+
 def cmd_relax(a):
     from .io import read_packings, write_packings
     from .jamming import relax, to_packing
@@ -283,7 +299,8 @@ def cmd_relax(a):
         # Newton ended at 3.6e-12 there); an explicit --ftol is taken as it is
         tol = a.ftol if a.ftol is not None else max(1e-12, 10.0 * _floor(system))
         r = relax(system, pk.mass, pk.inertia, ftol=min(tol, 1e-12), minimizer=a.minimizer,
-                  ktol=a.ktol, comm=comm)
+                  ktol=a.ktol, comm=comm,
+                  progress=_relax_progress(g, pk.N) if rank == 0 and not a.quiet else None)
         if not r.residual <= tol:
             failed.append(f"{g}: residual {r.residual:.3e} > ftol {tol:.1e} ({r.status})")
             continue

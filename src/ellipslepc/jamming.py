@@ -54,7 +54,7 @@ TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-sea
 
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
-          minimizer="auto", ktol=1e-20, comm=None):
+          minimizer="auto", ktol=1e-20, comm=None, progress=None):
     """Minimise `system` in place with `minimizer` (docs/packing.md):
 
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
@@ -66,7 +66,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     Newton's method (which either finds the positive-energy minimum, or drives V/N below vstop
     when the overlaps can be removed), so that nearly jammed states need not be relaxed by FIRE.
     comm: an mpi4py communicator; with more than one rank the FIRE pair forces and TAO's
-    evaluations are split over the ranks (the Newton polish is replicated).  Returns a
+    evaluations are split over the ranks (the Newton polish is replicated).  progress: called
+    as progress(stage, step, V/N, residual) by FIRE ("fire") and Newton ("newton").  Returns a
     MinResult.
     """
     from .minimize import MinResult
@@ -80,12 +81,12 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                              time.perf_counter() - t0)
     if minimizer in TAO_METHOD:
         return _tao_relax(system, TAO_METHOD[minimizer], ftol, maxsteps, vstop,
-                          ftol_rel if vstop >= 0 else 0.0, comm=comm)
+                          ftol_rel if vstop >= 0 else 0.0, comm=comm, progress=progress)
     if minimizer == "md" and vstop < 0:   # damped MD (Eqs. 3-4) to K/N < ktol
         return md_minimize(system, mass, inertia, ktol=ktol)
     if minimizer == "fire":   # FIRE alone, to 1e-9 of the mean contact force
         r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=1e-9, vstop=vstop,
-                          maxsteps=min(maxsteps, 500_000), comm=comm)
+                          maxsteps=min(maxsteps, 500_000), comm=comm, progress=progress)
         r.converged = r.status != "maxsteps"
         return r
     N = system.N
@@ -95,12 +96,12 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         chunk = PROTOCOL_FIRE_CHUNK
         while True:
             r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
-                              maxsteps=min(chunk, maxsteps - total), comm=comm)
+                              maxsteps=min(chunk, maxsteps - total), comm=comm, progress=progress)
             r.steps += total
             total = r.steps
             if r.status != "maxsteps" or total >= maxsteps:
                 break
-            res, _ = newton_polish(system, ftol=ftol, vstop=vstop, maxit=8)
+            res, _ = newton_polish(system, ftol=ftol, vstop=vstop, maxit=8, progress=progress)
             fr = system.forces()
             if fr.energy / N <= vstop:
                 r.status, r.converged, r.energy, r.residual = "energy below vstop", True, \
@@ -115,17 +116,17 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
             chunk *= 2
     else:
         r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
-                          maxsteps=maxsteps, comm=comm)
+                          maxsteps=maxsteps, comm=comm, progress=progress)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * _floor(system))
         for cycle in range(4):
-            res, _ = newton_polish(system, ftol=ftol, vstop=vstop)
+            res, _ = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress)
             if res <= target or (vstop >= 0 and system.energy() / N <= vstop):
                 break
             # Newton stalled (a contact opening or closing in the step, or a saddle): let FIRE
             # move on, three decades further, then polish again
             more = fire_minimize(system, mass, inertia, ftol=max(1e-3 * res, ftol), ftol_rel=0.0,
-                                 maxsteps=maxsteps, comm=comm, vstop=vstop)
+                                 maxsteps=maxsteps, comm=comm, vstop=vstop, progress=progress)
             r.steps += more.steps
         r.residual = res
         r.energy = system.energy()
@@ -148,7 +149,7 @@ def _fmean(system, fr):
     return float(np.mean(system.eps * (1.0 - fr.s[m]) / sigma))
 
 
-def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0, comm=None):
+def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0, comm=None, progress=None):
     """PETSc TAO on this rank alone (COMM_SELF: a sweep runs one packing per rank).
 
     In the protocol (vstop >= 0) it stops at V/N <= vstop or at ftol_rel of the contact force,
@@ -162,8 +163,14 @@ def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0, comm=None)
     pcomm = PETSc.COMM_SELF
     if comm is not None and comm.Get_size() > 1:
         pcomm = PETSc.Comm(comm)
+    monitor = None
+    if progress is not None:
+        def monitor(info):
+            if info["iteration"] % 100 == 0:
+                progress("tao " + str(info["method"]), int(info["iteration"]),
+                         info["energy"] / system.N, info["residual"])
     r = tao_minimize(system, method=method, ftol=target, maxit=min(maxit, 200_000),
-                     comm=pcomm, vstop=vstop, ftol_rel=ftol_rel)
+                     comm=pcomm, vstop=vstop, ftol_rel=ftol_rel, monitor=monitor)
     nc = int(np.sum(system.contacts()[1] < 1.0))
     status = "converged"
     if vstop >= 0 and r.energy / system.N <= vstop:

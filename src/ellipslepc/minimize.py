@@ -255,7 +255,10 @@ def _make_fire(d, dr):
             ftol, ftol_rel, vstop, dtmax, F, prm):
         """FIRE steps until a stopping rule or a needed rebuild.
 
-        st (float array): [dt, alpha, npos, steps_done]; updated in place.
+        st (float array): [dt, alpha, npos, steps_done, resume, V, n_c, sum f]; updated in
+        place.  A MAXSTEPS return stores the last evaluation (F, V, n_c, sum f) and sets resume,
+        so that the next call carries on without evaluating the forces again (a second
+        evaluation at the same point would differ in round-off: the PW lambda is warm-started).
         minv (N, d_f): inverse masses/inertias.  Returns (status, V, residual, n_contacts).
         """
         N = pos.shape[0]
@@ -265,10 +268,17 @@ def _make_fire(d, dr):
         E = 0.0
         res = 0.0
         nc = 0
+        fsum = 0.0
+        resume = st[4] != 0.0
+        st[4] = 0.0
         while True:
-            frames(mu, semi, Q, dQ)
-            E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V,
-                                 wf, 0, pairs.shape[0])
+            if resume:
+                E, nc, fsum = st[5], int(st[6]), st[7]
+                resume = False
+            else:
+                frames(mu, semi, Q, dQ)
+                E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h,
+                                     W, V, wf, 0, pairs.shape[0])
             res = max_residual(F, semi)
             fmean = fsum / nc if nc > 0 else 0.0
             if res <= max(ftol, ftol_rel * fmean):
@@ -279,6 +289,7 @@ def _make_fire(d, dr):
                 break
             if st[3] >= maxsteps:
                 status = MAXSTEPS
+                st[4], st[5], st[6], st[7] = 1.0, E, nc, fsum
                 break
             fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
             if moved_far(pos, ref, box, half2):     # the Verlet list must be rebuilt
@@ -371,8 +382,14 @@ def _split(P, size, rank):
     return lo, lo + q + (1 if rank < r else 0)
 
 
+# FIRE returns to Python at least this often (to report progress); a return that is not a
+# Verlet rebuild leaves the state untouched, so the result does not depend on it.
+PROGRESS_STEPS = 1000
+
+
 def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vstop=-1.0,
-                  maxsteps=1_000_000, dtmax=None, dt0=None, comm=None, params=None):
+                  maxsteps=1_000_000, dtmax=None, dt0=None, comm=None, params=None,
+                  progress=None):
     """Minimise the energy of a :class:`~ellipslepc.potential.System` in place with FIRE.
 
     ftol: absolute residual target; ftol_rel: relative to the mean contact force; vstop: stop
@@ -384,6 +401,7 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
       blocks of the pair list), and the forces are summed with an Allreduce each step; the
       integration is replicated, so every rank keeps the same configuration.  Call
       collectively with the same system on every rank.
+    progress: called as progress("fire", steps, V/N, residual) every PROGRESS_STEPS steps.
     """
     t0 = time.perf_counter()
     N, dim = system.N, system.dim
@@ -397,7 +415,7 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
         dtmax = DT_MAX * 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
     prm = np.array((N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA) if params is None else params,
                    dtype=float)
-    st = np.array([dtmax / 10.0 if dt0 is None else dt0, prm[3], 0.0, 0.0])
+    st = np.array([dtmax / 10.0 if dt0 is None else dt0, prm[3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     vel = np.zeros((N, system.d_f))
     F = np.empty((N, system.d_f))
     pos = system.position.copy()
@@ -406,27 +424,35 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
     if comm is not None and comm.Get_size() > 1:
         status, E, res, nc = _fire_mpi(system, pos, mu, minv, vel, st, int(maxsteps),
                                        float(ftol), float(ftol_rel), float(vstop),
-                                       float(dtmax), F, prm, comm)
+                                       float(dtmax), F, prm, comm, progress)
     else:
         run = _FIRE[dim]
         while True:
+            stop = min(int(maxsteps), (int(st[3]) // PROGRESS_STEPS + 1) * PROGRESS_STEPS)
             status, E, res, nc = run(pos, mu, system.semi_axes, system.box, system.pairs,
                                      system.lam, minv, system.verlet.position_at_build,
                                      system.skin, system.model, system.eps, vel, st,
-                                     int(maxsteps), float(ftol), float(ftol_rel), float(vstop),
+                                     stop, float(ftol), float(ftol_rel), float(vstop),
                                      float(dtmax), F, prm)
+            if status == MAXSTEPS and st[3] < maxsteps:
+                # only a progress stop: pos, mu, vel and st carry on unchanged
+                if progress is not None:
+                    progress("fire", int(st[3]), E / N, res)
+                continue
             system.set_configuration(pos % system.box, mu)
             pos = system.position.copy()
             mu = system.orientation.copy()
             if status != REBUILD:
                 break
+            if progress is not None and int(st[3]) % PROGRESS_STEPS == 0:
+                progress("fire", int(st[3]), E / N, res)
     conv = status == CONVERGED or (status == UNJAMMED and vstop >= 0)
     return MinResult(STATUS[status], conv, int(st[3]), float(E), float(res), int(nc),
                      system.n_builds - builds0, time.perf_counter() - t0)
 
 
 def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, dtmax, F, prm,
-              comm):
+              comm, progress=None):
     """FIRE with the pair forces split over the ranks of `comm` (see fire_minimize)."""
     from mpi4py import MPI
     P_ = _PARTS[system.dim]
@@ -460,6 +486,8 @@ def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, d
         if st[3] >= maxsteps:
             status = MAXSTEPS
             break
+        if progress is not None and st[3] > 0 and int(st[3]) % PROGRESS_STEPS == 0:
+            progress("fire", int(st[3]), E / N, res)
         step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
         if P_["moved_far"](pos, system.verlet.position_at_build, box, half2):
             system.set_configuration(pos % box, mu)     # identical on every rank
@@ -529,7 +557,48 @@ def apply_displacement(system, u):
                              geo.rotate_orientation(system.orientation, u[:, d:]))
 
 
-def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, vstop=-1.0):
+# Above this many unknowns the Newton step is solved by MUMPS (an LDL^T of the symmetric,
+# possibly indefinite, M + mu I through PETSc) instead of SuperLU: at 2D N = 1e4 (n = 3e4)
+# MUMPS took 0.43 s against 1.44 s for spsolve, and 10.7 s (0.94 GB) at n = 2.7e5, where
+# SuperLU's fill makes spsolve impractical (docs/packing.md, "Large N").
+NEWTON_MUMPS_MIN_N = 20_000
+
+
+def newton_solve(A, b):
+    """x with A x = b for the sparse symmetric Newton matrix A (serial, this rank only)."""
+    import scipy.sparse.linalg as spla
+    n = A.shape[0]
+    if n < NEWTON_MUMPS_MIN_N:
+        return spla.spsolve(A.tocsc(), b)
+    from . import parallel
+    PETSc = parallel.init()
+    A = A.tocsr()
+    mat = PETSc.Mat().createAIJ(size=A.shape, comm=PETSc.COMM_SELF,
+                                csr=(A.indptr.astype(PETSc.IntType),
+                                     A.indices.astype(PETSc.IntType), A.data))
+    ksp = PETSc.KSP().create(PETSc.COMM_SELF)
+    try:
+        ksp.setOperators(mat)
+        ksp.setType("preonly")
+        pc = ksp.getPC()
+        pc.setType("cholesky")                  # MUMPS LDL^T (SYM = 2): indefinite is fine
+        pc.setFactorSolverType("mumps")
+        x, rhs = mat.createVecs()
+        rhs.setArray(np.ascontiguousarray(b, dtype=float))
+        try:
+            ksp.solve(rhs, x)
+        except PETSc.Error:
+            return np.full(n, np.nan)
+        if ksp.getConvergedReason() < 0:
+            return np.full(n, np.nan)           # the caller falls back to steepest descent
+        return x.getArray().copy()
+    finally:
+        ksp.destroy()
+        mat.destroy()
+
+
+def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, vstop=-1.0,
+                  progress=None):
     """Newton with the exact Hessian M and a backtracking line search, re-anchored each step.
 
     Each iteration solves (M + mu I) du = F at the current configuration (so the 3D exp-map
@@ -541,10 +610,10 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     Newton converges only linearly along them: the line search keeps it safe.
     Stops at residual <= ftol, when no step is accepted (the round-off floor), when
     V/N <= vstop (vstop >= 0: the protocol's "unjammed"), or after maxit.
+    progress: called as progress("newton", iteration, V/N, residual) after each iteration.
     Returns (residual max_i max(|F_i|, |T_i|/B_i), iterations).
     """
     import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
     from .assembly import assemble
 
     res, fr = residual(system)
@@ -554,9 +623,9 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
         gnorm = float(np.linalg.norm(F))
         if res <= ftol or gnorm == 0.0 or (vstop >= 0 and fr.energy / system.N <= vstop):
             break
-        M = assemble(system, which=("M",))["M"].tocsc()
+        M = assemble(system, which=("M",))["M"]
         scale = max(float(np.abs(M.diagonal()).max()), 1e-300)
-        du = spla.spsolve(M + shift_rel * scale * sp.identity(M.shape[0], format="csc"), F)
+        du = newton_solve(M + shift_rel * scale * sp.identity(M.shape[0], format="csr"), F)
         if not np.all(np.isfinite(du)) or float(F @ du) <= 0.0:
             du = F / scale
         V0 = fr.energy
@@ -587,6 +656,8 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
                 break
         if not accepted:
             break
+        if progress is not None:
+            progress("newton", it, fr.energy / system.N, res)
     res, fr = residual(system)
     return res, it
 
