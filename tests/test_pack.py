@@ -324,3 +324,48 @@ def test_protocol_step_without_overlap_is_exact():
     r = relax(system, np.ones(25), np.ones(25), vstop=1e-16)
     assert r.steps == 0 and r.energy == 0.0 and r.converged
     assert np.array_equal(system.position, pos)
+
+
+def test_interrupted_protocol_resumes_bitwise_from_its_checkpoint(tmp_path):
+    """A kill in the onset search or in the dphi ladder loses nothing: the rerun from the
+    checkpoint gives the same packings, bit for bit, as an uninterrupted run."""
+    from ellipslepc.jamming import jam
+    kw = dict(N=16, dim=2, alpha=1.3, dphis=(1e-4, 1e-3), seed=3)
+    ref = jam(**kw)
+
+    class Stop(Exception):
+        pass
+
+    def stop_at(k_stop, ladder_stop=None):
+        seen = {"ladder": 0}
+
+        def cb(k, phi, vn, direction, step):
+            if k == k_stop:
+                raise Stop
+            if k < 0:
+                seen["ladder"] += 1
+                if seen["ladder"] == ladder_stop:
+                    raise Stop
+        return cb
+
+    for n, (k_stop, ladder_stop) in enumerate([(ref.steps // 2, None), (None, 2)]):
+        ck = str(tmp_path / f"ck{n}")
+        with pytest.raises(Stop):
+            jam(**kw, progress=stop_at(k_stop, ladder_stop), checkpoint=ck, checkpoint_every=0.0)
+        assert os.path.exists(ck + ".onset.ckpt")
+        assert (ladder_stop is not None) == os.path.exists(ck + ".ladder.ckpt")
+        steps_seen = []
+        res = jam(**kw, checkpoint=ck, checkpoint_every=0.0,
+                  progress=lambda k, *a: steps_seen.append(k))
+        if k_stop is not None:      # resumed at the step after the last checkpoint
+            assert min(k for k in steps_seen if k >= 0) == k_stop
+        else:                       # onset and the first rung came from the files
+            assert all(k < 0 for k in steps_seen) and len(steps_seen) == 1
+        assert res.steps == ref.steps
+        assert np.array_equal(np.array(res.history, float), np.array(ref.history, float))
+        assert sorted(res.packings) == sorted(ref.packings)
+        for d, pk in ref.packings.items():
+            assert np.array_equal(res.packings[d].position, pk.position), d
+            assert np.array_equal(res.packings[d].orientation, pk.orientation), d
+            assert np.array_equal(res.packings[d].semi_axes, pk.semi_axes), d
+            assert res.packings[d].phi_J == pk.phi_J

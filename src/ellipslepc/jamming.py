@@ -10,6 +10,7 @@ minimisation, polished with Newton's method on the exact Hessian to the round-of
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional
@@ -210,12 +211,46 @@ def to_packing(system, mass, inertia, phi_J, dphi, seed, extra=None):
                                contact_model="pw" if system.model == 0 else "gb", **attrs)
 
 
+def _save_state(path, **arrays):
+    """Write a checkpoint .npz atomically (temporary name, fsync, rename)."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _load_state(path, N, dim):
+    """The onset-search checkpoint at `path`, or None when there is none (or it does not fit)."""
+    if path is None or not os.path.exists(path):
+        return None
+    try:
+        with np.load(path) as z:
+            st = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError):
+        return None                       # unreadable (cannot happen with atomic writes)
+    if st["position"].shape != (N, dim):
+        return None
+    return st
+
+
 def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
-               progress: Optional[Callable] = None, minimizer="auto", comm=None):
+               progress: Optional[Callable] = None, minimizer="auto", comm=None,
+               checkpoint=None, checkpoint_every=60.0):
     """Compress/decompress pk (at its phi) until vtol < V/N < 2 vtol; returns (system, phi, log).
 
     minimizer: "cg" or "newton" run the protocol's minimisations with TAO too (the paper used CG
     throughout); anything else uses FIRE + Newton ("md" and "fire" only change the ladder).
+    checkpoint: a .npz path; the protocol state (step k, phi, step size, direction, positions,
+    orientations, semi-axes, history) is written there every `checkpoint_every` seconds and
+    when the onset is found, and a call that finds it there carries on from it.  Every protocol
+    step starts from the previous configuration with zero velocities, so a resumed search is
+    bitwise the same as an uninterrupted one.  Only rank 0 of `comm` writes it.
     """
     dim, N = pk.dim, pk.N
     pos, mu, semi = pk.position.copy(), pk.orientation.copy(), pk.semi_axes.copy()
@@ -223,7 +258,25 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     step = step0
     direction = +1
     history = []
-    for k in range(max_steps):
+    k0 = 0
+    writer = checkpoint is not None and (comm is None or comm.Get_rank() == 0)
+    st = _load_state(checkpoint, N, dim)
+    if st is not None:
+        pos, mu, semi = st["position"].copy(), st["orientation"].copy(), st["semi_axes"].copy()
+        phi, step, direction = float(st["phi"]), float(st["step"]), int(st["direction"])
+        history = [tuple(h) for h in st["history"].tolist()]
+        k0 = int(st["k"])
+        if int(st["found"]):
+            return _system(pos, mu, semi, pk.box, model), phi, history
+
+    def save(k, found):
+        if writer:
+            _save_state(checkpoint, k=k, phi=phi, step=step, direction=direction,
+                        position=pos, orientation=mu, semi_axes=semi, found=int(found),
+                        history=np.array(history, dtype=float).reshape(-1, 4))
+
+    last = time.perf_counter()
+    for k in range(k0, max_steps):
         phi_new = phi + direction * step
         semi = _scaled(semi, phi, phi_new, dim)
         phi = phi_new
@@ -242,25 +295,36 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
             if direction < 0:
                 direction, step = +1, step / 2
         else:
+            save(k + 1, True)
             return system, phi, history
         if step < 1e-15:
             break
+        if checkpoint is not None and time.perf_counter() - last >= checkpoint_every:
+            save(k + 1, False)
+            last = time.perf_counter()
     raise RuntimeError(f"no jamming onset found after {len(history)} steps "
                        f"(phi = {phi:.10f}, V/N = {history[-1][1]:.3e})")
 
 
 def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
         model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto",
-        ktol=1e-20, comm=None) -> JammingResult:
+        ktol=1e-20, comm=None, checkpoint=None, checkpoint_every=60.0) -> JammingResult:
     """Make the onset packing and one packing per asked dphi (paper Sec. II B).
 
     comm: an mpi4py communicator whose ranks all work on this one packing (call collectively).
+    checkpoint: a path prefix for resumable state: PREFIX.onset.ckpt (see find_onset) and
+    PREFIX.ladder.ckpt (the packings finished so far, rewritten after each dphi).  A call with
+    the same arguments and prefix resumes where the last one stopped, with the same result;
+    the caller removes the files once it has stored the result.
     """
+    from .io import read_packings, write_packings
     t0 = time.perf_counter()
     pk0 = random_packing(N, dim, alpha, phi0, seed=seed, ratio=ratio,
                          large_fraction=large_fraction)
-    system, _, history = find_onset(pk0, vtol=vtol, step0=step0, model=model,
-                                    progress=progress, minimizer=minimizer, comm=comm)
+    system, _, history = find_onset(
+        pk0, vtol=vtol, step0=step0, model=model, progress=progress, minimizer=minimizer,
+        comm=comm, checkpoint=None if checkpoint is None else checkpoint + ".onset.ckpt",
+        checkpoint_every=checkpoint_every)
     # phi_J is the packing fraction of the onset packing, computed from its sizes and box
     phi_J = packing_fraction(system.semi_axes, system.box, dim)
     extra = dict(alpha_nominal=float(alpha), protocol="compress-decompress", v_tol=vtol,
@@ -269,7 +333,21 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     out = {0.0: onset}
     pos, mu = onset.position, onset.orientation
     done = 0.0
+    ladder = None if checkpoint is None else checkpoint + ".ladder.ckpt"
+    if ladder is not None and os.path.exists(ladder):
+        try:
+            saved = {float(p.dphi): p for p in read_packings(ladder).values()}
+        except Exception:           # an unreadable ladder file: redo the ladder
+            saved = {}
+        if 0.0 in saved and np.array_equal(saved[0.0].position, onset.position):
+            out = {d: p for d, p in saved.items() if d == 0.0 or d in set(map(float, dphis))}
+            done = max(out)
+            onset = out[0.0]
+            pos, mu = out[done].position, out[done].orientation
+    writer = ladder is not None and (comm is None or comm.Get_rank() == 0)
     for dphi in sorted(float(x) for x in dphis):
+        if dphi <= done:
+            continue
         # compress in geometric sub-steps (ratio <= sqrt(10)) so that the packing follows its
         # basin: one jump from 1e-3 to 1e-2 let a 64-particle packing rearrange and unjam
         rungs = []
@@ -292,4 +370,7 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
                         dict(extra, converged=int(r.converged and not unjammed),
                              unjammed=int(unjammed)))
         out[dphi] = pk
+        if writer:
+            write_packings(ladder, {f"/dphi{i}": p for i, p in enumerate(out.values())},
+                           overwrite=True)
     return JammingResult(onset, out, len(history), history, time.perf_counter() - t0)

@@ -77,10 +77,11 @@ def run_sweep(out, seeds, N, dim, alpha, dphis, comm=None, quiet=False, **jam_kw
                 print(f"[rank {rank}] seed {seed}: done already ({shard})", file=sys.stderr)
             continue
         talk = not quiet and (rank == 0 or not shared)
+        ckpt = os.path.join(parts, f"seed{seed}")       # resumable state (jamming.jam)
         try:
             res = jam(N, dim, alpha, dphis=dphis, seed=seed,
                       progress=_progress(rank, seed) if talk else None,
-                      comm=comm if shared else None, **jam_kw)
+                      comm=comm if shared else None, checkpoint=ckpt, **jam_kw)
         except RuntimeError as e:
             failed.append((seed, str(e)))
             print(f"[rank {rank}] seed {seed}: FAILED: {e}", file=sys.stderr, flush=True)
@@ -96,6 +97,9 @@ def run_sweep(out, seeds, N, dim, alpha, dphis, comm=None, quiet=False, **jam_kw
         if rank == 0 or not shared:
             write_packings(shard, {group_name(alpha, seed, d): pk
                                    for d, pk in res.packings.items()}, overwrite=True)
+            for tail in (".onset.ckpt", ".ladder.ckpt"):
+                if os.path.exists(ckpt + tail):
+                    os.remove(ckpt + tail)
         if talk:
             print(f"[rank {rank}] seed {seed}: phi_J = {res.onset.phi_J:.10f}, "
                   f"{len(res.packings)} packings, {res.wall_time:.1f} s", file=sys.stderr,
