@@ -71,8 +71,9 @@ def test_progress_returns_do_not_change_the_fire_trajectory(dim, monkeypatch):
     assert np.array_equal(s1.position, s2.position)
     assert np.array_equal(s1.orientation, s2.orientation)
     assert len(seen) >= r2.steps // 7 - r2.rebuilds - 1
-    assert all(stage == "fire" and np.isfinite(v) and res > 0 for stage, _, v, res in seen)
-    assert [k for _, k, _, _ in seen] == sorted(k for _, k, _, _ in seen)
+    assert all(stage == "fire" and np.isfinite(v) and res > 0 and c[0].shape == (pk.N, dim)
+               for stage, _, v, res, c in seen)
+    assert [k for _, k, _, _, _ in seen] == sorted(k for _, k, _, _, _ in seen)
 
 
 @pytest.mark.parametrize("dim", [2, 3])

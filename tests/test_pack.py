@@ -369,3 +369,47 @@ def test_interrupted_protocol_resumes_bitwise_from_its_checkpoint(tmp_path):
             assert np.array_equal(res.packings[d].orientation, pk.orientation), d
             assert np.array_equal(res.packings[d].semi_axes, pk.semi_axes), d
             assert res.packings[d].phi_J == pk.phi_J
+
+
+def test_relax_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path):
+    """relax writes OUT.ckpt (finished packings + the live state); after kill -9 the rerun
+    keeps what was finished bit for bit and completes the rest to a balanced packing."""
+    from ellipslepc.io import write_packings
+    from ellipslepc.scenes import random_packing
+    raw = tmp_path / "raw.h5"
+    write_packings(str(raw), {f"/s{k}": random_packing(600, 2, 1.5, 0.92, seed=k)
+                              for k in (1, 2, 3)})
+    ref = tmp_path / "ref.h5"
+    assert main(["relax", str(raw), "--out", str(ref), "--quiet"]) == 0
+    out = tmp_path / "out.h5"
+    ckpt = str(out) + ".ckpt"
+    cmd = [sys.executable, "-m", "ellipslepc", "relax", str(raw), "--out", str(out),
+           "--checkpoint-every", "1e-9"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t0, done = time.time(), []
+    while time.time() - t0 < 300 and p.poll() is None:
+        try:
+            saved = read_packings(ckpt) if os.path.exists(ckpt) else {}
+        except Exception:
+            saved = {}
+        done = [g for g, pk in saved.items() if pk.extra_attrs.get("relax_done")]
+        if done and len(saved) > len(done):      # one finished, the next one in progress
+            break
+        time.sleep(0.02)
+    assert p.poll() is None, "relax finished before a checkpoint was seen: nothing was killed"
+    p.kill()
+    p.wait()
+    assert done and not out.exists() and os.path.exists(ckpt)
+    q = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert q.returncode == 0, q.stderr
+    assert "resuming from" in q.stderr
+    assert not os.path.exists(ckpt)
+    a, b = read_packings(str(ref)), read_packings(str(out))
+    assert sorted(a) == sorted(b)
+    for g in done:                                 # finished before the kill: kept as it was
+        assert np.array_equal(a[g].position, b[g].position), g
+        assert "relax_done" not in b[g].extra_attrs
+    for g, pk in b.items():                        # the rest: balanced minima
+        f = system_from_packing(pk).forces()
+        assert np.abs(f.force).max() <= pk.extra_attrs["ftol"], g
+        assert f.energy / pk.N == pytest.approx(a[g].energy / pk.N, rel=1e-2), g

@@ -68,7 +68,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     when the overlaps can be removed), so that nearly jammed states need not be relaxed by FIRE.
     comm: an mpi4py communicator; with more than one rank the FIRE pair forces and TAO's
     evaluations are split over the ranks (the Newton polish is replicated).  progress: called
-    as progress(stage, step, V/N, residual) by FIRE ("fire") and Newton ("newton").  Returns a
+    as progress(stage, step, V/N, residual, config) by FIRE ("fire"), Newton ("newton") and TAO;
+    config is (position, orientation) of the live state, or None.  Returns a
     MinResult.
     """
     from .minimize import MinResult
@@ -169,7 +170,7 @@ def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0, comm=None,
         def monitor(info):
             if info["iteration"] % 100 == 0:
                 progress("tao " + str(info["method"]), int(info["iteration"]),
-                         info["energy"] / system.N, info["residual"])
+                         info["energy"] / system.N, info["residual"], None)
     r = tao_minimize(system, method=method, ftol=target, maxit=min(maxit, 200_000),
                      comm=pcomm, vstop=vstop, ftol_rel=ftol_rel, monitor=monitor)
     nc = int(np.sum(system.contacts()[1] < 1.0))

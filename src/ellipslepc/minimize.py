@@ -401,7 +401,8 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
       blocks of the pair list), and the forces are summed with an Allreduce each step; the
       integration is replicated, so every rank keeps the same configuration.  Call
       collectively with the same system on every rank.
-    progress: called as progress("fire", steps, V/N, residual) every PROGRESS_STEPS steps.
+    progress: called as progress("fire", steps, V/N, residual, (position, orientation)) every
+      PROGRESS_STEPS steps (the arrays are FIRE's live state: copy them to keep them).
     """
     t0 = time.perf_counter()
     N, dim = system.N, system.dim
@@ -437,7 +438,7 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
             if status == MAXSTEPS and st[3] < maxsteps:
                 # only a progress stop: pos, mu, vel and st carry on unchanged
                 if progress is not None:
-                    progress("fire", int(st[3]), E / N, res)
+                    progress("fire", int(st[3]), E / N, res, (pos, mu))
                 continue
             system.set_configuration(pos % system.box, mu)
             pos = system.position.copy()
@@ -445,7 +446,7 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
             if status != REBUILD:
                 break
             if progress is not None and int(st[3]) % PROGRESS_STEPS == 0:
-                progress("fire", int(st[3]), E / N, res)
+                progress("fire", int(st[3]), E / N, res, (pos, mu))
     conv = status == CONVERGED or (status == UNJAMMED and vstop >= 0)
     return MinResult(STATUS[status], conv, int(st[3]), float(E), float(res), int(nc),
                      system.n_builds - builds0, time.perf_counter() - t0)
@@ -487,7 +488,7 @@ def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, d
             status = MAXSTEPS
             break
         if progress is not None and st[3] > 0 and int(st[3]) % PROGRESS_STEPS == 0:
-            progress("fire", int(st[3]), E / N, res)
+            progress("fire", int(st[3]), E / N, res, (pos, mu))
         step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
         if P_["moved_far"](pos, system.verlet.position_at_build, box, half2):
             system.set_configuration(pos % box, mu)     # identical on every rank
@@ -610,7 +611,8 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     Newton converges only linearly along them: the line search keeps it safe.
     Stops at residual <= ftol, when no step is accepted (the round-off floor), when
     V/N <= vstop (vstop >= 0: the protocol's "unjammed"), or after maxit.
-    progress: called as progress("newton", iteration, V/N, residual) after each iteration.
+    progress: called as progress("newton", iteration, V/N, residual, (position, orientation))
+    after each accepted iteration.
     Returns (residual max_i max(|F_i|, |T_i|/B_i), iterations).
     """
     import scipy.sparse as sp
@@ -657,7 +659,8 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
         if not accepted:
             break
         if progress is not None:
-            progress("newton", it, fr.energy / system.N, res)
+            progress("newton", it, fr.energy / system.N, res,
+                     (system.position, system.orientation))
     res, fr = residual(system)
     return res, it
 
