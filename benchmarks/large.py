@@ -1,0 +1,146 @@
+"""./run bench large: the large-N packing runs of issue 3 (docs/packing.md, "Large N").
+
+Parts (each runs the CLI in a child process under /usr/bin/time -v, so peak RSS and CPU time are
+the command's own; NUMBA_NUM_THREADS=1 unless set):
+
+  relax  --n N [--ranks R]       random 2D start at phi = 0.92 (alpha = 1.5, seed 1), then
+                                 `ellipslepc relax` to the default residual target
+  pack   --n N --dphi D          `ellipslepc pack --n N --alpha 1.5 --dphi D --seed 1`
+  newton --packing FILE [--tile K]
+                                 one Newton step's linear solve on the M of a relaxed packing
+                                 (tiled K x K): MUMPS LDL^T against SuperLU (SuperLU skipped
+                                 above n = 1e5)
+
+Each run appends a JSON record to benchmarks/out/large.jsonl and prints it.
+"""
+import argparse
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OUT = os.path.join(ROOT, "benchmarks", "out")
+
+
+def timed(cmd, env):
+    """Run cmd under /usr/bin/time -v: (returncode, stdout, stderr, wall s, cpu s, peak RSS MB)."""
+    t0 = time.perf_counter()
+    p = subprocess.run(["/usr/bin/time", "-v", *cmd], env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    err = p.stderr
+
+    def field(name):
+        m = re.search(rf"{re.escape(name)}: *([0-9.]+)", err)
+        return float(m.group(1)) if m else float("nan")
+    cpu = field("User time (seconds)") + field("System time (seconds)")
+    rss = field("Maximum resident set size (kbytes)") / 1024.0
+    return p.returncode, p.stdout, err, wall, cpu, rss
+
+
+def load():
+    return os.getloadavg()[0]
+
+
+def record(rec):
+    os.makedirs(OUT, exist_ok=True)
+    rec.update(machine=platform.processor() or platform.machine(), date=time.strftime("%F %T"))
+    with open(os.path.join(OUT, "large.jsonl"), "a") as fh:
+        fh.write(json.dumps(rec) + "\n")
+    print(json.dumps(rec, indent=1))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="./run bench large")
+    ap.add_argument("part", choices=("relax", "pack", "newton"))
+    ap.add_argument("--n", type=int, default=10000)
+    ap.add_argument("--dphi", type=float, default=1e-4)
+    ap.add_argument("--ranks", type=int, default=1)
+    ap.add_argument("--packing", default=None)
+    ap.add_argument("--tile", type=int, default=1)
+    ap.add_argument("--workdir", default=None, help="keep the files here (default: a temp dir)")
+    a = ap.parse_args(argv)
+    env = dict(os.environ)
+    env.setdefault("NUMBA_NUM_THREADS", "1")
+    env.setdefault("OMPI_MCA_mpi_yield_when_idle", "1")
+    py = [sys.executable, "-m", "ellipslepc"]
+    if a.ranks > 1:
+        py = ["mpirun", "-n", str(a.ranks), sys.executable, "-m", "ellipslepc"]
+    work = a.workdir or tempfile.mkdtemp(prefix="bench-large-")
+    os.makedirs(work, exist_ok=True)
+    load0 = load()
+    if a.part == "relax":
+        raw = os.path.join(work, f"r{a.n}.h5")
+        if not os.path.exists(raw):
+            subprocess.run([sys.executable, "-m", "ellipslepc", "random", "--n", str(a.n),
+                            "--alpha", "1.5", "--phi", "0.92", "--seed", "1", "--out", raw],
+                           env=env, check=True)
+        out = os.path.join(work, f"o{a.n}.h5")
+        rc, so, se, wall, cpu, rss = timed(py + ["relax", raw, "--out", out, "--force"], env)
+        m = re.search(r"V/N = ([0-9.e+-]+), residual ([0-9.e+-]+) \(relative ([0-9.e+-]+)\), "
+                      r"(\d+) steps", so)
+        record(dict(part="relax", N=a.n, ranks=a.ranks, returncode=rc, wall_s=wall, cpu_s=cpu,
+                    peak_rss_mb=rss, load=[load0, load()],
+                    v_per_n=float(m.group(1)) if m else None,
+                    residual=float(m.group(2)) if m else None,
+                    residual_rel=float(m.group(3)) if m else None,
+                    fire_steps=int(m.group(4)) if m else None,
+                    newton_lines=se.count(": newton step"), tail=se.strip().splitlines()[-3:]))
+    elif a.part == "pack":
+        out = os.path.join(work, f"p{a.n}.h5")
+        rc, so, se, wall, cpu, rss = timed(
+            py + ["pack", "--n", str(a.n), "--alpha", "1.5", "--dphi", str(a.dphi), "--seed", "1",
+                  "--out", out, "--force"], env)
+        m = re.search(r"phi_J = ([0-9.]+), (\d+) packings", se)
+        steps = re.findall(r"step (\d+) (?:compress|decompress)", se)
+        rec = dict(part="pack", N=a.n, dphi=a.dphi, ranks=a.ranks, returncode=rc, wall_s=wall,
+                   cpu_s=cpu, peak_rss_mb=rss, load=[load0, load()],
+                   phi_J=float(m.group(1)) if m else None,
+                   protocol_steps=int(steps[-1]) + 1 if steps else None)
+        if rc == 0:
+            from ellipslepc.io import read_packings
+            for g, pk in read_packings(out).items():
+                rec[g] = dict(dphi=pk.dphi, residual_rel=pk.extra_attrs.get("residual"),
+                              residual_abs=pk.extra_attrs.get("residual_abs"),
+                              v_per_n=pk.energy / pk.N)
+        record(rec)
+    else:
+        import numpy as np
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+        from ellipslepc.assembly import assemble
+        from ellipslepc.io import read_packings
+        from ellipslepc.minimize import newton_solve, NEWTON_MUMPS_MIN_N
+        from ellipslepc.packing import tile_packing
+        from ellipslepc.potential import system_from_packing
+        import ellipslepc.minimize as mn
+        pk = list(read_packings(a.packing).values())[0]
+        if a.tile > 1:
+            pk = tile_packing(pk, a.tile)
+        M = assemble(system_from_packing(pk), which=("M",))["M"]
+        n = M.shape[0]
+        A = (M + 1e-12 * abs(M.diagonal()).max() * sp.identity(n)).tocsr()
+        b = np.random.default_rng(0).standard_normal(n)
+        mn.NEWTON_MUMPS_MIN_N = 0
+        t0 = time.perf_counter()
+        x = newton_solve(A, b)
+        t_mumps = time.perf_counter() - t0
+        rec = dict(part="newton", N=pk.N, n=n, nnz=int(A.nnz), mumps_s=t_mumps,
+                   mumps_rel_residual=float(np.linalg.norm(A @ x - b) / np.linalg.norm(b)),
+                   threshold=NEWTON_MUMPS_MIN_N, load=[load0])
+        if n <= 100_000:
+            t0 = time.perf_counter()
+            y = spla.spsolve(A.tocsc(), b)
+            rec.update(superlu_s=time.perf_counter() - t0,
+                       superlu_rel_residual=float(np.linalg.norm(A @ y - b) / np.linalg.norm(b)),
+                       max_rel_difference=float(np.abs(x - y).max() / np.abs(y).max()))
+        record(rec)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
