@@ -46,6 +46,7 @@ def parse_seeds(text):
 
 
 def _progress(rank, seed, every=2.0):
+    t0 = time.perf_counter()
     last = [0.0]
 
     def cb(k, phi, vn, direction, step):
@@ -53,8 +54,8 @@ def _progress(rank, seed, every=2.0):
         if k < 0 or now - last[0] >= every:
             last[0] = now
             what = f"dphi={step:.1e}" if k < 0 else f"step {k} {'compress' if direction > 0 else 'decompress'} dphi_step={step:.2e}"
-            print(f"[rank {rank}] seed {seed}: {what} phi={phi:.10f} V/N={vn:.3e}",
-                  file=sys.stderr, flush=True)
+            print(f"[rank {rank}] seed {seed}: {what} phi={phi:.10f} V/N={vn:.3e} "
+                  f"[{now - t0:.0f} s]", file=sys.stderr, flush=True)
     return cb
 
 
