@@ -97,6 +97,17 @@ def main():
     full = T.run_full_disk(fx)
     sig = {s.name: T.sigterm_during_write(d, n=200000, delays=(0.0, 0.2, 0.5, 1.0), sig=s)
            for s in (signal.SIGTERM, signal.SIGKILL)}
+    # kill and resume: study, pack --seeds, modes, quartic (tests/test_robustness.py)
+    faults = {
+        "study": T.study_faults(os.path.join(d, "f_study")),
+        "pack --seeds": T.sweep_faults(os.path.join(d, "f_pack"),
+                                       plan=((signal.SIGTERM, 1), (signal.SIGKILL, 2),
+                                             (signal.SIGTERM, 3))),
+        "modes": T.single_write_faults(fx, os.path.join(d, "f_modes"), "modes",
+                                       moments=("start", "0.5", "mid")),
+        "quartic": T.single_write_faults(fx, os.path.join(d, "f_quartic"), "quartic",
+                                         moments=("start", "0.5", "mid")),
+    }
     mpi = subprocess.run(["mpirun", "-n", "2", sys.executable,
                           os.path.join(ROOT, "tests", "mpi_fail_check.py"), fx.two,
                           os.path.join(d, "mpi.h5")], env=T.env(), capture_output=True,
@@ -104,6 +115,18 @@ def main():
     mpi_ok = mpi.returncode != 0 and "[rank 1] ellipslepc:" in mpi.stderr
     fz = fuzz(fx.good, a.flips, d)
     lost = sum(1 for rs in sig.values() for r in rs if r[2] not in ("old", "new"))
+    LOSS = ("lost", "corrupt", "differs", "unreadable", "not complete", "redone")
+    f_lines, f_injected, f_problems, f_lost = [], 0, [], 0
+    for cmd, (rows_f, probs) in faults.items():
+        inj = sum(1 for r in rows_f if r[2])
+        f_injected += inj
+        f_problems += probs
+        nl = sum(1 for p in probs if any(w in p for w in LOSS))
+        f_lost += nl
+        f_lines.append(f"| {cmd} | {inj} | " + "; ".join(
+            f"{r[0].split(' ', 1 if cmd != 'pack --seeds' else 2)[-1]} (status {r[1]})"
+            for r in rows_f) + f" | {len(probs)} | {nl} |")
+    lost += f_lost
     lines = ["<!-- counts -->", "",
              f"Produced by `./run bench robustness` ({time.strftime('%Y-%m-%d')}, "
              f"{time.time() - t0:.0f} s).", "",
@@ -123,11 +146,21 @@ def main():
                  "injected (" + "; ".join(
                      f"{s}: " + ", ".join(f"{r[0]}s -> {r[2]}" for r in rs[:-1])
                      for s, rs in sig.items()) + f"). Corrupt or lost files: {lost}.")
+    lines += ["", f"Kill and resume ({f_injected} faults injected; each kill in a rerun of the "
+              "previous one, then a last rerun compared dataset by dataset with an uninterrupted "
+              "run):", "",
+              "| command | faults | moments (exit status) | problems | results lost |",
+              "|---|---|---|---|---|"] + f_lines
+    if f_problems:
+        lines += ["", "Problems: " + "; ".join(f_problems)]
     lines += ["", f"One MPI rank failing (`mpirun -n 2 tests/mpi_fail_check.py`): "
               f"{'job ended, status %d, message from rank 1' % mpi.returncode if mpi_ok else 'FAIL'}.",
               "", f"Byte-flip fuzzing of a packing file ({a.flips} files, 1-8 random bit flips each, "
               "each batch in a subprocess): " + ", ".join(f"{k} {v}" for k, v in sorted(fz.items()))
-              + ".", "", "Results lost: 0." if lost == 0 else f"Results lost: {lost}.", "",
+              + ".", "", f"Totals: {tot[0]} bad inputs tried, {n_sig + f_injected} faults injected "
+              f"({n_sig} during writes, {f_injected} kill and resume), "
+              f"{len(bad) + len(f_problems)} problems.", "",
+              "Results lost: 0." if lost == 0 else f"Results lost: {lost}.", "",
               "<!-- /counts -->"]
     text = "\n".join(lines)
     print(text)

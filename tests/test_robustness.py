@@ -812,6 +812,346 @@ def test_sigterm_during_modes_leaves_no_partial_file(fx, tmp_path):
     assert list(spectra.read_modes(out)) == ["/a", "/b"]
 
 
+# ------------------------------------------------------------------------------ faults: kill and resume
+#
+# `study`, `pack --seeds`, `modes` and `quartic` run as subprocesses and are sent SIGTERM or
+# SIGKILL at several moments (before the first finished task, after some, near the end); then
+# every output is absent or complete and readable, nothing `*.tmp-*` is left after SIGTERM,
+# every shard finished before the kill is still there (unchanged), and a rerun of the same
+# command finishes without redoing finished tasks and gives what an uninterrupted run gives.
+# Each function returns (rows, problems): one row per injected fault, and what went wrong (a
+# lost result, a corrupt file, a left-over temporary, a difference): the bench counts both.
+
+FAULT_STUDY = """name = "faults"
+[study]
+dims = [2]
+N = [16]
+alpha = [1.05, 1.5, 2.0]
+dphi = [1e-5]
+samples = 2
+quartic = false
+"""
+
+
+def _start(args, cwd=None):
+    return subprocess.Popen([PY, "-m", "ellipslepc", *args], env=env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=cwd)
+
+
+def _tmp_files(*dirs):
+    return sorted(f for d in dirs if os.path.isdir(d) for f in os.listdir(d) if ".tmp-" in f)
+
+
+def _done_shards(parts, prefix):
+    """{name: (mtime_ns, size)} of the finished shards (complete files, not temporaries)."""
+    if not os.path.isdir(parts):
+        return {}
+    out = {}
+    for f in os.listdir(parts):
+        if f.startswith(prefix) and f.endswith(".h5"):
+            st = os.stat(os.path.join(parts, f))
+            out[f] = (st.st_mtime_ns, st.st_size)
+    return out
+
+
+def _kill_when(p, pred, sig, timeout=180.0, after=0.0):
+    """Send sig once pred() holds (then `after` seconds more); (status, stderr, sent)."""
+    _wait_for(lambda: p.poll() is not None or pred(), timeout)
+    if after:
+        time.sleep(after)
+    sent = p.poll() is None
+    if sent:
+        p.send_signal(sig)
+    so, se = p.communicate(timeout=180)
+    return p.returncode, se, sent
+
+
+def _status_ok(sig, rc, se):
+    """A SIGTERM ends with our handler's line (143) or, outside main(), -15; SIGKILL -9."""
+    if sig == signal.SIGKILL:
+        return rc in (-9, 0)
+    if rc == 143:
+        lines = se.strip().splitlines()
+        return "terminated" in lines[-1] and "Traceback" not in se
+    return rc in (0, -15)
+
+
+def _same_study(a, b):
+    """Differences between two study results files (datasets, and a few attributes)."""
+    from ellipslepc import study
+    ra, rb = study.read_study(a), study.read_study(b)
+    ga = {r.group: r for r in ra.records}
+    gb = {r.group: r for r in rb.records}
+    if sorted(ga) != sorted(gb):
+        return [f"groups differ: {sorted(set(ga) ^ set(gb))}"]
+    bad = []
+    for g in ga:
+        x, y = ga[g], gb[g]
+        if sorted(x.data) != sorted(y.data):
+            bad.append(f"{g}: datasets {sorted(set(x.data) ^ set(y.data))}")
+            continue
+        for k in x.data:
+            if not np.array_equal(x.data[k], y.data[k], equal_nan=x.data[k].dtype.kind == "f"):
+                bad.append(f"{g}/{k} differs")
+        for k in ("phi", "phi_J", "z", "n_contacts", "omega_1"):
+            if not (x.attrs.get(k) == y.attrs.get(k) or (x.attrs.get(k) != x.attrs.get(k)
+                                                          and y.attrs.get(k) != y.attrs.get(k))):
+                bad.append(f"{g}.{k}: {x.attrs.get(k)} != {y.attrs.get(k)}")
+    return bad
+
+
+STARTED = r"\] task (\d+)/\d+ \S+: (?:PW|GB) "
+
+
+def study_faults(d, plan=((signal.SIGTERM, 0), (signal.SIGKILL, 2), (signal.SIGTERM, 4),
+                          (signal.SIGKILL, 5)), reference=None):
+    """Run a 6-task study, killing it per `plan` [(signal, finished shards before the kill)],
+    each kill in a rerun of the same command (a resume), then a last rerun to the end; compare
+    with an uninterrupted run.  Returns (rows, problems)."""
+    import re
+    from ellipslepc import study
+    os.makedirs(d, exist_ok=True)
+    cfg = os.path.join(d, "faults.toml")
+    with open(cfg, "w") as fh:
+        fh.write(FAULT_STUDY)
+    out = os.path.join(d, "r.h5")
+    parts = out + ".parts"
+    if reference is None:
+        reference = os.path.join(d, "ref.h5")
+        r = run_subprocess(["study", cfg, "--out", reference, "--no-figures", "--quiet"], 300)
+        assert r.rc == 0, r.err
+    args = ["study", cfg, "--out", out, "--no-figures"]
+    rows, problems = [], []
+    for sig, k in plan:
+        before = _done_shards(parts, "task")
+        p = _start(args)
+        if k == 0:   # during the first task: the manifest is written, no shard yet
+            rc, se, sent = _kill_when(p, lambda: os.path.exists(os.path.join(parts, "params.json")),
+                                      sig, after=0.3)
+        else:
+            rc, se, sent = _kill_when(p, lambda: len(_done_shards(parts, "task")) >= k, sig)
+        after = _done_shards(parts, "task")
+        started = {int(m) - 1 for m in re.findall(STARTED, se)}
+        redone = sorted(started & {int(f[4:9]) for f in before})
+        what = f"study {sig.name} after {len(after)} finished task(s)"
+        prob = []
+        if not _status_ok(sig, rc, se):
+            prob.append(f"status {rc}: {se.strip()[-200:]}")
+        lost = sorted(set(before) - set(after)) + sorted(
+            f for f in after if f in before and after[f] != before[f])
+        if lost:
+            prob.append(f"finished shards lost or rewritten: {lost}")
+        if redone:
+            prob.append(f"finished tasks redone: {redone}")
+        for f in after:
+            if not study._shard_ok(os.path.join(parts, f)):
+                prob.append(f"shard {f} unreadable or incomplete")
+        if os.path.exists(out):
+            try:
+                res = study.read_study(out)
+                if int(res.root["partial"]) != 0 or int(res.root["n_done"]) != 6:
+                    prob.append("results file not complete")
+            except Exception as e:  # noqa: BLE001
+                prob.append(f"results file corrupt: {e}")
+        if sig != signal.SIGKILL and _tmp_files(d, parts):
+            prob.append(f"left {_tmp_files(d, parts)}")
+        rows.append((what, rc, sent, len(before), len(after)))
+        problems += [f"{what}: {x}" for x in prob]
+    before = _done_shards(parts, "task")
+    r = subprocess.run([PY, "-m", "ellipslepc", *args], env=env(), capture_output=True,
+                       text=True, timeout=300)
+    started = {int(m) - 1 for m in re.findall(STARTED, r.stderr)}
+    if r.returncode != 0:
+        problems.append(f"study rerun: status {r.returncode}: {r.stderr[-300:]}")
+    else:
+        redone = sorted(started & {int(f[4:9]) for f in before})
+        if redone:
+            problems.append(f"study rerun: finished tasks redone: {redone}")
+        if len(started) != 6 - len(before):
+            problems.append(f"study rerun: ran {len(started)} tasks, {6 - len(before)} were left")
+        if os.path.exists(parts) or _tmp_files(d):
+            problems.append(f"study rerun: left {os.listdir(parts) if os.path.exists(parts) else ''}"
+                            f" {_tmp_files(d)}")
+        problems += [f"study rerun vs uninterrupted: {x}" for x in _same_study(out, reference)]
+    return rows, problems
+
+
+def sweep_faults(d, plan=((signal.SIGTERM, 1), (signal.SIGKILL, 2)), seeds="1-4"):
+    """`pack --seeds 1-4`, killed after k finished seeds per `plan`, resumed, compared with an
+    uninterrupted sweep.  Returns (rows, problems)."""
+    import re
+    from ellipslepc.io import read_packings
+    os.makedirs(d, exist_ok=True)
+    base = ["pack", "--n", "16", "--dphi", "1e-4", "--seeds", seeds]
+    ref = os.path.join(d, "ref.h5")
+    r = run_subprocess(base + ["--out", ref, "--quiet"], 300)
+    assert r.rc == 0, r.err
+    out = os.path.join(d, "p.h5")
+    parts = out + ".parts"
+    rows, problems = [], []
+    for sig, k in plan:
+        before = _done_shards(parts, "seed")
+        p = _start(base + ["--out", out])
+        rc, se, sent = _kill_when(p, lambda: len(_done_shards(parts, "seed")) >= k, sig)
+        after = _done_shards(parts, "seed")
+        what = f"pack --seeds {sig.name} after {len(after)} finished seed(s)"
+        prob = []
+        if not _status_ok(sig, rc, se):
+            prob.append(f"status {rc}: {se.strip()[-200:]}")
+        lost = sorted(set(before) - set(after)) + sorted(
+            f for f in after if f in before and after[f] != before[f])
+        if lost:
+            prob.append(f"finished seeds lost or rewritten: {lost}")
+        for f in after:
+            try:
+                read_packings(os.path.join(parts, f))
+            except Exception as e:  # noqa: BLE001
+                prob.append(f"shard {f} unreadable: {e}")
+        if os.path.exists(out):
+            prob.append("the merged file exists although seeds are missing")
+        if sig != signal.SIGKILL and _tmp_files(d, parts):
+            prob.append(f"left {_tmp_files(d, parts)}")
+        rows.append((what, rc, sent, len(before), len(after)))
+        problems += [f"{what}: {x}" for x in prob]
+    before = _done_shards(parts, "seed")
+    r = subprocess.run([PY, "-m", "ellipslepc", *base, "--out", out], env=env(),
+                       capture_output=True, text=True, timeout=300)
+    skipped = {int(x) for x in re.findall(r"seed (\d+): done already", r.stderr)}
+    if r.returncode != 0:
+        problems.append(f"pack rerun: status {r.returncode}: {r.stderr[-300:]}")
+    else:
+        want = {int(f[4:-3]) for f in before}
+        if skipped != want:
+            problems.append(f"pack rerun: skipped seeds {sorted(skipped)}, finished were "
+                            f"{sorted(want)}")
+        a, b = read_packings(out), read_packings(ref)
+        if list(a) != list(b):
+            problems.append(f"pack rerun: groups {list(a)} != {list(b)}")
+        else:
+            for g in a:
+                for k in ("position", "orientation", "semi_axes", "box"):
+                    if not np.array_equal(getattr(a[g], k), getattr(b[g], k)):
+                        problems.append(f"pack rerun: {g}/{k} differs from the uninterrupted run")
+        if os.path.exists(parts) or _tmp_files(d):
+            problems.append("pack rerun: parts or temporaries left")
+    return rows, problems
+
+
+def _same_results(a, b, fmt):
+    from ellipslepc.resultsio import read_results
+    (_, ga), (_, gb) = read_results(a, fmt), read_results(b, fmt)
+    if list(ga) != list(gb):
+        return [f"groups {list(ga)} != {list(gb)}"]
+    bad = []
+    for g in ga:
+        for k in ga[g][0]:
+            x, y = ga[g][0][k], gb[g][0].get(k)
+            if y is None or not np.array_equal(x, y, equal_nan=x.dtype.kind == "f"):
+                bad.append(f"{g}/{k} differs")
+    return bad
+
+
+def single_write_faults(fx, d, cmd, moments=("start", "mid"), sigs=(signal.SIGTERM, signal.SIGKILL)):
+    """`modes` / `quartic` of the two-packing file (they compute, then write once at the end),
+    signalled at each of `moments`: "start" (at once: imports, reading), "mid" (once the first
+    of the two groups is done: its progress line is on stderr), or a delay in seconds.  The
+    output is absent or complete and equal to an uninterrupted run; a rerun gives that run.
+    Returns (rows, problems)."""
+    from ellipslepc import quartic, spectra
+    from ellipslepc.cli import main
+    os.makedirs(d, exist_ok=True)
+    fmt = spectra.FORMAT
+    if cmd == "modes":
+        # two packings of N = 300 (dense, about 1 s each): "mid" falls between them
+        two = os.path.join(d, "two300.h5")
+        if not os.path.exists(two):
+            from ellipslepc.io import write_packings
+            from ellipslepc.scenes import random_packing
+            write_packings(two, {"/a": random_packing(300, 2, 1.5, 0.9, seed=1),
+                                 "/b": random_packing(300, 2, 1.5, 0.9, seed=2)})
+        args = lambda out: ["modes", two, "--out", out, "--vectors", "--dos"]  # noqa: E731
+        tag = "[modes r0] "
+    else:
+        fmt = quartic.FORMAT
+        mf = os.path.join(d, "two_modes.h5")
+        if not os.path.exists(mf):
+            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                assert main(["modes", fx.two, "--out", mf, "--vectors", "--quiet"]) == 0
+        args = lambda out: ["quartic", fx.two, "--modes-file", mf, "--out", out,  # noqa: E731
+                            "--modes", "all", "--deltas", "1e-6:1e-2:9"]
+        tag = "[quartic] "
+    ref = os.path.join(d, "ref.h5")
+    r = run_subprocess(args(ref) + ["--quiet"], 300)
+    assert r.rc == 0, r.err
+    rows, problems = [], []
+    out = os.path.join(d, "o.h5")
+    log = os.path.join(d, "stderr.txt")
+    for sig in sigs:
+        for moment in moments:
+            if os.path.exists(out):
+                os.remove(out)
+            with open(log, "w") as fh:
+                p = subprocess.Popen([PY, "-m", "ellipslepc", *args(out), "--force"], env=env(),
+                                     stdout=subprocess.DEVNULL, stderr=fh, text=True)
+                if moment == "mid":
+                    pred = lambda: tag in open(log).read()  # noqa: E731
+                    delay = 0.0
+                else:
+                    pred = lambda: True  # noqa: E731
+                    delay = 0.0 if moment == "start" else float(moment)
+                rc, _, sent = _kill_when(p, pred, sig, after=delay)
+            se = open(log).read()
+            what = f"{cmd} {sig.name} at {moment}" + (" s" if moment not in ("start", "mid") else "")
+            prob = []
+            if not _status_ok(sig, rc, se):
+                prob.append(f"status {rc}: {se.strip()[-200:]}")
+            if os.path.exists(out):
+                try:
+                    prob += _same_results(out, ref, fmt)
+                except Exception as e:  # noqa: BLE001
+                    prob.append(f"output corrupt: {e}")
+            if sig != signal.SIGKILL and _tmp_files(d):
+                prob.append(f"left {_tmp_files(d)}")
+            rows.append((what, rc, sent, 0, int(os.path.exists(out))))
+            problems += [f"{what}: {x}" for x in prob]
+            if moment != moments[-1]:
+                continue
+            r = run_subprocess(args(out) + ["--force", "--quiet"], 300)
+            if r.rc != 0:
+                problems.append(f"{what}: rerun status {r.rc}: {r.err[-200:]}")
+            else:
+                problems += [f"{what}: rerun: {x}" for x in _same_results(out, ref, fmt)]
+                if _tmp_files(d):
+                    problems.append(f"{what}: rerun left {_tmp_files(d)}")
+    return rows, problems
+
+
+def test_study_killed_at_several_moments_resumes(tmp_path):
+    """SIGTERM in the first task, SIGKILL after 2 and SIGTERM after 4 finished tasks (each a
+    resume of the previous run), then the rerun: same results as an uninterrupted study."""
+    rows, problems = study_faults(str(tmp_path), plan=((signal.SIGTERM, 0), (signal.SIGKILL, 2),
+                                                       (signal.SIGTERM, 4)))
+    assert not problems, problems
+    assert all(sent for _, _, sent, _, _ in rows), rows       # every fault was injected
+    assert [r[4] for r in rows] == sorted(r[4] for r in rows)  # shards only accumulate
+    assert rows[0][4] <= 1 and rows[-1][4] >= 4
+
+
+def test_pack_seeds_killed_resumes(tmp_path):
+    rows, problems = sweep_faults(str(tmp_path), plan=((signal.SIGKILL, 1), (signal.SIGTERM, 2)),
+                                  seeds="1-3")
+    assert not problems, problems
+    assert all(sent for _, _, sent, _, _ in rows), rows
+
+
+@pytest.mark.parametrize("cmd", ["modes", "quartic"])
+def test_modes_and_quartic_killed_leave_nothing_or_the_whole_file(fx, tmp_path, cmd):
+    rows, problems = single_write_faults(fx, str(tmp_path), cmd, moments=("mid",))
+    assert not problems, problems
+    assert all(sent for _, _, sent, _, _ in rows), rows        # killed while computing
+    assert [r[4] for r in rows] == [0, 0], rows                 # nothing written before the end
+
+
 @pytest.mark.mpi
 def test_mpi_one_rank_failing_ends_the_job(fx, tmp_path):
     if shutil.which("mpirun") is None:
@@ -946,6 +1286,41 @@ def test_dphi_1e9_near_the_round_off_floor(tmp_path):
 
 
 # ------------------------------------------------------------------------------ determinism
+
+def relax_modes_threads(d, threads=("1", "2"), N=32):
+    """relax + modes of one random start with NUMBA_NUM_THREADS = each of `threads` (warm
+    cache); returns [(positions, eigenvalues)]."""
+    from ellipslepc import spectra
+    from ellipslepc.io import read_packing
+    raw = os.path.join(d, "raw.h5")
+    if not os.path.exists(raw):
+        assert run_subprocess(["random", "--n", str(N), "--phi", "1.0", "--out", raw]).rc == 0
+    outs = []
+    for t in threads:
+        e = env()
+        e["NUMBA_NUM_THREADS"] = t
+        r, m = os.path.join(d, f"r{t}.h5"), os.path.join(d, f"m{t}.h5")
+        # both commands in one process (one start-up): main() as the command line calls it
+        code = ("import sys, numba; from ellipslepc.cli import main; "
+                f"assert numba.config.NUMBA_NUM_THREADS == {int(t)}; "
+                f"sys.exit(main(['relax', {raw!r}, '--out', {r!r}, '--minimizer', 'auto', "
+                f"'--ftol', '1e-11', '--force']) or main(['modes', {r!r}, '--out', {m!r}, "
+                "'--quiet', '--force']))")
+        p = subprocess.run([PY, "-c", code], env=e, capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr
+        outs.append((read_packing(r).position,
+                     spectra.read_modes(m)["/random"]["eigenvalues"]))
+    return outs
+
+
+def test_thread_count_changes_nothing_beyond_round_off(tmp_path):
+    """NUMBA_NUM_THREADS = 1 against 2 (warm cache): relax + modes agree to 1e-12 (positions)
+    and 1e-10 relative (eigenvalues)."""
+    (pa, wa), (pb, wb) = relax_modes_threads(str(tmp_path))
+    assert pa.shape == pb.shape and wa.shape == wb.shape
+    assert np.allclose(pa, pb, rtol=0, atol=1e-12), np.abs(pa - pb).max()
+    assert np.allclose(wa, wb, rtol=0, atol=1e-10 * np.abs(wa).max()), np.abs(wa - wb).max()
+
 
 @pytest.mark.slow
 def test_numba_cache_and_threads_change_nothing(fx, tmp_path):

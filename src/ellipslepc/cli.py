@@ -238,6 +238,10 @@ def cmd_pack(a):
             diff = sorted(k for k in params if old.get(k) != json.loads(json.dumps(params))[k])
             raise UsageError(f"ellipslepc pack: {a.out}.parts was started with other parameters "
                              f"({', '.join(diff)}); remove it or repeat the same command")
+    from . import memory            # refuse what does not fit, before any work (issue 7)
+    memory.check(f"pack (N = {a.n}, {a.dim}D{'' if comm is None else f', {comm.Get_size()} ranks'})",
+                 memory.estimate_pack(a.n, a.dim, len(set(a.dphi)))
+                 * (1 if comm is None else comm.Get_size()))
     # a size check before any work: the box must hold 4 A_max at the onset density (phi < 1)
     from .scenes import random_packing
     random_packing(a.n, a.dim, a.alpha, 0.9 if a.dim == 2 else 0.7, seed=seeds[0], ratio=ratio,
@@ -316,6 +320,8 @@ def cmd_relax(a):
     packs = read_packings(a.file)
     if not packs:
         raise UsageError(f"ellipslepc relax: {a.file} holds no packings")
+    from . import memory            # refuse what does not fit, before any work (issue 7)
+    memory.check_relax(packs)
     import dataclasses
     from .resultsio import packing_digest
     # under mpirun all ranks work on each packing in turn (forces split over them); rank 0 writes
@@ -420,6 +426,8 @@ def cmd_matrix(a, petsc_args):
         raise UsageError("--out: suffix must be .npz (scipy) or .petsc/.bin/.dat (PETSc binary)")
     _check_output(out, a.force)
     pk = read_packing(a.file, a.group)
+    from . import memory
+    memory.check(f"matrix of {a.file} (N = {pk.N}, {pk.dim}D)", memory.estimate_matrix(pk.N, pk.dim))
     system = system_from_packing(pk, model=a.contact)
     tmp = f"{out}.tmp-{os.getpid()}"
     if kind == "npz":
@@ -561,7 +569,10 @@ def _main(argv):
     except ValueError as e:  # validation errors name their field; PackingFormatError is one
         return _fail(f"ellipslepc: {e}", 2)
     except MemoryError as e:
-        return _fail(f"ellipslepc: out of memory{': ' + str(e) if str(e) else ''}", 1)
+        text = str(e)
+        if text.startswith("out of memory"):      # memory.check's message says it already
+            return _fail(f"ellipslepc: {text}", 1)
+        return _fail(f"ellipslepc: out of memory{': ' + text if text else ''}", 1)
     except OSError as e:  # writing: disk full, file too large (ulimit -f), read-only, I/O error
         what = os.strerror(e.errno) if e.errno else type(e).__name__
         name = getattr(e, "filename", None)

@@ -25,6 +25,9 @@ def run(a, petsc_args):
     import sys
     from .cli import UsageError
     from .study import StudyError, read_study
+    from . import memory            # the results file is read whole (issue 7)
+    if os.path.isfile(a.results):
+        memory.check(f"figures of {a.results}", memory.estimate_figures(a.results))
     try:
         res = read_study(a.results)
     except StudyError as e:

@@ -63,9 +63,21 @@ def run(a, petsc_args):
             if a.solver == "dense":
                 raise UsageError("--band: spectrum slicing needs --solver slepc (or auto)")
             solver = "slepc"
-        if solver == "dense":
-            spectra.check_dense_memory(n, a.quantities)   # refused before any work
         plans[g] = solver
+    # memory (issue 7): refused before any work, one line, status 1 (memory.py)
+    from . import memory
+    size = _mpi_size()
+    dense = [g for g in packs if plans[g] == "dense"]
+    for g in dense:
+        spectra.check_dense_memory(packs[g].N * packs[g].d_f, a.quantities,
+                                   copies=min(size, len(dense)))
+    for g in packs:
+        if plans[g] == "slepc":
+            pk = packs[g]
+            memory.check(f"modes --solver slepc of {g} (N = {pk.N}, {pk.dim}D, nev "
+                         f"{a.nev or 100})",
+                         memory.estimate_modes_slepc(pk.N * pk.d_f, pk.dim, a.nev or 100, size,
+                                                     a.vectors))
     comm = None
     if any(s == "slepc" for s in plans.values()) or _mpi_size() > 1:
         from .parallel import init

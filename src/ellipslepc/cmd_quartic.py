@@ -103,6 +103,11 @@ def run(a, petsc_args):
         except q.QuarticInputError as e:
             raise UsageError(f"ellipslepc quartic: {g}: {e}") from None
         plans[g] = (modes, idx, dl)
+    from . import memory            # refused before any work (issue 7): one line, status 1
+    for g, pk in packs.items():
+        modes, idx, dl = plans[g]
+        memory.check(f"quartic of {g} (N = {pk.N}, {pk.dim}D, {len(idx)} modes)",
+                     memory.estimate_quartic(pk.N, pk.dim, len(idx), len(idx), len(dl)))
     results = {}
     t0 = time.perf_counter()
     networks = ("fixed", "free") if a.network == "both" else ("fixed",)

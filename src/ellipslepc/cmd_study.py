@@ -53,6 +53,11 @@ def run(a, petsc_args):
     out = a.out or os.path.join("out", cfg["name"], "results.h5")
     parent = os.path.dirname(os.path.abspath(out))
     comm = _comm()
+    if not a.partial:               # memory (issue 7): its largest task on every rank at once
+        from . import memory
+        size = 1 if comm is None else comm.Get_size()
+        memory.check(f"study {cfg['name']} (its largest task{f' x {size} ranks' if size > 1 else ''})",
+                     size * memory.estimate_study(cfg))
     rank = 0 if comm is None else comm.Get_rank()
     if not os.path.isdir(parent):
         if a.out is not None:

@@ -578,6 +578,7 @@ def newton_solve(A, b):
                                 csr=(A.indptr.astype(PETSc.IntType),
                                      A.indices.astype(PETSc.IntType), A.data))
     ksp = PETSc.KSP().create(PETSc.COMM_SELF)
+    pc = x = rhs = None
     try:
         ksp.setOperators(mat)
         ksp.setType("preonly")
@@ -594,8 +595,11 @@ def newton_solve(A, b):
             return np.full(n, np.nan)           # the caller falls back to steepest descent
         return x.getArray().copy()
     finally:
-        ksp.destroy()
-        mat.destroy()
+        # destroy every handle: a PC left to the garbage collector kept its MUMPS factor
+        # (+46 MB per call at n = 3e4, 4.6 GB peak RSS for a 2D N = 1e4 relax)
+        for obj in (pc, x, rhs, ksp, mat):
+            if obj is not None:
+                obj.destroy()
 
 
 def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, vstop=-1.0,

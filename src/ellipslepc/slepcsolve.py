@@ -308,6 +308,61 @@ def _mumps_info(F):
 
 
 # ----------------------------------------------------------------------------------------------
+# Memory: MUMPS's own estimate, before the numerical factorisation (issue 7)
+# ----------------------------------------------------------------------------------------------
+
+#: the analysis check runs when a pessimistic model of the factor (the 3D fill law, entries
+#: 4.96e7 (n / 40960)^1.54, an overestimate in 2D) exceeds this fraction of the budget
+MUMPS_CHECK_FRACTION = 0.25
+
+
+def mumps_memory_estimate(A, comm=None):
+    """(INFOG(16), INFOG(17)): MUMPS's estimate in MB of the in-core Cholesky of A, the largest
+    rank and all ranks, from the analysis phase alone.  ICNTL(23) = 1 MB makes the numerical
+    factorisation stop at once (INFOG(1) = -19, "ICNTL(23) too small") before it allocates
+    anything; the factor is thrown away.  Collective."""
+    PETSc = _petsc()
+    comm = A.getComm() if comm is None else comm
+    pc = PETSc.PC().create(comm)
+    try:
+        pc.setOperators(A, A)
+        pc.setType(PETSc.PC.Type.CHOLESKY)
+        pc.setFactorSolverType("mumps")
+        pc.setFactorSetUpSolverType()
+        F = pc.getFactorMatrix()
+        F.setMumpsIcntl(23, 1)
+        F.setMumpsIcntl(13, 1)
+        pc.setUp()
+        F = pc.getFactorMatrix()
+        return int(F.getMumpsInfog(16)), int(F.getMumpsInfog(17))
+    finally:
+        pc.destroy()
+
+
+def check_factor_memory(A, comm=None, what=None, force=False):
+    """MemoryError (one line, memory.check) before MUMPS factors A if MUMPS's own analysis
+    estimate (INFOG(17), all ranks of this node) does not fit the budget (memory.budget, taken
+    on rank 0 and broadcast so that every rank decides alike).  The analysis is only run when a
+    pessimistic model says the factor could take MUMPS_CHECK_FRACTION of the budget (or
+    force=True).  Returns INFOG(17) in bytes, or None when not run.  Collective."""
+    from .memory import budget, check
+    comm = A.getComm() if comm is None else comm
+    mpi = comm.tompi4py()
+    avail = mpi.bcast(budget() if mpi.Get_rank() == 0 else None, root=0)
+    if avail is None:
+        return None
+    n = A.getSize()[0]
+    pessimistic = 1.4 * 8.0 * 4.96e7 * (n / 40960.0) ** 1.54
+    if not force and pessimistic <= MUMPS_CHECK_FRACTION * avail:
+        return None
+    _, total_mb = mumps_memory_estimate(A, comm)
+    need = 1.1 * total_mb * 2.0 ** 20
+    check(what or f"the MUMPS factorisation (n = {n}, MUMPS analysis estimate INFOG(17))",
+          need, available=avail)
+    return need
+
+
+# ----------------------------------------------------------------------------------------------
 # Lowest modes
 # ----------------------------------------------------------------------------------------------
 
@@ -377,6 +432,7 @@ def lowest_modes(A, nev, deflation=None, target=None, vectors=True, tol=1e-12, n
     if mpd is None:
         mpd = ncv
 
+    check_factor_memory(A, comm)        # before MUMPS's numerical factorisation
     eps = SLEPc.EPS().create(comm)
     eps.setOperators(A)
     eps.setProblemType(SLEPc.EPS.ProblemType.HEP)
@@ -501,6 +557,7 @@ def inertia_counts(A, thresholds, comm=None, return_info=False):
     PETSc = _petsc()
     comm = A.getComm() if comm is None else comm
     thresholds = np.atleast_1d(np.asarray(thresholds, dtype=float))
+    check_factor_memory(A, comm)
     B = A.duplicate(copy=True)
     pc = PETSc.PC().create(comm)
     pc.setType(PETSc.PC.Type.CHOLESKY)
@@ -578,6 +635,7 @@ def modes_in_interval(A, a, b, comm=None, vectors=True, tol=1e-12, options_prefi
         warnings.warn(f"modes_in_interval: endpoint b = 0 moved to {-sig:.3e}", RuntimeWarning,
                       stacklevel=2)
         b = -sig
+    check_factor_memory(A, comm)
     pre = options_prefix or ""
     mine = _set_default_options({
         f"-{pre}st_ksp_type": "preonly",

@@ -255,15 +255,9 @@ def analyse(packing, solver="auto", nev=None, vectors=False, dos=True, quantitie
 
 
 def available_memory():
-    """Bytes the kernel says are available (MemAvailable), or None if unknown."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:  # pragma: no cover - not Linux
-        pass
-    return None
+    """Bytes this process may still allocate (memory.budget), or None if unknown."""
+    from .memory import budget
+    return budget()
 
 
 def dense_memory(n, quantities="all"):
@@ -272,13 +266,14 @@ def dense_memory(n, quantities="all"):
     return (4 + (2 if quantities == "all" else 0)) * 8 * int(n) ** 2
 
 
-def check_dense_memory(n, quantities="all"):
-    """Refuse the dense path (MemoryError, one line) before it starts swapping."""
-    need = dense_memory(n, quantities)
-    avail = available_memory()
-    if avail is not None and need > 0.8 * avail:
-        raise MemoryError(f"the dense path needs about {need / 2**30:.1f} GiB for n = {n} degrees "
-                          f"of freedom, {avail / 2**30:.1f} GiB are available: use --solver slepc")
+def check_dense_memory(n, quantities="all", copies=1):
+    """Refuse the dense path (MemoryError, one line) before it starts swapping: through
+    memory.check, against available_memory() (memory.budget: MemAvailable, cgroup, rlimits or
+    ELLIPSLEPC_MEMORY_LIMIT).  copies: packings done at the same time (MPI ranks)."""
+    from .memory import check, estimate_modes_dense
+    check(f"the dense path (n = {n} degrees of freedom{f', {copies} at a time' if copies > 1 else ''})",
+          copies * estimate_modes_dense(n, quantities), available=available_memory(),
+          hint="use --solver slepc")
 
 
 def choose_solver(n, nev=None):
