@@ -94,3 +94,23 @@ def test_newton_step_by_mumps_equals_superlu(dim, monkeypatch):
     dx -= s.box * np.rint(dx / s.box)
     dx -= dx.mean(axis=0)
     assert np.abs(dx).max() < 1e-9 * s.semi_axes[:, 1].min()
+
+
+def test_auto_relax_is_insensitive_to_one_ulp_and_lbfgs_reaches_the_floor():
+    """auto (FIRE + Newton) lands on the same minimum when the input moves by one ulp (so
+    1- and 2-rank runs agree); lbfgs (TAO lmvm + Newton) reaches a balanced minimum too."""
+    from ellipslepc.jamming import relax
+    from ellipslepc.potential import System
+    out = {}
+    for how in ("auto", "lbfgs"):
+        for eps in (0.0, 1.0):
+            pk = random_packing(120, 2, 1.5, 0.92, seed=3)
+            s = System(pk.position + eps * np.spacing(pk.position), pk.orientation,
+                       pk.semi_axes, pk.box, skin=0.3 * pk.semi_axes[:, 1].min())
+            r = relax(s, pk.mass, pk.inertia, ftol=1e-13, minimizer=how)
+            assert r.converged and residual(s)[0] <= 1e-12, (how, r)
+            out[how, eps] = s.position.copy()
+    dx = out["auto", 1.0] - out["auto", 0.0]
+    dx -= pk.box * np.rint(dx / pk.box)
+    dx -= dx.mean(axis=0)
+    assert np.abs(dx).max() < 1e-12

@@ -136,7 +136,10 @@ def build_parser():
     rl = sub.add_parser("relax", help="minimise packings at fixed box and sizes")
     rl.add_argument("file")
     rl.add_argument("--out", required=True)
-    rl.add_argument("--minimizer", choices=("auto", "fire", "cg", "newton", "md"), default="auto")
+    rl.add_argument("--minimizer", choices=("auto", "fire", "cg", "newton", "md", "lbfgs"),
+                    default="auto", help="auto: FIRE then Newton (reproducible to round-off); "
+                    "lbfgs: TAO L-BFGS then Newton (faster from random starts, not reproducible "
+                    "across rank counts); see docs/packing.md")
     rl.add_argument("--ktol", type=_finite("--ktol"), default=1e-20)
     rl.add_argument("--ftol", type=_finite("--ftol"), default=None,
                     help="target of max_i max(|F_i|, |T_i|/B_i), absolute, in the file's units "

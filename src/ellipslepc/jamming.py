@@ -50,12 +50,12 @@ def _system(pos, mu, semi, box, model):
     return System(pos, mu, semi, box, model=model, skin=SKIN * float(np.min(semi[:, 1])))
 
 
-MINIMIZERS = ("auto", "fire", "cg", "newton", "md")
+MINIMIZERS = ("auto", "fire", "cg", "newton", "md", "lbfgs")
 TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-search Newton
 
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
-          minimizer="auto", ktol=1e-20, comm=None, progress=None):
+          minimizer="auto", ktol=1e-20, comm=None, progress=None, first_stage="fire"):
     """Minimise `system` in place with `minimizer` (docs/packing.md):
 
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
@@ -69,8 +69,12 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     comm: an mpi4py communicator; with more than one rank the FIRE pair forces and TAO's
     evaluations are split over the ranks (the Newton polish is replicated).  progress: called
     as progress(stage, step, V/N, residual, config) by FIRE ("fire"), Newton ("newton") and TAO;
-    config is (position, orientation) of the live state, or None.  Returns a
-    MinResult.
+    config is (position, orientation) of the live state, or None.
+    lbfgs: like auto outside the protocol, with TAO's limited-memory quasi-Newton (lmvm,
+    L-BFGS) in place of FIRE as the first stage (first_stage="lmvm" does the same for auto):
+    2.8x less CPU than FIRE from a random overlapping start at 2D N = 1e4, but a 1-ulp change
+    of the input moves its minimum by 1e-2 (FIRE: 2e-16), so its result depends on the rank
+    count (docs/packing.md, "L-BFGS").  Returns a MinResult.
     """
     from .minimize import MinResult
     if minimizer not in MINIMIZERS:
@@ -81,6 +85,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         if fr.energy == 0.0:          # no overlap at all: exactly unjammed, nothing to do
             return MinResult("energy below vstop", True, 0, 0.0, 0.0, 0, 0,
                              time.perf_counter() - t0)
+    if minimizer == "lbfgs":
+        minimizer, first_stage = "auto", "lmvm"
     if minimizer in TAO_METHOD:
         return _tao_relax(system, TAO_METHOD[minimizer], ftol, maxsteps, vstop,
                           ftol_rel if vstop >= 0 else 0.0, comm=comm, progress=progress)
@@ -116,6 +122,17 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                 r.wall_time = time.perf_counter() - t0
                 return r
             chunk *= 2
+    elif first_stage == "lmvm":
+        r = _tao_relax(system, "lmvm", ftol, maxsteps, -1.0, ftol_rel, comm=comm,
+                       progress=progress)
+        fr = system.forces()
+        if r.residual <= max(ftol, 1e3 * _floor(system), 10.0 * ftol_rel * _fmean(system, fr)):
+            r.status, r.converged = "converged", True
+        else:       # L-BFGS stopped short (line search, budget): FIRE goes on from there
+            more = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel,
+                                 maxsteps=maxsteps, comm=comm, progress=progress)
+            more.steps += r.steps
+            r = more
     else:
         r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
                           maxsteps=maxsteps, comm=comm, progress=progress)
@@ -170,7 +187,8 @@ def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0, comm=None,
         def monitor(info):
             if info["iteration"] % 100 == 0:
                 progress("tao " + str(info["method"]), int(info["iteration"]),
-                         info["energy"] / system.N, info["residual"], None)
+                         info["energy"] / system.N, info["residual"],
+                         (system.position, system.orientation))    # TAO's last evaluation
     r = tao_minimize(system, method=method, ftol=target, maxit=min(maxit, 200_000),
                      comm=pcomm, vstop=vstop, ftol_rel=ftol_rel, monitor=monitor)
     nc = int(np.sum(system.contacts()[1] < 1.0))
