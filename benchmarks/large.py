@@ -3,8 +3,12 @@
 Parts (each runs the CLI in a child process under /usr/bin/time -v, so peak RSS and CPU time are
 the command's own; NUMBA_NUM_THREADS=1 unless set):
 
-  relax  --n N [--ranks R]       random 2D start at phi = 0.92 (alpha = 1.5, seed 1), then
-                                 `ellipslepc relax` to the default residual target
+  relax  --n N [--ranks R] [--minimizer M] [--start random|tiled] [--noise X]
+                                 random 2D start at phi = 0.92 (alpha = 1.5, seed 1), or
+                                 (--start tiled) the jammed 2D N = 1024 seed of the spectral
+                                 bench tiled k x k (k = round(sqrt(N / 1024))) with every
+                                 position moved by X B_min and every angle by X rad (Gaussian,
+                                 seed 1), then `ellipslepc relax` to the default target
   pack   --n N --dphi D          `ellipslepc pack --n N --alpha 1.5 --dphi D --seed 1`
   newton --packing FILE [--tile K]
                                  one Newton step's linear solve on the M of a relaxed packing
@@ -63,6 +67,9 @@ def main(argv=None):
     ap.add_argument("--packing", default=None)
     ap.add_argument("--tile", type=int, default=1)
     ap.add_argument("--workdir", default=None, help="keep the files here (default: a temp dir)")
+    ap.add_argument("--minimizer", default="auto")
+    ap.add_argument("--start", choices=("random", "tiled"), default="random")
+    ap.add_argument("--noise", type=float, default=0.1)
     a = ap.parse_args(argv)
     env = dict(os.environ)
     env.setdefault("NUMBA_NUM_THREADS", "1")
@@ -74,16 +81,35 @@ def main(argv=None):
     os.makedirs(work, exist_ok=True)
     load0 = load()
     if a.part == "relax":
-        raw = os.path.join(work, f"r{a.n}.h5")
-        if not os.path.exists(raw):
+        raw = os.path.join(work, f"r{a.n}-{a.start}.h5")
+        if a.start == "tiled" and not os.path.exists(raw):
+            import numpy as np
+            sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+            from spectral import seed_packing
+            from ellipslepc.io import write_packings
+            from ellipslepc.packing import tile_packing
+            seed = seed_packing(2)
+            k = max(1, int(round((a.n / seed.N) ** 0.5)))
+            pk = tile_packing(seed, (k, k)) if k > 1 else seed
+            rng = np.random.default_rng(1)
+            b = float(pk.semi_axes[:, 1].min())
+            pk.position = np.mod(pk.position + a.noise * b * rng.standard_normal(pk.position.shape),
+                                 pk.box)
+            th = np.arctan2(pk.orientation[:, 1], pk.orientation[:, 0])
+            th += a.noise * rng.standard_normal(pk.N)
+            pk.orientation = np.stack([np.cos(th), np.sin(th)], axis=1)
+            write_packings(raw, {"/tiled": pk}, overwrite=True)
+        elif not os.path.exists(raw):
             subprocess.run([sys.executable, "-m", "ellipslepc", "random", "--n", str(a.n),
                             "--alpha", "1.5", "--phi", "0.92", "--seed", "1", "--out", raw],
                            env=env, check=True)
         out = os.path.join(work, f"o{a.n}.h5")
-        rc, so, se, wall, cpu, rss = timed(py + ["relax", raw, "--out", out, "--force"], env)
+        rc, so, se, wall, cpu, rss = timed(py + ["relax", raw, "--out", out, "--force",
+                                                 "--minimizer", a.minimizer], env)
         m = re.search(r"V/N = ([0-9.e+-]+), residual ([0-9.e+-]+) \(relative ([0-9.e+-]+)\), "
                       r"(\d+) steps", so)
-        record(dict(part="relax", N=a.n, ranks=a.ranks, returncode=rc, wall_s=wall, cpu_s=cpu,
+        record(dict(part="relax", N=a.n, start=a.start, noise=a.noise, minimizer=a.minimizer,
+                    ranks=a.ranks, returncode=rc, wall_s=wall, cpu_s=cpu,
                     peak_rss_mb=rss, load=[load0, load()],
                     v_per_n=float(m.group(1)) if m else None,
                     residual=float(m.group(2)) if m else None,
