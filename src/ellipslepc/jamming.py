@@ -55,7 +55,7 @@ TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-sea
 
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
-          minimizer="auto", ktol=1e-20, comm=None, progress=None, first_stage="fire"):
+          minimizer="auto", ktol=1e-20, comm=None, progress=None):
     """Minimise `system` in place with `minimizer` (docs/packing.md):
 
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
@@ -71,7 +71,7 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     as progress(stage, step, V/N, residual, config) by FIRE ("fire"), Newton ("newton") and TAO;
     config is (position, orientation) of the live state, or None.
     lbfgs: like auto outside the protocol, with TAO's limited-memory quasi-Newton (lmvm,
-    L-BFGS) in place of FIRE as the first stage (first_stage="lmvm" does the same for auto):
+    L-BFGS) in place of FIRE as the first stage:
     2.8x less CPU than FIRE from a random overlapping start at 2D N = 1e4, but a 1-ulp change
     of the input moves its minimum by 1e-2 (FIRE: 2e-16), so its result depends on the rank
     count (docs/packing.md, "L-BFGS").  Returns a MinResult.
@@ -85,6 +85,7 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         if fr.energy == 0.0:          # no overlap at all: exactly unjammed, nothing to do
             return MinResult("energy below vstop", True, 0, 0.0, 0.0, 0, 0,
                              time.perf_counter() - t0)
+    first_stage = "fire"
     if minimizer == "lbfgs":
         minimizer, first_stage = "auto", "lmvm"
     if minimizer in TAO_METHOD:
@@ -231,17 +232,12 @@ def to_packing(system, mass, inertia, phi_J, dphi, seed, extra=None):
 
 
 def _save_state(path, **arrays):
-    """Write a checkpoint .npz atomically (temporary name, fsync, rename)."""
-    tmp = f"{path}.tmp-{os.getpid()}"
-    try:
+    """Write a checkpoint .npz atomically, through io's temporary-name-and-rename writer."""
+    from .io import _commit, _temporary
+    with _temporary(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        _commit(tmp, path)
 
 
 def _load_state(path, N, dim):
