@@ -805,7 +805,10 @@ def test_sigterm_during_modes_leaves_no_partial_file(fx, tmp_path):
         assert list(spectra.read_modes(out)) == ["/a", "/b"]
     if p.returncode == 143:
         assert not os.path.exists(out)
-        assert len(se.strip().splitlines()) == 1 and "terminated" in se and "Traceback" not in se
+        # one line of report; the per-packing progress lines before it depend on when the
+        # signal landed (after both packings were computed, they are both there)
+        report = [ln for ln in se.strip().splitlines() if not ln.startswith("[modes r")]
+        assert len(report) == 1 and "terminated" in se and "Traceback" not in se, se
     r = run_subprocess(["modes", fx.two, "--out", out, "--vectors", "--quiet", "--force"])
     assert r.rc == 0, r.err
     from ellipslepc import spectra
