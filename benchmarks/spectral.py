@@ -12,7 +12,10 @@ Every measurement runs in its own process (mpirun -n R for R ranks) so that the 
            (MMD_AT_PLUS_A) OPinv, eigenvalues compared with SLEPc's
   tune     ncv / mpd / restart / tol variants at 2D N ~ 1e5: solves per converged pair
   dos      2D N ~ 1e5 D(omega) from MUMPS inertia counts in 30 log bins
-  3d       3D N ~ 1e5 lowest 100 modes (or the largest N that fits, --max-3d)
+  3d       3D lowest 100 modes at --n-3d (default 1e5; the largest that fits here is ~4.4e4 on
+           2 ranks and ~6.6e4 on 1, see fit3d)
+  fit3d    MUMPS's analysis alone (its INFOG memory estimates, in and out of core, and flops)
+           for 3D tilings up to N = 128000: which N fits the memory budget, 1 and 2 ranks
 
 Prints Markdown tables; writes benchmarks/out/spectral.json (all results), spectral.md and the
 chart docs/figures/spectral.png (time and peak memory against N).  --quick: small sizes.
@@ -62,11 +65,11 @@ def reps_for(N_target, dim):
     return (k,) * dim
 
 
-def tiled(N_target, dim):
+def tiled(N_target, dim, reps=None):
     from ellipslepc.packing import tile_packing
     pk = seed_packing(dim)
-    reps = reps_for(N_target, dim)
-    return tile_packing(pk, reps) if reps[0] > 1 else pk, reps
+    reps = tuple(reps) if reps else reps_for(N_target, dim)
+    return tile_packing(pk, reps) if max(reps) > 1 else pk, reps
 
 
 def maxrss_gb():
@@ -77,10 +80,10 @@ def maxrss_gb():
 # workers (run in their own process, possibly under mpirun)
 # ----------------------------------------------------------------------------------------------
 
-def build_operator(N_target, dim, comm):
+def build_operator(N_target, dim, comm, reps=None):
     from ellipslepc import slepcsolve as ss
     t0 = time.perf_counter()
-    pk, reps = tiled(N_target, dim)
+    pk, reps = tiled(N_target, dim, reps)
     t_tile = time.perf_counter() - t0
     t0 = time.perf_counter()
     op = ss.operator_from_packing(pk, "M", comm=comm)
@@ -99,7 +102,7 @@ def worker_lowest(args):
     PETSc = init(["spectral"] + args.petsc)
     from ellipslepc import slepcsolve as ss
     comm = PETSc.COMM_WORLD
-    pk, op, info = build_operator(args.N, args.dim, comm)
+    pk, op, info = build_operator(args.N, args.dim, comm, args.reps)
     kw = {}
     if args.ncv:
         kw["ncv"] = args.ncv
@@ -195,14 +198,38 @@ def worker_dos(args):
         print("RESULT " + json.dumps(out), flush=True)
 
 
-WORKERS = {"lowest": worker_lowest, "scipy": worker_scipy, "dos": worker_dos}
+def worker_analysis(args):
+    """MUMPS's analysis alone (no numerical factorisation): its own memory estimate of the
+    Cholesky of the mass-weighted M, in core and out of core (slepcsolve.mumps_analysis)."""
+    from ellipslepc.parallel import init
+    PETSc = init(["spectral"] + args.petsc)
+    from ellipslepc import slepcsolve as ss
+    from ellipslepc.memory import budget
+    comm = PETSc.COMM_WORLD
+    pk, op, info = build_operator(args.N, args.dim, comm, args.reps)
+    t0 = time.perf_counter()
+    a = ss.mumps_analysis(op.A)
+    t = time.perf_counter() - t0
+    ncv = max(2 * args.nev, args.nev + 32)
+    out = dict(info, ranks=comm.getSize(), t_analysis=t, **a,
+               basis_gb=(ncv + 1) * op.n * 8 / 2.0 ** 30, budget_gb=budget() / 2.0 ** 30,
+               maxrss_gb=_gather_rss(comm))
+    if comm.getRank() == 0:
+        print("RESULT " + json.dumps(out), flush=True)
+
+
+WORKERS = {"lowest": worker_lowest, "scipy": worker_scipy, "dos": worker_dos,
+           "analysis": worker_analysis}
 
 
 # ----------------------------------------------------------------------------------------------
 # driver
 # ----------------------------------------------------------------------------------------------
 
-def run_worker(kind, ranks, N, dim, extra=(), petsc=(), timeout=3600):
+TIMEOUT = [3600.0]          # s per worker (--timeout)
+
+
+def run_worker(kind, ranks, N, dim, extra=(), petsc=(), timeout=None):
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind, "--N", str(N),
            "--dim", str(dim), *extra]
     if petsc:
@@ -213,7 +240,8 @@ def run_worker(kind, ranks, N, dim, extra=(), petsc=(), timeout=3600):
     if kind != "scipy":
         cmd = [shutil.which("mpirun"), "-n", str(ranks)] + cmd
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True,
+                       timeout=timeout or TIMEOUT[0])
     wall = time.perf_counter() - t0
     for line in p.stdout.splitlines():
         if line.startswith("RESULT "):
@@ -320,6 +348,25 @@ def tables(db):
                          f"{r.get('t_orthogonalize', float('nan')):.2f} | "
                          f"{r['ratio_to_goal']:.2f} | {r['load']:.1f} |")
         lines.append("")
+    fit = sorted([r for r in runs if r.get("tag") == "fit" and not r.get("failed")],
+                 key=lambda r: (r["N"], r["ranks"]))
+    if fit:
+        lines += ["Will the 3D lowest-100-modes run fit?  MUMPS's own analysis of the Cholesky of "
+                  "the mass-weighted M (no numerical factorisation; PORD ordering, INFOG(7) = 4), "
+                  f"budget {fit[0]['budget_gb']:.1f} GB (memory.budget on this machine):", "",
+                  "| N | n | ranks | factor entries | flops | MUMPS in-core GB | MUMPS out-of-core GB "
+                  "| process GB | Krylov basis GB | in-core total GB | fits |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in fit:
+            proc = sum(r["maxrss_gb"])
+            tot = r["mb_total"] / 1024.0 + proc + r["basis_gb"]
+            lines.append(f"| {r['N']} | {r['n']} | {r['ranks']} | {r['factor_entries']:.3g} | "
+                         f"{r['flops']:.2g} | {r['mb_total'] / 1024.0:.1f} | "
+                         f"{r['ooc_mb_total'] / 1024.0:.1f} | {proc:.1f} | {r['basis_gb']:.2f} | "
+                         f"{tot:.1f} | {'yes' if tot <= r['budget_gb'] else 'no'} |")
+        lines += ["", "MUMPS GB = INFOG(17) (in core) and INFOG(27) (ICNTL(22) = 1, out of core), "
+                  "all ranks; process GB = peak RSS of the ranks after assembly and analysis; basis "
+                  "= (ncv + 1) n doubles, ncv = 200.", ""]
     for r in [r for r in runs if r.get("tag") == "dos" and not r.get("failed")]:
         lines += [f"D(omega) of 2D N = {r['N']} (n = {r['n']}, {r['ranks']} rank(s)) from "
                   f"{r['bins'] + 2} MUMPS inertia counts ({r['bins']} log bins): "
@@ -368,9 +415,11 @@ def main(argv=None):
     ap.add_argument("--n-compare", type=float, default=1e5, help="N of the scipy/tune/dos parts")
     ap.add_argument("--n-3d", type=float, default=1e5)
     ap.add_argument("--report", action="store_true", help="only print the tables and plot")
+    ap.add_argument("--timeout", type=float, default=3600.0, help="s per measurement (worker)")
     # worker options
     ap.add_argument("--worker", choices=sorted(WORKERS))
     ap.add_argument("--N", type=float)
+    ap.add_argument("--reps", type=int, nargs="+", help="tiling of the seed (default: cubic, from N)")
     ap.add_argument("--dim", type=int, default=2)
     ap.add_argument("--nev", type=int, default=NEV)
     ap.add_argument("--tol", type=float, default=1e-10)
@@ -384,6 +433,7 @@ def main(argv=None):
     if args.worker:
         WORKERS[args.worker](args)
         return 0
+    TIMEOUT[0] = args.timeout
     db = load_results()
     if not args.report:
         seed_packing(2)
@@ -405,6 +455,12 @@ def main(argv=None):
             elif part == "dos":
                 for ranks in args.ranks:
                     record(db, run_worker("dos", ranks, int(ncmp), 2), "dos")
+            elif part == "fit3d":
+                seed_packing(3)
+                for reps in FIT_REPS:
+                    for ranks in args.ranks:
+                        record(db, run_worker("analysis", ranks, 0, 3,
+                                              extra=["--reps", *map(str, reps)]), "fit")
             elif part == "3d":
                 seed_packing(3)
                 for ranks in args.ranks:
@@ -423,6 +479,9 @@ def main(argv=None):
 def tiled_N(N_target, dim):
     return SEEDS[dim][0] * reps_for(N_target, dim)[0] ** dim
 
+
+# 3D tilings of the 128-particle seed for the MUMPS-analysis memory table (--parts fit3d)
+FIT_REPS = [(5, 5, 5), (6, 6, 6), (7, 7, 7), (8, 8, 8), (9, 9, 9), (10, 10, 8), (10, 10, 10)]
 
 TUNE = {
     "a default": [],

@@ -237,6 +237,24 @@ def test_mumps_analysis_estimate_refuses_before_the_factorisation(files, monkeyp
         slepcsolve.check_factor_memory(op.A, force=True)
 
 
+@pytest.fixture(scope="module")
+def op3000():
+    from ellipslepc import slepcsolve
+    from ellipslepc.scenes import random_packing
+    return slepcsolve.operator_from_packing(random_packing(3000, 2, 1.5, 0.9, seed=3), "M")
+
+
+def test_mumps_analysis_predicts_the_factor_it_then_makes(op3000):
+    """INFOG(20) from the analysis alone equals INFOG(29) of the real factorisation (an SPD
+    shift, no delayed pivots); the out-of-core estimate is below the in-core one."""
+    from ellipslepc import slepcsolve
+    a = slepcsolve.mumps_analysis(op3000.A)
+    assert a["ordering"] in (0, 2, 3, 4, 5, 6) and a["flops"] > 0
+    assert 0 < a["ooc_mb_total"] < a["mb_total"] and 0 < a["mb_max"] <= a["mb_total"]
+    res = slepcsolve.lowest_modes(op3000.A, 4, deflation=op3000.deflation, vectors=False)
+    assert res.stats["infog29_factor_entries"] == pytest.approx(a["factor_entries"], rel=0.02)
+
+
 # ------------------------------------------------------------------------------ a real limit
 
 @pytest.mark.skipif(shutil.which("prlimit") is None, reason="no prlimit")

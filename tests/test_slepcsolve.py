@@ -258,5 +258,35 @@ def _mpi_main(path, refpath):
     return 0 if ok else 1
 
 
+def test_out_of_core_factorisation_same_modes_and_its_own_check(packs, monkeypatch, tmp_path):
+    """-st_mat_mumps_icntl_22 1: the same eigenvalues as in core; the memory check then uses the
+    out-of-core estimate INFOG(27), and the in-core refusal points to it when it would fit."""
+    from ellipslepc import memory
+    op = ss.operator_from_packing(tile_packing(packs["e2"], (8, 8)), "M")
+    a = ss.mumps_analysis(op.A)
+    inc = ss.lowest_modes(op.A, 30, deflation=op.deflation, vectors=False)
+    monkeypatch.setenv("MUMPS_OOC_TMPDIR", str(tmp_path))
+    opts = PETSc.Options()
+    opts.setValue("st_mat_mumps_icntl_22", "1")
+    try:
+        assert ss.out_of_core_requested()
+        ooc = ss.lowest_modes(op.A, 30, deflation=op.deflation, vectors=False)
+        monkeypatch.setenv(memory.ENV, "100G")
+        assert ss.check_factor_memory(op.A, force=True) == pytest.approx(
+            1.1 * a["ooc_mb_total"] * 2**20)
+    finally:
+        opts.delValue("st_mat_mumps_icntl_22")
+    assert not ss.out_of_core_requested()
+    # the factors really went to disk: MUMPS's memory in use (INFOG(22)) is smaller
+    assert ooc.stats["infog22_mem_mb_total"] < inc.stats["infog22_mem_mb_total"]
+    assert (np.abs(inc.eigenvalues) > 1e3 * inc.stats["zero_tol"]).sum() >= 10   # not zero modes
+    np.testing.assert_allclose(ooc.eigenvalues, inc.eigenvalues, rtol=1e-9,
+                               atol=1e-12 * inc.stats["norm_inf"])
+    # a budget between the two estimates: in core refused, with the out-of-core hint
+    monkeypatch.setenv(memory.ENV, str(int(1.2 * a["ooc_mb_total"] * 2**20)))
+    with pytest.raises(MemoryError, match=r"out of core it needs .*icntl_22 1"):
+        ss.check_factor_memory(op.A, force=True)
+
+
 if __name__ == "__main__":
     sys.exit(_mpi_main(sys.argv[1], sys.argv[2]))

@@ -316,11 +316,15 @@ def _mumps_info(F):
 MUMPS_CHECK_FRACTION = 0.25
 
 
-def mumps_memory_estimate(A, comm=None):
-    """(INFOG(16), INFOG(17)): MUMPS's estimate in MB of the in-core Cholesky of A, the largest
-    rank and all ranks, from the analysis phase alone.  ICNTL(23) = 1 MB makes the numerical
-    factorisation stop at once (INFOG(1) = -19, "ICNTL(23) too small") before it allocates
-    anything; the factor is thrown away.  Collective."""
+def mumps_analysis(A, comm=None):
+    """MUMPS's analysis of the Cholesky of A, without the numerical factorisation: a dict of
+    INFOG(16) / INFOG(17) (estimated MB, in-core, largest rank / all ranks), INFOG(26) / INFOG(27)
+    (the same out-of-core, ICNTL(22) = 1), INFOG(20) (estimated entries in the factors) and
+    INFOG(7) (the ordering used: 5 METIS, 3 SCOTCH, 4 PORD, 2 AMF, 0 AMD) and RINFOG(1) (the
+    estimated flops of the elimination).  ICNTL(23) = 1 MB makes
+    the numerical factorisation stop at once (INFOG(1) = -19, "ICNTL(23) too small") before it
+    allocates anything; the factor is thrown away.  -mat_mumps_icntl_* options (e.g. the
+    ordering, ICNTL(7)) apply.  Collective."""
     PETSc = _petsc()
     comm = A.getComm() if comm is None else comm
     pc = PETSc.PC().create(comm)
@@ -334,31 +338,64 @@ def mumps_memory_estimate(A, comm=None):
         F.setMumpsIcntl(13, 1)
         pc.setUp()
         F = pc.getFactorMatrix()
-        return int(F.getMumpsInfog(16)), int(F.getMumpsInfog(17))
+        g = F.getMumpsInfog
+        entries = g(20)
+        return dict(mb_max=int(g(16)), mb_total=int(g(17)), ooc_mb_max=int(g(26)),
+                    ooc_mb_total=int(g(27)), ordering=int(g(7)), flops=float(F.getMumpsRinfog(1)),
+                    factor_entries=float(entries if entries >= 0 else -1e6 * entries))
     finally:
         pc.destroy()
 
 
-def check_factor_memory(A, comm=None, what=None, force=False):
+def mumps_memory_estimate(A, comm=None):
+    """(INFOG(16), INFOG(17)): MUMPS's estimate in MB of the in-core Cholesky of A, the largest
+    rank and all ranks, from the analysis phase alone (:func:`mumps_analysis`).  Collective."""
+    a = mumps_analysis(A, comm)
+    return a["mb_max"], a["mb_total"]
+
+
+def out_of_core_requested(prefix=""):
+    """True if the options database asks MUMPS for an out-of-core factorisation, ICNTL(22) = 1
+    (``-[prefix]st_mat_mumps_icntl_22 1`` or ``-mat_mumps_icntl_22 1``): the factors then go to
+    files in $MUMPS_OOC_TMPDIR (default /tmp) and only about INFOG(27) MB stay in memory."""
+    opts = _petsc().Options()
+    for key in (f"{prefix}st_mat_mumps_icntl_22", "mat_mumps_icntl_22"):
+        if opts.hasName(key):
+            return opts.getInt(key, 0) == 1
+    return False
+
+
+def check_factor_memory(A, comm=None, what=None, force=False, prefix=""):
     """MemoryError (one line, memory.check) before MUMPS factors A if MUMPS's own analysis
-    estimate (INFOG(17), all ranks of this node) does not fit the budget (memory.budget, taken
+    estimate (INFOG(17), all ranks of this node; INFOG(27) when an out-of-core factorisation is
+    requested, :func:`out_of_core_requested`) does not fit the budget (memory.budget, taken
     on rank 0 and broadcast so that every rank decides alike).  The analysis is only run when a
     pessimistic model says the factor could take MUMPS_CHECK_FRACTION of the budget (or
-    force=True).  Returns INFOG(17) in bytes, or None when not run.  Collective."""
-    from .memory import budget, check
+    force=True).  If the in-core factorisation does not fit but the out-of-core one would, the
+    message says so.  Returns the estimate in bytes (x 1.1), or None when not run.  Collective."""
+    from .memory import _gib, budget, check
     comm = A.getComm() if comm is None else comm
     mpi = comm.tompi4py()
     avail = mpi.bcast(budget() if mpi.Get_rank() == 0 else None, root=0)
     if avail is None:
         return None
     n = A.getSize()[0]
-    pessimistic = 1.4 * 8.0 * 4.96e7 * (n / 40960.0) ** 1.54
+    ooc = out_of_core_requested(prefix)
+    pessimistic = 1.4 * 8.0 * 4.96e7 * (n / 40960.0) ** 1.54 * (0.5 if ooc else 1.0)
     if not force and pessimistic <= MUMPS_CHECK_FRACTION * avail:
         return None
-    _, total_mb = mumps_memory_estimate(A, comm)
-    need = 1.1 * total_mb * 2.0 ** 20
-    check(what or f"the MUMPS factorisation (n = {n}, MUMPS analysis estimate INFOG(17))",
-          need, available=avail)
+    a = mumps_analysis(A, comm)
+    need = 1.1 * (a["ooc_mb_total"] if ooc else a["mb_total"]) * 2.0 ** 20
+    hint = None
+    if ooc:
+        what = what or f"the out-of-core MUMPS factorisation (n = {n}, MUMPS analysis INFOG(27))"
+    else:
+        what = what or f"the MUMPS factorisation (n = {n}, MUMPS analysis estimate INFOG(17))"
+        need_ooc = 1.1 * a["ooc_mb_total"] * 2.0 ** 20
+        if need_ooc <= avail:
+            hint = (f"out of core it needs {_gib(need_ooc)} GiB: add -{prefix}st_mat_mumps_icntl_22 1 "
+                    f"(the {_gib(8 * a['factor_entries'])} GiB of factors go to $MUMPS_OOC_TMPDIR)")
+    check(what, need, available=avail, hint=hint)
     return need
 
 
@@ -432,7 +469,7 @@ def lowest_modes(A, nev, deflation=None, target=None, vectors=True, tol=1e-12, n
     if mpd is None:
         mpd = ncv
 
-    check_factor_memory(A, comm)        # before MUMPS's numerical factorisation
+    check_factor_memory(A, comm, prefix=options_prefix or "")   # before MUMPS's factorisation
     eps = SLEPc.EPS().create(comm)
     eps.setOperators(A)
     eps.setProblemType(SLEPc.EPS.ProblemType.HEP)
@@ -635,7 +672,7 @@ def modes_in_interval(A, a, b, comm=None, vectors=True, tol=1e-12, options_prefi
         warnings.warn(f"modes_in_interval: endpoint b = 0 moved to {-sig:.3e}", RuntimeWarning,
                       stacklevel=2)
         b = -sig
-    check_factor_memory(A, comm)
+    check_factor_memory(A, comm, prefix=options_prefix or "")
     pre = options_prefix or ""
     mine = _set_default_options({
         f"-{pre}st_ksp_type": "preonly",
