@@ -14,6 +14,7 @@ Every measurement runs in its own process (mpirun -n R for R ranks) so that the 
   dos      2D N ~ 1e5 D(omega) from MUMPS inertia counts in 30 log bins
   3d       3D lowest 100 modes at --n-3d (default 1e5; the largest that fits here is ~4.4e4 on
            2 ranks and ~6.6e4 on 1, see fit3d)
+  blas     3D N = 16000 lowest modes with PETSc/MUMPS on Debian's netlib BLAS and on OpenBLAS
   fit3d    MUMPS's analysis alone (its INFOG memory estimates, in and out of core, and flops)
            for 3D tilings up to N = 128000: which N fits the memory budget, 1 and 2 ranks
 
@@ -72,6 +73,17 @@ def tiled(N_target, dim, reps=None):
     return tile_packing(pk, reps) if max(reps) > 1 else pk, reps
 
 
+def blas_in_use():
+    """Which libblas.so.3 this process mapped (PETSc/MUMPS's BLAS, not numpy's own OpenBLAS)."""
+    try:
+        with open("/proc/self/maps") as f:
+            libs = {line.split()[-1] for line in f if "libblas.so" in line}
+    except OSError:
+        return "?"
+    return ",".join(sorted("openblas" if "openblas" in p else "netlib" if "/blas/" in p else p
+                           for p in libs)) or "?"
+
+
 def maxrss_gb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 ** 2
 
@@ -88,7 +100,7 @@ def build_operator(N_target, dim, comm, reps=None):
     t0 = time.perf_counter()
     op = ss.operator_from_packing(pk, "M", comm=comm)
     t_asm = time.perf_counter() - t0
-    info = dict(N=pk.N, dim=dim, reps=list(reps), n=op.n, n_full=op.n_full,
+    info = dict(N=pk.N, dim=dim, reps=list(reps), n=op.n, n_full=op.n_full, blas=blas_in_use(),
                 nnz=int(op.A.getInfo()["nz_used"]), t_tile=t_tile, t_assemble=t_asm)
     return pk, op, info
 
@@ -227,16 +239,22 @@ WORKERS = {"lowest": worker_lowest, "scipy": worker_scipy, "dos": worker_dos,
 # ----------------------------------------------------------------------------------------------
 
 TIMEOUT = [3600.0]          # s per worker (--timeout)
+PETSC_EXTRA = []            # options after --petsc in driver mode go to every worker
 
 
-def run_worker(kind, ranks, N, dim, extra=(), petsc=(), timeout=None):
+NETLIB = "/usr/lib/x86_64-linux-gnu/blas:/usr/lib/x86_64-linux-gnu/lapack"   # Debian's reference
+
+
+def run_worker(kind, ranks, N, dim, extra=(), petsc=(), timeout=None, env_extra=None):
+    extra, petsc = list(extra), list(petsc) + PETSC_EXTRA
+    if petsc:                    # everything after --petsc goes to PETSc (argparse REMAINDER)
+        extra += petsc if "--petsc" in extra else ["--petsc", *petsc]
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind, "--N", str(N),
            "--dim", str(dim), *extra]
-    if petsc:
-        cmd += ["--petsc", *petsc]
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", OMPI_MCA_mpi_yield_when_idle="1",
-               NUMBA_NUM_THREADS=os.environ.get("NUMBA_NUM_THREADS", "1" if ranks > 1 else "2"))
+               NUMBA_NUM_THREADS=os.environ.get("NUMBA_NUM_THREADS", "1" if ranks > 1 else "2"),
+               **(env_extra or {}))
     if kind != "scipy":
         cmd = [shutil.which("mpirun"), "-n", str(ranks)] + cmd
     t0 = time.perf_counter()
@@ -248,6 +266,7 @@ def run_worker(kind, ranks, N, dim, extra=(), petsc=(), timeout=None):
             r = json.loads(line[7:])
             r["wall"] = wall
             r["kind"] = kind
+            r["options"] = " ".join(extra)
             r.setdefault("ranks", ranks)
             return r
     print(f"[spectral] {kind} N={N} ranks={ranks} failed (rc {p.returncode}):\n"
@@ -301,15 +320,16 @@ def tables(db):
                   "shift-and-invert, MUMPS Cholesky, translations deflated):", "",
                   "| dim | N | n (DOFs) | ranks | assembly s | EPS s | factor s | solves | "
                   "solves/pair | s/solve | goal s | EPS/goal | factor nnz | max res | "
-                  "peak RSS GB/rank | load |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "peak RSS GB/rank | load | BLAS | options |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in sc:
             lines.append(
                 f"| {r['dim']} | {r['N']} | {r['n']} | {r['ranks']} | {r['t_assemble']:.2f} | "
                 f"{r['t_eps']:.2f} | {r['t_factor']:.2f} | {r['n_solves']} | "
                 f"{r['solves_per_pair']:.2f} | {r['t_per_solve']:.3g} | {r['goal_time']:.2f} | "
                 f"{r['ratio_to_goal']:.2f} | {r['factor_entries']:.3g} | {r['max_residual']:.1e} | "
-                f"{fmt_rss(r)} | {r['load']:.1f} |")
+                f"{fmt_rss(r)} | {r['load']:.1f} | {r.get('blas', 'netlib')} | "
+                f"{r.get('options') or ''} |")
         lines += ["", "goal = factor + 2 solves per eigenpair (at the measured s/solve); "
                   "factor nnz = MUMPS INFOG(29).", ""]
     cmp = [r for r in runs if r.get("tag") == "scipy" and not r.get("failed")]
@@ -348,22 +368,38 @@ def tables(db):
                          f"{r.get('t_orthogonalize', float('nan')):.2f} | "
                          f"{r['ratio_to_goal']:.2f} | {r['load']:.1f} |")
         lines.append("")
+    blas = sorted([r for r in runs if r.get("tag", "").startswith("blas ") and not r.get("failed")],
+                  key=lambda r: r["tag"])
+    if blas:
+        lines += [f"The BLAS under PETSc/MUMPS, 3D N = {blas[0]['N']} (n = {blas[0]['n']}), 1 rank, "
+                  "lowest 100 modes:", "",
+                  "| libblas.so.3 | EPS s | factor s | solves | s/solve | orth s | EPS/goal | "
+                  "max res | peak RSS GB | load |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in blas:
+            lines.append(f"| {r['blas']} | {r['t_eps']:.1f} | {r['t_factor']:.1f} | {r['n_solves']} | "
+                         f"{r['t_per_solve']:.3f} | {r['t_orthogonalize']:.1f} | "
+                         f"{r['ratio_to_goal']:.2f} | {r['max_residual']:.1e} | {fmt_rss(r)} | "
+                         f"{r['load']:.1f} |")
+        lines.append("")
     fit = sorted([r for r in runs if r.get("tag") == "fit" and not r.get("failed")],
                  key=lambda r: (r["N"], r["ranks"]))
     if fit:
+        avail = max(r["budget_gb"] for r in fit)     # the idle machine's (rows ran in turn)
         lines += ["Will the 3D lowest-100-modes run fit?  MUMPS's own analysis of the Cholesky of "
                   "the mass-weighted M (no numerical factorisation; PORD ordering, INFOG(7) = 4), "
-                  f"budget {fit[0]['budget_gb']:.1f} GB (memory.budget on this machine):", "",
+                  f"budget {avail:.1f} GB (memory.budget on this machine, idle):", "",
                   "| N | n | ranks | factor entries | flops | MUMPS in-core GB | MUMPS out-of-core GB "
-                  "| process GB | Krylov basis GB | in-core total GB | fits |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| process GB | Krylov basis GB | in-core total GB | fits in core | fits out of core |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in fit:
             proc = sum(r["maxrss_gb"])
             tot = r["mb_total"] / 1024.0 + proc + r["basis_gb"]
+            tot_ooc = r["ooc_mb_total"] / 1024.0 + proc + r["basis_gb"]
             lines.append(f"| {r['N']} | {r['n']} | {r['ranks']} | {r['factor_entries']:.3g} | "
                          f"{r['flops']:.2g} | {r['mb_total'] / 1024.0:.1f} | "
                          f"{r['ooc_mb_total'] / 1024.0:.1f} | {proc:.1f} | {r['basis_gb']:.2f} | "
-                         f"{tot:.1f} | {'yes' if tot <= r['budget_gb'] else 'no'} |")
+                         f"{tot:.1f} | {'yes' if tot <= avail else 'no'} | "
+                         f"{'yes' if tot_ooc <= avail else 'no'} ({tot_ooc:.1f}) |")
         lines += ["", "MUMPS GB = INFOG(17) (in core) and INFOG(27) (ICNTL(22) = 1, out of core), "
                   "all ranks; process GB = peak RSS of the ranks after assembly and analysis; basis "
                   "= (ncv + 1) n doubles, ncv = 200.", ""]
@@ -434,6 +470,7 @@ def main(argv=None):
         WORKERS[args.worker](args)
         return 0
     TIMEOUT[0] = args.timeout
+    PETSC_EXTRA[:] = args.petsc
     db = load_results()
     if not args.report:
         seed_packing(2)
@@ -455,6 +492,12 @@ def main(argv=None):
             elif part == "dos":
                 for ranks in args.ranks:
                     record(db, run_worker("dos", ranks, int(ncmp), 2), "dos")
+            elif part == "blas":
+                # the same 3D matrix with PETSc/MUMPS on Debian's netlib BLAS and on OpenBLAS
+                seed_packing(3)
+                for name, env in (("netlib", {"LD_LIBRARY_PATH": NETLIB}), ("openblas", {})):
+                    record(db, run_worker("lowest", 1, int(1e4 if args.quick else 16000), 3,
+                                          env_extra=env), "blas " + name)
             elif part == "fit3d":
                 seed_packing(3)
                 for reps in FIT_REPS:
@@ -490,6 +533,11 @@ TUNE = {
     "d ncv200 mpd100": ["--ncv", "200", "--mpd", "100"],
     "e ncv200 restart0.7": ["--ncv", "200", "--restart", "0.7"],
     "f tol1e-8": ["--tol", "1e-8"],
+    "g cgs1 (refine never)": ["--petsc", "-bv_orthog_refine", "never"],
+    "h lanczos partial": ["--petsc", "-eps_type", "lanczos", "-eps_lanczos_reorthog", "partial"],
+    "i lanczos selective": ["--petsc", "-eps_type", "lanczos", "-eps_lanczos_reorthog",
+                            "selective"],
+    "j lanczos periodic": ["--petsc", "-eps_type", "lanczos", "-eps_lanczos_reorthog", "periodic"],
 }
 
 

@@ -263,20 +263,20 @@ def test_out_of_core_factorisation_same_modes_and_its_own_check(packs, monkeypat
     out-of-core estimate INFOG(27), and the in-core refusal points to it when it would fit."""
     from ellipslepc import memory
     op = ss.operator_from_packing(tile_packing(packs["e2"], (8, 8)), "M")
-    a = ss.mumps_analysis(op.A)
+    a = ss.mumps_analysis(op.A, prefix="st_")
     inc = ss.lowest_modes(op.A, 30, deflation=op.deflation, vectors=False)
     monkeypatch.setenv("MUMPS_OOC_TMPDIR", str(tmp_path))
     opts = PETSc.Options()
     opts.setValue("st_mat_mumps_icntl_22", "1")
     try:
-        assert ss.out_of_core_requested()
+        assert ss.out_of_core_requested("st_") and not ss.out_of_core_requested()
         ooc = ss.lowest_modes(op.A, 30, deflation=op.deflation, vectors=False)
         monkeypatch.setenv(memory.ENV, "100G")
-        assert ss.check_factor_memory(op.A, force=True) == pytest.approx(
+        assert ss.check_factor_memory(op.A, force=True, prefix="st_") == pytest.approx(
             1.1 * a["ooc_mb_total"] * 2**20)
     finally:
         opts.delValue("st_mat_mumps_icntl_22")
-    assert not ss.out_of_core_requested()
+    assert not ss.out_of_core_requested("st_")
     # the factors really went to disk: MUMPS's memory in use (INFOG(22)) is smaller
     assert ooc.stats["infog22_mem_mb_total"] < inc.stats["infog22_mem_mb_total"]
     assert (np.abs(inc.eigenvalues) > 1e3 * inc.stats["zero_tol"]).sum() >= 10   # not zero modes
@@ -284,8 +284,20 @@ def test_out_of_core_factorisation_same_modes_and_its_own_check(packs, monkeypat
                                atol=1e-12 * inc.stats["norm_inf"])
     # a budget between the two estimates: in core refused, with the out-of-core hint
     monkeypatch.setenv(memory.ENV, str(int(1.2 * a["ooc_mb_total"] * 2**20)))
-    with pytest.raises(MemoryError, match=r"out of core it needs .*icntl_22 1"):
-        ss.check_factor_memory(op.A, force=True)
+    with pytest.raises(MemoryError, match=r"out of core it needs .*-st_mat_mumps_icntl_22 1"):
+        ss.check_factor_memory(op.A, force=True, prefix="st_")
+
+
+def test_mumps_analysis_reads_the_solver_prefix(packs):
+    """-st_mat_mumps_icntl_7 4 (PORD) reaches the analysis made with the EPS PC prefix only."""
+    op = ss.operator_from_packing(tile_packing(packs["e2"], (4, 4)), "M")
+    opts = PETSc.Options()
+    opts.setValue("st_mat_mumps_icntl_7", "4")
+    try:
+        assert ss.mumps_analysis(op.A, prefix="st_")["ordering"] == 4
+        assert ss.mumps_analysis(op.A)["ordering"] != 4          # auto: AMD here
+    finally:
+        opts.delValue("st_mat_mumps_icntl_7")
 
 
 if __name__ == "__main__":

@@ -316,15 +316,17 @@ def _mumps_info(F):
 MUMPS_CHECK_FRACTION = 0.25
 
 
-def mumps_analysis(A, comm=None):
+def mumps_analysis(A, comm=None, prefix=""):
     """MUMPS's analysis of the Cholesky of A, without the numerical factorisation: a dict of
     INFOG(16) / INFOG(17) (estimated MB, in-core, largest rank / all ranks), INFOG(26) / INFOG(27)
     (the same out-of-core, ICNTL(22) = 1), INFOG(20) (estimated entries in the factors) and
     INFOG(7) (the ordering used: 5 METIS, 3 SCOTCH, 4 PORD, 2 AMF, 0 AMD) and RINFOG(1) (the
     estimated flops of the elimination).  ICNTL(23) = 1 MB makes
     the numerical factorisation stop at once (INFOG(1) = -19, "ICNTL(23) too small") before it
-    allocates anything; the factor is thrown away.  -mat_mumps_icntl_* options (e.g. the
-    ordering, ICNTL(7)) apply.  Collective."""
+    allocates anything; the factor is thrown away.  ``-[prefix]mat_mumps_icntl_*`` options (e.g.
+    the ordering ICNTL(7), the workspace relaxation ICNTL(14)) apply, so with the prefix of the
+    solver's PC (``st_`` for the EPS ones) the estimate is that of the factorisation it will make.
+    Collective."""
     PETSc = _petsc()
     comm = A.getComm() if comm is None else comm
     pc = PETSc.PC().create(comm)
@@ -334,6 +336,9 @@ def mumps_analysis(A, comm=None):
         pc.setFactorSolverType("mumps")
         pc.setFactorSetUpSolverType()
         F = pc.getFactorMatrix()
+        # F takes its prefix from A's factor prefix, which the last PC with a prefix that factored
+        # A left behind (MatSetOptionsPrefixFactor; petsc4py 3.18 has no setter): set it here
+        F.setOptionsPrefix(prefix or None)
         F.setMumpsIcntl(23, 1)
         F.setMumpsIcntl(13, 1)
         pc.setUp()
@@ -356,16 +361,14 @@ def mumps_memory_estimate(A, comm=None):
 
 def out_of_core_requested(prefix=""):
     """True if the options database asks MUMPS for an out-of-core factorisation, ICNTL(22) = 1
-    (``-[prefix]st_mat_mumps_icntl_22 1`` or ``-mat_mumps_icntl_22 1``): the factors then go to
-    files in $MUMPS_OOC_TMPDIR (default /tmp) and only about INFOG(27) MB stay in memory."""
-    opts = _petsc().Options()
-    for key in (f"{prefix}st_mat_mumps_icntl_22", "mat_mumps_icntl_22"):
-        if opts.hasName(key):
-            return opts.getInt(key, 0) == 1
-    return False
+    (``-[prefix]mat_mumps_icntl_22 1``, prefix that of the factor's PC, ``st_`` for the EPS
+    solvers): the factors then go to files in $MUMPS_OOC_TMPDIR (default /tmp) and only about
+    INFOG(27) MB stay in memory."""
+    return _petsc().Options().getInt(f"{prefix}mat_mumps_icntl_22", 0) == 1
 
 
 def check_factor_memory(A, comm=None, what=None, force=False, prefix=""):
+    # prefix: the options prefix of the PC that will factor A ("st_" inside an EPS)
     """MemoryError (one line, memory.check) before MUMPS factors A if MUMPS's own analysis
     estimate (INFOG(17), all ranks of this node; INFOG(27) when an out-of-core factorisation is
     requested, :func:`out_of_core_requested`) does not fit the budget (memory.budget, taken
@@ -384,7 +387,7 @@ def check_factor_memory(A, comm=None, what=None, force=False, prefix=""):
     pessimistic = 1.4 * 8.0 * 4.96e7 * (n / 40960.0) ** 1.54 * (0.5 if ooc else 1.0)
     if not force and pessimistic <= MUMPS_CHECK_FRACTION * avail:
         return None
-    a = mumps_analysis(A, comm)
+    a = mumps_analysis(A, comm, prefix)
     need = 1.1 * (a["ooc_mb_total"] if ooc else a["mb_total"]) * 2.0 ** 20
     hint = None
     if ooc:
@@ -393,7 +396,7 @@ def check_factor_memory(A, comm=None, what=None, force=False, prefix=""):
         what = what or f"the MUMPS factorisation (n = {n}, MUMPS analysis estimate INFOG(17))"
         need_ooc = 1.1 * a["ooc_mb_total"] * 2.0 ** 20
         if need_ooc <= avail:
-            hint = (f"out of core it needs {_gib(need_ooc)} GiB: add -{prefix}st_mat_mumps_icntl_22 1 "
+            hint = (f"out of core it needs {_gib(need_ooc)} GiB: add -{prefix}mat_mumps_icntl_22 1 "
                     f"(the {_gib(8 * a['factor_entries'])} GiB of factors go to $MUMPS_OOC_TMPDIR)")
     check(what, need, available=avail, hint=hint)
     return need
@@ -469,7 +472,7 @@ def lowest_modes(A, nev, deflation=None, target=None, vectors=True, tol=1e-12, n
     if mpd is None:
         mpd = ncv
 
-    check_factor_memory(A, comm, prefix=options_prefix or "")   # before MUMPS's factorisation
+    check_factor_memory(A, comm, prefix=f"{options_prefix or ''}st_")   # before MUMPS factors
     eps = SLEPc.EPS().create(comm)
     eps.setOperators(A)
     eps.setProblemType(SLEPc.EPS.ProblemType.HEP)
@@ -672,7 +675,7 @@ def modes_in_interval(A, a, b, comm=None, vectors=True, tol=1e-12, options_prefi
         warnings.warn(f"modes_in_interval: endpoint b = 0 moved to {-sig:.3e}", RuntimeWarning,
                       stacklevel=2)
         b = -sig
-    check_factor_memory(A, comm, prefix=options_prefix or "")
+    check_factor_memory(A, comm, prefix=f"{options_prefix or ''}st_")
     pre = options_prefix or ""
     mine = _set_default_options({
         f"-{pre}st_ksp_type": "preonly",
