@@ -354,19 +354,19 @@ def tables(db):
                   "", f"max |lambda_SLEPc - lambda_scipy| / max lambda = {diff:.1e} "
                   f"(over {m} eigenvalues); splu factor nnz {c['lu_nnz']:.3g} vs MUMPS "
                   f"{s['factor_entries']:.3g}.", ""]
-    tune = sorted([r for r in runs if r.get("tag", "").startswith("tune") and not r.get("failed")],
-                  key=lambda r: r["tag"])
-    if tune:
-        lines += [f"Tuning at 2D N = {tune[0]['N']} (1 rank, 100 modes):", "",
+    tune_all = [r for r in runs if r.get("tag", "").startswith("tune") and not r.get("failed")]
+    for tN in sorted({r["N"] for r in tune_all}):
+        tune = sorted([r for r in tune_all if r["N"] == tN], key=lambda r: r["tag"])
+        lines += [f"Tuning at 2D N = {tN} (1 rank, 100 modes):", "",
                   "| variant | ncv | mpd | tol | restarts | solves | solves/pair | EPS s | "
-                  "factor s | solve s | orth s | EPS/goal | load |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "factor s | solve s | orth s | EPS/goal | max res | load |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in tune:
             lines.append(f"| {r['tag'][5:]} | {r['ncv']} | {r['mpd']} | {r['tol']:g} | {r['its']} | "
                          f"{r['n_solves']} | {r['solves_per_pair']:.2f} | {r['t_eps']:.2f} | "
                          f"{r['t_factor']:.2f} | {r['t_solve']:.2f} | "
                          f"{r.get('t_orthogonalize', float('nan')):.2f} | "
-                         f"{r['ratio_to_goal']:.2f} | {r['load']:.1f} |")
+                         f"{r['ratio_to_goal']:.2f} | {r['max_residual']:.1e} | {r['load']:.1f} |")
         lines.append("")
     blas = sorted([r for r in runs if r.get("tag", "").startswith("blas ") and not r.get("failed")],
                   key=lambda r: r["tag"])
@@ -417,26 +417,32 @@ def plot(db):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    runs = [r for r in db["runs"] if r.get("tag") in ("scaling",) and not r.get("failed")]
+    runs = [r for r in db["runs"] if r.get("tag") in ("scaling", "3d") and not r.get("failed")
+            and r.get("blas", "netlib") == "openblas"]
     if not runs:
         return
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    for ranks, mk in ((1, "o-"), (2, "s--")):
-        rr = sorted([r for r in runs if r["ranks"] == ranks and r["dim"] == 2], key=lambda r: r["N"])
-        if not rr:
-            continue
-        N = [r["N"] for r in rr]
-        ax[0].loglog(N, [r["t_eps"] for r in rr], mk, label=f"EPS total, {ranks} rank(s)")
-        ax[0].loglog(N, [r["t_factor"] for r in rr], mk, alpha=0.5, label=f"factorisation, {ranks}")
-        ax[0].loglog(N, [r["t_solve"] for r in rr], mk, alpha=0.3, label=f"solves, {ranks}")
-        ax[1].loglog(N, [max(r["maxrss_gb"]) for r in rr], mk, label=f"{ranks} rank(s), max/rank")
-    ax[0].set_xlabel("N (2D ellipses, tiled)")
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
+    for dim, col in ((2, "C0"), (3, "C3")):
+        for ranks, mk in ((1, "o-"), (2, "s--")):
+            rr = sorted([r for r in runs if r["ranks"] == ranks and r["dim"] == dim],
+                        key=lambda r: r["N"])
+            if not rr:
+                continue
+            N = [r["N"] for r in rr]
+            lab = f"{dim}D, {ranks} rank(s)"
+            ax[0].loglog(N, [r["t_eps"] for r in rr], mk, color=col, label=f"EPS total, {lab}")
+            ax[0].loglog(N, [r["t_factor"] for r in rr], mk, color=col, alpha=0.35,
+                         label=f"factorisation, {lab}")
+            ax[1].loglog(N, [sum(r["maxrss_gb"]) for r in rr], mk, color=col, label=lab)
+    ax[0].set_xlabel("N (tiled jammed packings)")
     ax[0].set_ylabel("time (s), lowest 100 modes")
     ax[0].legend(fontsize=7)
     ax[1].set_xlabel("N")
-    ax[1].set_ylabel("peak RSS per rank (GB)")
+    ax[1].set_ylabel("peak RSS, all ranks (GB)")
+    ax[1].axhline(24, color="k", lw=0.8, ls=":")
+    ax[1].text(1.1e3, 25, "24 GiB machine", fontsize=7)
     ax[1].legend(fontsize=7)
-    fig.suptitle("SLEPc + MUMPS shift-and-invert, mass-weighted M")
+    fig.suptitle("SLEPc + MUMPS shift-and-invert, mass-weighted M (OpenBLAS)")
     fig.tight_layout()
     os.makedirs(os.path.dirname(FIG), exist_ok=True)
     fig.savefig(FIG, dpi=110)
@@ -451,6 +457,7 @@ def main(argv=None):
     ap.add_argument("--n-compare", type=float, default=1e5, help="N of the scipy/tune/dos parts")
     ap.add_argument("--n-3d", type=float, default=1e5)
     ap.add_argument("--report", action="store_true", help="only print the tables and plot")
+    ap.add_argument("--variants", nargs="+", help="tune: only these variants (letters a, b, ..)")
     ap.add_argument("--timeout", type=float, default=3600.0, help="s per measurement (worker)")
     # worker options
     ap.add_argument("--worker", choices=sorted(WORKERS))
@@ -488,6 +495,8 @@ def main(argv=None):
                     record(db, run_worker("lowest", 1, int(ncmp), 2), "compare")
             elif part == "tune":
                 for name, extra in TUNE.items():
+                    if args.variants and name.split()[0] not in args.variants:
+                        continue
                     record(db, run_worker("lowest", 1, int(ncmp), 2, extra=extra), "tune " + name)
             elif part == "dos":
                 for ranks in args.ranks:
@@ -538,6 +547,8 @@ TUNE = {
     "i lanczos selective": ["--petsc", "-eps_type", "lanczos", "-eps_lanczos_reorthog",
                             "selective"],
     "j lanczos periodic": ["--petsc", "-eps_type", "lanczos", "-eps_lanczos_reorthog", "periodic"],
+    "k ncv300": ["--ncv", "300"],
+    "l ncv300 cgs1": ["--ncv", "300", "--petsc", "-bv_orthog_refine", "never"],
 }
 
 

@@ -321,9 +321,9 @@ def mumps_analysis(A, comm=None, prefix=""):
     INFOG(16) / INFOG(17) (estimated MB, in-core, largest rank / all ranks), INFOG(26) / INFOG(27)
     (the same out-of-core, ICNTL(22) = 1), INFOG(20) (estimated entries in the factors) and
     INFOG(7) (the ordering used: 5 METIS, 3 SCOTCH, 4 PORD, 2 AMF, 0 AMD) and RINFOG(1) (the
-    estimated flops of the elimination).  ICNTL(23) = 1 MB makes
-    the numerical factorisation stop at once (INFOG(1) = -19, "ICNTL(23) too small") before it
-    allocates anything; the factor is thrown away.  ``-[prefix]mat_mumps_icntl_*`` options (e.g.
+    estimated flops of the elimination).  ICNTL(23) = 1 MB makes the numerical factorisation stop
+    at once (INFOG(1) = -19, "ICNTL(23) too small") before it allocates anything; the factor is
+    thrown away.  ``-[prefix]mat_mumps_icntl_*`` options (e.g.
     the ordering ICNTL(7), the workspace relaxation ICNTL(14)) apply, so with the prefix of the
     solver's PC (``st_`` for the EPS ones) the estimate is that of the factorisation it will make.
     Collective."""
@@ -368,14 +368,15 @@ def out_of_core_requested(prefix=""):
 
 
 def check_factor_memory(A, comm=None, what=None, force=False, prefix=""):
-    # prefix: the options prefix of the PC that will factor A ("st_" inside an EPS)
     """MemoryError (one line, memory.check) before MUMPS factors A if MUMPS's own analysis
     estimate (INFOG(17), all ranks of this node; INFOG(27) when an out-of-core factorisation is
     requested, :func:`out_of_core_requested`) does not fit the budget (memory.budget, taken
     on rank 0 and broadcast so that every rank decides alike).  The analysis is only run when a
     pessimistic model says the factor could take MUMPS_CHECK_FRACTION of the budget (or
     force=True).  If the in-core factorisation does not fit but the out-of-core one would, the
-    message says so.  Returns the estimate in bytes (x 1.1), or None when not run.  Collective."""
+    message says so.  prefix: the options prefix of the PC that will factor A (``st_`` inside an
+    EPS), so that its -mat_mumps_icntl_* options count.  Returns the estimate in bytes (x 1.1),
+    or None when not run.  Collective."""
     from .memory import _gib, budget, check
     comm = A.getComm() if comm is None else comm
     mpi = comm.tompi4py()
