@@ -41,6 +41,14 @@ def peak(args, timeout=3600):
     return (int(kb[-1].split()[1]) * 1024 if kb else None), time.time() - t0, p.returncode
 
 
+def random_file(d, name, N, phi=0.9):
+    """d/name: a 2D random (overlapping) configuration of N particles at phi."""
+    raw = os.path.join(d, name)
+    subprocess.run([sys.executable, "-m", "ellipslepc", "random", "--n", str(N), "--phi",
+                    str(phi), "--out", raw, "--force"], env=env(), check=True, capture_output=True)
+    return raw
+
+
 def ensure_relaxed(d, dim, N, phi, relax=True):
     """A packing file: random at phi, relaxed (FIRE + Newton) unless relax=False (the memory of
     modes / matrix does not depend on force balance; an overlapping start has more contacts
@@ -105,10 +113,7 @@ def main():
                                   "--quiet", "--solver", "slepc"])
     if "matrix" in a.parts:
         for N in (100000, 300000):
-            raw = os.path.join(d, f"mx{N}.h5")
-            subprocess.run([sys.executable, "-m", "ellipslepc", "random", "--n", str(N), "--phi",
-                            "0.9", "--out", raw, "--force"], env=env(), check=True,
-                           capture_output=True)
+            raw = random_file(d, f"mx{N}.h5", N)
             rec("matrix", N, ["matrix", raw, "--out", os.path.join(d, "mx.npz"), "--force"])
     if "quartic" in a.parts:
         for N in (1000, 3000):
@@ -122,10 +127,7 @@ def main():
                                "--deltas", "1e-6:1e-2:5"])
     if "relax" in a.parts:
         for N in (2500, 5000):
-            raw = os.path.join(d, f"rr{N}.h5")
-            subprocess.run([sys.executable, "-m", "ellipslepc", "random", "--n", str(N), "--phi",
-                            "0.9", "--out", raw, "--force"], env=env(), check=True,
-                           capture_output=True)
+            raw = random_file(d, f"rr{N}.h5", N)
             rec("relax", N, ["relax", raw, "--out", os.path.join(d, "rl.h5"), "--force"])
     if "pack" in a.parts:
         for N in (256, 1024):

@@ -845,6 +845,12 @@ def _tmp_files(*dirs):
     return sorted(f for d in dirs if os.path.isdir(d) for f in os.listdir(d) if ".tmp-" in f)
 
 
+def _lost_or_rewritten(before, after):
+    """Shards finished before a kill that are gone or changed after it ({name: digest} maps)."""
+    return sorted(set(before) - set(after)) + sorted(
+        f for f in after if f in before and after[f] != before[f])
+
+
 def _done_shards(parts, prefix):
     """{name: (mtime_ns, size)} of the finished shards (complete files, not temporaries)."""
     if not os.path.isdir(parts):
@@ -940,8 +946,7 @@ def study_faults(d, plan=((signal.SIGTERM, 0), (signal.SIGKILL, 2), (signal.SIGT
         prob = []
         if not _status_ok(sig, rc, se):
             prob.append(f"status {rc}: {se.strip()[-200:]}")
-        lost = sorted(set(before) - set(after)) + sorted(
-            f for f in after if f in before and after[f] != before[f])
+        lost = _lost_or_rewritten(before, after)
         if lost:
             prob.append(f"finished shards lost or rewritten: {lost}")
         if redone:
@@ -1001,8 +1006,7 @@ def sweep_faults(d, plan=((signal.SIGTERM, 1), (signal.SIGKILL, 2)), seeds="1-4"
         prob = []
         if not _status_ok(sig, rc, se):
             prob.append(f"status {rc}: {se.strip()[-200:]}")
-        lost = sorted(set(before) - set(after)) + sorted(
-            f for f in after if f in before and after[f] != before[f])
+        lost = _lost_or_rewritten(before, after)
         if lost:
             prob.append(f"finished seeds lost or rewritten: {lost}")
         for f in after:
