@@ -245,8 +245,8 @@ def op3000():
 
 
 def test_mumps_analysis_predicts_the_factor_it_then_makes(op3000):
-    """INFOG(20) from the analysis alone equals INFOG(29) of the real factorisation (an SPD
-    shift, no delayed pivots); the out-of-core estimate is below the in-core one."""
+    """INFOG(20) from the analysis alone equals INFOG(29) of the real factorisation to 2% (only
+    delayed pivots could add entries); the out-of-core estimate is below the in-core one."""
     from ellipslepc import slepcsolve
     a = slepcsolve.mumps_analysis(op3000.A)
     assert a["ordering"] in (0, 2, 3, 4, 5, 6) and a["flops"] > 0

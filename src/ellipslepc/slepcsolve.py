@@ -323,10 +323,9 @@ def mumps_analysis(A, comm=None, prefix=""):
     INFOG(7) (the ordering used: 5 METIS, 3 SCOTCH, 4 PORD, 2 AMF, 0 AMD) and RINFOG(1) (the
     estimated flops of the elimination).  ICNTL(23) = 1 MB makes the numerical factorisation stop
     at once (INFOG(1) = -19, "ICNTL(23) too small") before it allocates anything; the factor is
-    thrown away.  ``-[prefix]mat_mumps_icntl_*`` options (e.g.
-    the ordering ICNTL(7), the workspace relaxation ICNTL(14)) apply, so with the prefix of the
-    solver's PC (``st_`` for the EPS ones) the estimate is that of the factorisation it will make.
-    Collective."""
+    thrown away.  ``-[prefix]mat_mumps_icntl_*`` options (e.g. the ordering ICNTL(7), the
+    workspace relaxation ICNTL(14)) apply, so with the prefix of the solver's PC (``st_`` for the
+    EPS ones) the estimate is that of the factorisation it will make.  Collective."""
     PETSc = _petsc()
     comm = A.getComm() if comm is None else comm
     pc = PETSc.PC().create(comm)
