@@ -19,10 +19,10 @@ import numba
 import numpy as np
 from numba import njit
 
-from ellipslepc import geometry as geo
-from ellipslepc.assembly import assemble
-from ellipslepc.potential import System
-from ellipslepc.scenes import random_packing
+from ellipslepc.core import geometry as geo
+from ellipslepc.mechanics.assembly import assemble
+from ellipslepc.mechanics.potential import System
+from ellipslepc.core.packing import random_packing
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")
 

@@ -87,7 +87,7 @@ def main(argv=None):
             sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
             from spectral import seed_packing
             from ellipslepc.io import write_packings
-            from ellipslepc.packing import tile_packing
+            from ellipslepc.core.packing import tile_packing
             seed = seed_packing(2)
             k = max(1, int(round((a.n / seed.N) ** 0.5)))
             pk = tile_packing(seed, (k, k)) if k > 1 else seed
@@ -138,12 +138,12 @@ def main(argv=None):
         import numpy as np
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
-        from ellipslepc.assembly import assemble
+        from ellipslepc.mechanics.assembly import assemble
         from ellipslepc.io import read_packings
-        from ellipslepc.minimize import newton_solve, NEWTON_MUMPS_MIN_N
-        from ellipslepc.packing import tile_packing
-        from ellipslepc.potential import system_from_packing
-        import ellipslepc.minimize as mn
+        from ellipslepc.relax.newton import newton_solve, NEWTON_MUMPS_MIN_N
+        from ellipslepc.core.packing import tile_packing
+        from ellipslepc.mechanics.potential import system_from_packing
+        import ellipslepc.relax.newton as mn
         pk = list(read_packings(a.packing).values())[0]
         if a.tile > 1:
             pk = tile_packing(pk, a.tile)

@@ -33,10 +33,10 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 try:
-    from ellipslepc import neighbours as nb  # noqa: E402
+    from ellipslepc.core import neighbours as nb  # noqa: E402
 except ImportError:  # running from a checkout without an installed package
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
-    from ellipslepc import neighbours as nb  # noqa: E402
+    from ellipslepc.core import neighbours as nb  # noqa: E402
 
 PHI_BOUND = {2: 1.5, 3: 2.8}
 SKIN = 0.2

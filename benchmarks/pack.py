@@ -14,8 +14,8 @@ import time
 
 import numpy as np
 
-from ellipslepc.jamming import jam, measured_residual
-from ellipslepc.potential import System
+from ellipslepc.relax import jam, measured_residual
+from ellipslepc.mechanics.potential import System
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")
 DPHI = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
@@ -26,7 +26,7 @@ def floor(pk, rng, copies=5):
     coordinate moves by one ulp (random sign), median over copies.  (A first version took the
     residual of the perturbed copy itself, which equals the residual whenever that is above
     round-off: its ratio 1.00 meant "above the floor", not "at it".)"""
-    from ellipslepc.minimize import force_residual
+    from ellipslepc.relax import force_residual
     f0 = System(pk.position, pk.orientation, pk.semi_axes, pk.box).forces().force
     vals = []
     for _ in range(copies):

@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 
-from ellipslepc import quartic as q
-from ellipslepc.jamming import jam
+from ellipslepc.analysis import quartic as q
+from ellipslepc.relax import jam
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "benchmarks", "out")

@@ -51,7 +51,7 @@ def seed_packing(dim):
     N, alpha, name = SEEDS[dim]
     path = os.path.join(OUT, name)
     if not os.path.exists(path):
-        from ellipslepc.jamming import jam
+        from ellipslepc.relax import jam
         print(f"[spectral] jamming the {dim}D seed N={N} alpha={alpha} (cached in {path})",
               file=sys.stderr, flush=True)
         pk = jam(N, dim, alpha, dphis=(DPHI,), seed=1).packings[DPHI]
@@ -67,7 +67,7 @@ def reps_for(N_target, dim):
 
 
 def tiled(N_target, dim, reps=None):
-    from ellipslepc.packing import tile_packing
+    from ellipslepc.core.packing import tile_packing
     pk = seed_packing(dim)
     reps = tuple(reps) if reps else reps_for(N_target, dim)
     return tile_packing(pk, reps) if max(reps) > 1 else pk, reps
@@ -93,12 +93,13 @@ def maxrss_gb():
 # ----------------------------------------------------------------------------------------------
 
 def build_operator(N_target, dim, comm, reps=None):
-    from ellipslepc import slepcsolve as ss
+    from ellipslepc.linalg import slepc as ss
+    from ellipslepc.spectra import slepc as sps
     t0 = time.perf_counter()
     pk, reps = tiled(N_target, dim, reps)
     t_tile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    op = ss.operator_from_packing(pk, "M", comm=comm)
+    op = sps.operator_from_packing(pk, "M", comm=comm)
     t_asm = time.perf_counter() - t0
     info = dict(N=pk.N, dim=dim, reps=list(reps), n=op.n, n_full=op.n_full, blas=blas_in_use(),
                 nnz=int(op.A.getInfo()["nz_used"]), t_tile=t_tile, t_assemble=t_asm)
@@ -112,7 +113,8 @@ def _gather_rss(comm):
 def worker_lowest(args):
     from ellipslepc.parallel import init
     PETSc = init(["spectral"] + args.petsc)
-    from ellipslepc import slepcsolve as ss
+    from ellipslepc.linalg import slepc as ss
+    from ellipslepc.spectra import slepc as sps
     comm = PETSc.COMM_WORLD
     pk, op, info = build_operator(args.N, args.dim, comm, args.reps)
     kw = {}
@@ -146,8 +148,8 @@ def worker_scipy(args):
     """scipy eigsh with a splu OPinv on the same reduced matrix (1 process)."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as sla
-    from ellipslepc.assembly import assemble_packing
-    from ellipslepc.slepcsolve import TARGET_REL
+    from ellipslepc.mechanics.assembly import assemble_packing
+    from ellipslepc.linalg.slepc import TARGET_REL
     t0 = time.perf_counter()
     pk, reps = tiled(args.N, args.dim)
     A = assemble_packing(pk, which=("M",), mass_weighted=True)["M"].tocsr()
@@ -185,7 +187,8 @@ def worker_scipy(args):
 def worker_dos(args):
     from ellipslepc.parallel import init
     PETSc = init(["spectral"] + args.petsc)
-    from ellipslepc import slepcsolve as ss
+    from ellipslepc.linalg import slepc as ss
+    from ellipslepc.spectra import slepc as sps
     comm = PETSc.COMM_WORLD
     pk, op, info = build_operator(args.N, args.dim, comm)
     t0 = time.perf_counter()
@@ -215,7 +218,8 @@ def worker_analysis(args):
     Cholesky of the mass-weighted M, in core and out of core (slepcsolve.mumps_analysis)."""
     from ellipslepc.parallel import init
     PETSc = init(["spectral"] + args.petsc)
-    from ellipslepc import slepcsolve as ss
+    from ellipslepc.linalg import slepc as ss
+    from ellipslepc.spectra import slepc as sps
     from ellipslepc.memory import budget
     comm = PETSc.COMM_WORLD
     pk, op, info = build_operator(args.N, args.dim, comm, args.reps)

@@ -8,8 +8,8 @@ from conftest import random_configuration  # noqa: E402
 from ellipslepc.parallel import init  # noqa: E402
 
 PETSc = init(sys.argv)
-from ellipslepc.assembly import assemble, assemble_petsc, particle_rows  # noqa: E402
-from ellipslepc.potential import System  # noqa: E402
+from ellipslepc.mechanics.assembly import assemble, assemble_petsc, particle_rows  # noqa: E402
+from ellipslepc.mechanics.potential import System  # noqa: E402
 
 comm = PETSc.COMM_WORLD
 rank, size = comm.getRank(), comm.getSize()

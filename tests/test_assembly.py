@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from conftest import random_configuration
-from ellipslepc import geometry as geo
-from ellipslepc.assembly import assemble, mass_metric, particle_rows
-from ellipslepc.potential import System
+from ellipslepc.core import geometry as geo
+from ellipslepc.mechanics.assembly import assemble, mass_metric, particle_rows
+from ellipslepc.mechanics.potential import System
 
 
 def make_system(rng, N, dim, model="pw", **kw):

@@ -77,7 +77,7 @@ def test_bad_files_and_outputs(tmp_path):
 
 
 def test_petsc_options_are_split_off():
-    from ellipslepc.cli import split_petsc_args
+    from ellipslepc.cli.args import split_petsc_args
     ours, petsc = split_petsc_args(["matrix", "f.h5", "-eps_nev", "5", "--out", "x.npz",
                                     "-st_type", "sinvert", "--", "-foo"])
     assert ours == ["matrix", "f.h5", "--out", "x.npz"]

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st, HealthCheck
 
-from ellipslepc import io as eio
+from ellipslepc.io import packings as eio
 from ellipslepc.io import (PackingFormatError, append_packing, list_packings, read_packing,
                            read_packings, write_packings)
-from ellipslepc.packing import Packing, packing_fraction
+from ellipslepc.core.packing import Packing, packing_fraction
 
 META = ("phi_J", "dphi", "energy", "seed", "contact_model", "phi", "alpha", "dim", "N")
 ARRAYS = ("position", "orientation", "semi_axes", "box", "mass", "inertia")

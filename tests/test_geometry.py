@@ -14,8 +14,8 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 
 import reference as ref  # noqa: E402
-from ellipslepc import geometry  # noqa: E402
-from ellipslepc.geometry import pair_contact  # noqa: E402
+from ellipslepc.core import geometry  # noqa: E402
+from ellipslepc.core.geometry import pair_contact  # noqa: E402
 
 DIMS = (2, 3)
 MODELS = ("pw", "gb")

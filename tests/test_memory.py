@@ -132,7 +132,7 @@ def test_models_grow_and_match_the_measured_points():
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     from ellipslepc.io import write_packings
-    from ellipslepc.scenes import random_packing
+    from ellipslepc.core.packing import random_packing
     d = tmp_path_factory.mktemp("mem")
     pk = random_packing(32, 2, 1.5, 0.9, seed=2)
     good = str(d / "good.h5")
@@ -150,8 +150,9 @@ def _cases(f, out):
     """(name, args, estimate in bytes) of every command on the small inputs."""
     pk = f["pk"]
     n = pk.N * pk.d_f
-    from ellipslepc import study
-    cfg, _ = study.load_config(f["cfg"])
+    from ellipslepc.studies import runner as study
+    from ellipslepc.studies import config as study_config
+    cfg, _ = study_config.load_config(f["cfg"])
     return [
         ("pack", ["pack", "--n", "16", "--dphi", "1e-4", "--out", out, "--quiet"],
          memory.estimate_pack(16, 2, 1)),
@@ -165,7 +166,7 @@ def _cases(f, out):
                      "--modes", "3", "--deltas", "1e-4", "--network", "fixed"],
          memory.estimate_quartic(pk.N, 2, 1, 1, 1)),
         ("study", ["study", f["cfg"], "--out", out, "--no-figures", "--quiet"],
-         memory.estimate_study(cfg)),
+         study_config.estimate_study(cfg)),
     ]
 
 
@@ -224,9 +225,10 @@ def test_dense_path_routes_through_memory_budget(files, monkeypatch):
 
 def test_mumps_analysis_estimate_refuses_before_the_factorisation(files, monkeypatch):
     """The MUMPS analysis (INFOG(17)) without the numerical factorisation: INFOG(29) = 0."""
-    from ellipslepc import slepcsolve
-    from ellipslepc.scenes import random_packing
-    op = slepcsolve.operator_from_packing(random_packing(3000, 2, 1.5, 0.9, seed=3), "M")
+    from ellipslepc.linalg import slepc as slepcsolve
+    from ellipslepc.spectra import slepc as sps
+    from ellipslepc.core.packing import random_packing
+    op = sps.operator_from_packing(random_packing(3000, 2, 1.5, 0.9, seed=3), "M")
     mx, total = slepcsolve.mumps_memory_estimate(op.A)
     assert 0 < mx <= total
     monkeypatch.setenv(memory.ENV, "100G")
@@ -239,15 +241,17 @@ def test_mumps_analysis_estimate_refuses_before_the_factorisation(files, monkeyp
 
 @pytest.fixture(scope="module")
 def op3000():
-    from ellipslepc import slepcsolve
-    from ellipslepc.scenes import random_packing
-    return slepcsolve.operator_from_packing(random_packing(3000, 2, 1.5, 0.9, seed=3), "M")
+    from ellipslepc.linalg import slepc as slepcsolve
+    from ellipslepc.spectra import slepc as sps
+    from ellipslepc.core.packing import random_packing
+    return sps.operator_from_packing(random_packing(3000, 2, 1.5, 0.9, seed=3), "M")
 
 
 def test_mumps_analysis_predicts_the_factor_it_then_makes(op3000):
     """INFOG(20) from the analysis alone equals INFOG(29) of the real factorisation to 2% (only
     delayed pivots could add entries); the out-of-core estimate is below the in-core one."""
-    from ellipslepc import slepcsolve
+    from ellipslepc.linalg import slepc as slepcsolve
+    from ellipslepc.spectra import slepc as sps
     a = slepcsolve.mumps_analysis(op3000.A)
     assert a["ordering"] in (0, 2, 3, 4, 5, 6) and a["flops"] > 0
     assert 0 < a["ooc_mb_total"] < a["mb_total"] and 0 < a["mb_max"] <= a["mb_total"]
@@ -264,7 +268,7 @@ def test_real_rlimit_as_without_override(tmp_path):
     check (room counted at RLIMIT_FRACTION) with one line, status 1, at once; and `random --n 2e8` (no model, ~30 GB
     of arrays) meets numpy's MemoryError: one line, status 1 as well, nothing written."""
     from ellipslepc.io import write_packings
-    from ellipslepc.scenes import random_packing
+    from ellipslepc.core.packing import random_packing
     src = str(tmp_path / "p.h5")
     write_packings(src, {"/g": random_packing(1500, 2, 1.5, 0.9, seed=1)})
     out = str(tmp_path / "m.h5")

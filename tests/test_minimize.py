@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from ellipslepc.minimize import fire_minimize, md_minimize, newton_polish, residual
-from ellipslepc.potential import system_from_packing
-from ellipslepc.scenes import random_packing
+from ellipslepc.relax import fire_minimize, md_minimize, newton_polish, residual
+from ellipslepc.mechanics.potential import system_from_packing
+from ellipslepc.core.packing import random_packing
 
 
 def config(dim, seed=4):
@@ -59,7 +59,7 @@ def test_fire_vstop_reports_unjammed():
 @pytest.mark.parametrize("dim", [2, 3])
 def test_progress_returns_do_not_change_the_fire_trajectory(dim, monkeypatch):
     """FIRE returns to Python every PROGRESS_STEPS steps; those returns must be invisible."""
-    import ellipslepc.minimize as mn
+    import ellipslepc.relax.fire as mn
     pk, s1 = config(dim)
     r1 = fire_minimize(s1, pk.mass, pk.inertia, ftol=1e-9)
     seen = []
@@ -79,7 +79,7 @@ def test_progress_returns_do_not_change_the_fire_trajectory(dim, monkeypatch):
 @pytest.mark.parametrize("dim", [2, 3])
 def test_newton_step_by_mumps_equals_superlu(dim, monkeypatch):
     """Large systems solve the Newton step with MUMPS: same polish, same floor as spsolve."""
-    import ellipslepc.minimize as mn
+    import ellipslepc.relax.newton as mn
     out = []
     for threshold in (10**9, 0):
         monkeypatch.setattr(mn, "NEWTON_MUMPS_MIN_N", threshold)
@@ -99,8 +99,8 @@ def test_newton_step_by_mumps_equals_superlu(dim, monkeypatch):
 def test_auto_relax_is_insensitive_to_one_ulp_and_lbfgs_reaches_the_floor():
     """auto (FIRE + Newton) lands on the same minimum when the input moves by one ulp (so
     1- and 2-rank runs agree); lbfgs (TAO lmvm + Newton) reaches a balanced minimum too."""
-    from ellipslepc.jamming import relax
-    from ellipslepc.potential import System
+    from ellipslepc.relax import relax
+    from ellipslepc.mechanics.potential import System
     out = {}
     for how in ("auto", "lbfgs"):
         for eps in (0.0, 1.0):

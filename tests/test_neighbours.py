@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from ellipslepc import neighbours as nb
-from ellipslepc.neighbours import VerletList, adjacency, candidate_pairs, minimum_image
+from ellipslepc.core import neighbours as nb
+from ellipslepc.core.neighbours import VerletList, adjacency, candidate_pairs, minimum_image
 
 FAST = ("kdtree", "cells", "auto")
 RATIO = 1.4

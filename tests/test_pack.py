@@ -10,10 +10,10 @@ import pytest
 
 from conftest import mpi_env
 from ellipslepc.cli import main
-from ellipslepc.contacts import contact_stats
+from ellipslepc.core.contacts import contact_stats
 from ellipslepc.io import read_packings
-from ellipslepc.packing import packing_fraction
-from ellipslepc.potential import system_from_packing
+from ellipslepc.core.packing import packing_fraction
+from ellipslepc.mechanics.potential import system_from_packing
 
 DPHI = (1e-6, 1e-3)
 
@@ -91,12 +91,12 @@ def test_packings_are_balanced_at_onset_and_compressed(request, which):
         assert pk.extra_attrs["z"] == pytest.approx(st.z)
         # the paper's count (Sec. III B): H has N_iso - N_c non-trivial zero modes,
         # separated from the rest of its spectrum by a wide gap
-        from ellipslepc.scenes import zero_modes_of_H
-        nz, gap = zero_modes_of_H(pk)
+        from ellipslepc.spectra import quartic_count
+        nz, gap, _ = quartic_count(pk)
         assert nz == st.n_iso - st.n_contacts, (g, nz, st.n_iso, st.n_contacts)
         assert gap > 1e6
         # stable: no non-trivial negative curvature beyond round-off
-        from ellipslepc.assembly import assemble
+        from ellipslepc.mechanics.assembly import assemble
         M = assemble(system, which=("M",), mass=pk.mass, inertia=pk.inertia,
                      mass_weighted=True)["M"].toarray()
         w = np.linalg.eigvalsh(M)
@@ -236,7 +236,7 @@ def test_relax_that_cannot_converge_writes_nothing_and_exits_1(tmp_path):
 def test_ladder_where_newton_once_stalled_reaches_the_floor():
     """2D N=64 alpha=2 seed 1: at dphi = 1e-3 a contact changes and Newton stalled at 2e-4 of
     the contact force; FIRE/Newton cycles now take it to the round-off floor."""
-    from ellipslepc.jamming import jam
+    from ellipslepc.relax import jam
     res = jam(64, 2, 2.0, dphis=(1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3), seed=1)
     for dphi, pk in res.packings.items():
         assert pk.extra_attrs["residual_abs"] < 1e-13, (dphi, pk.extra_attrs["residual_abs"])
@@ -294,9 +294,9 @@ def test_one_seed_on_two_ranks_makes_a_valid_packing(tmp_path):
 
 def test_protocol_steps_decided_by_newton(monkeypatch):
     """With FIRE cut into tiny chunks, Newton decides the protocol steps: same semantics."""
-    from ellipslepc import jamming
-    monkeypatch.setattr(jamming, "PROTOCOL_FIRE_CHUNK", 30)
-    res = jamming.jam(24, 2, 1.5, dphis=(1e-4,), seed=4)
+    from ellipslepc.relax import driver, protocol
+    monkeypatch.setattr(driver, "PROTOCOL_FIRE_CHUNK", 30)
+    res = protocol.jam(24, 2, 1.5, dphis=(1e-4,), seed=4)
     onset = res.onset
     assert 1e-16 < onset.energy / onset.N < 2e-16
     # the protocol toggled and halved: every recorded step obeys the switching rule
@@ -313,8 +313,8 @@ def test_protocol_steps_decided_by_newton(monkeypatch):
 
 def test_protocol_step_without_overlap_is_exact():
     """relax with vstop returns at once, V = 0, when no two particles overlap."""
-    from ellipslepc.jamming import relax
-    from ellipslepc.potential import System
+    from ellipslepc.relax import relax
+    from ellipslepc.mechanics.potential import System
     g = (np.arange(5) + 0.5) / 5
     pos = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)        # a 5 x 5 square lattice
     mu = np.tile([1.0, 1.0], (25, 1)) / np.sqrt(2.0)    # diagonal: neighbours do not touch
@@ -329,7 +329,7 @@ def test_protocol_step_without_overlap_is_exact():
 def test_interrupted_protocol_resumes_bitwise_from_its_checkpoint(tmp_path):
     """A kill in the onset search or in the dphi ladder loses nothing: the rerun from the
     checkpoint gives the same packings, bit for bit, as an uninterrupted run."""
-    from ellipslepc.jamming import jam
+    from ellipslepc.relax import jam
     kw = dict(N=16, dim=2, alpha=1.3, dphis=(1e-4, 1e-3), seed=3)
     ref = jam(**kw)
 
@@ -375,7 +375,7 @@ def test_relax_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path):
     """relax writes OUT.ckpt (finished packings + the live state); after kill -9 the rerun
     keeps what was finished bit for bit and completes the rest to a balanced packing."""
     from ellipslepc.io import write_packings
-    from ellipslepc.scenes import random_packing
+    from ellipslepc.core.packing import random_packing
     raw = tmp_path / "raw.h5"
     write_packings(str(raw), {f"/s{k}": random_packing(600, 2, 1.5, 0.92, seed=k)
                               for k in (1, 2, 3)})

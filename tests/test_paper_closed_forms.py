@@ -29,7 +29,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper2d as P  # noqa: E402
 
-from ellipslepc.geometry import pair_contact  # noqa: E402
+from ellipslepc.core.geometry import pair_contact  # noqa: E402
 
 EPS = 1.0          # spring constant eps of Eq. (1)
 RTOL = 1e-10       # the brief's tolerance for forces and torques

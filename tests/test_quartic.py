@@ -3,11 +3,11 @@ import h5py
 import numpy as np
 import pytest
 
-from ellipslepc import quartic as q
+from ellipslepc.analysis import quartic as q
 from ellipslepc import spectra
 from ellipslepc.cli import main
 from ellipslepc.io import read_packing, write_packings
-from ellipslepc.jamming import jam
+from ellipslepc.relax import jam
 
 DPHI = (1e-7, 1e-5)
 

@@ -43,7 +43,7 @@ N_GOOD = 24
 
 
 def _good_arrays(dim=2, seed=3):
-    from ellipslepc.scenes import random_packing
+    from ellipslepc.core.packing import random_packing
     pk = random_packing(N_GOOD, dim, 1.5, 0.8 if dim == 2 else 0.5, seed=seed, ratio=1.4 if dim == 2 else 1.0,
                         large_fraction=1 / 3)
     return pk
@@ -676,7 +676,7 @@ def _big_dilute(fx, n=160000, name="big_dilute.h5", phi=0.2):
     path = os.path.join(fx.d, name)
     if not os.path.exists(path):
         from ellipslepc.io import write_packings
-        from ellipslepc.scenes import random_packing
+        from ellipslepc.core.packing import random_packing
         write_packings(path, {"/g": random_packing(n, 2, 1.5, phi, seed=1)})
     return path
 
@@ -887,7 +887,8 @@ def _status_ok(sig, rc, se):
 
 def _same_study(a, b):
     """Differences between two study results files (datasets, and a few attributes)."""
-    from ellipslepc import study
+    from ellipslepc.studies import runner as study
+    from ellipslepc.studies import config as study_config
     ra, rb = study.read_study(a), study.read_study(b)
     ga = {r.group: r for r in ra.records}
     gb = {r.group: r for r in rb.records}
@@ -918,7 +919,8 @@ def study_faults(d, plan=((signal.SIGTERM, 0), (signal.SIGKILL, 2), (signal.SIGT
     each kill in a rerun of the same command (a resume), then a last rerun to the end; compare
     with an uninterrupted run.  Returns (rows, problems)."""
     import re
-    from ellipslepc import study
+    from ellipslepc.studies import runner as study
+    from ellipslepc.studies import config as study_config
     os.makedirs(d, exist_ok=True)
     cfg = os.path.join(d, "faults.toml")
     with open(cfg, "w") as fh:
@@ -1045,7 +1047,7 @@ def sweep_faults(d, plan=((signal.SIGTERM, 1), (signal.SIGKILL, 2)), seeds="1-4"
 
 
 def _same_results(a, b, fmt):
-    from ellipslepc.resultsio import read_results
+    from ellipslepc.io.results import read_results
     (_, ga), (_, gb) = read_results(a, fmt), read_results(b, fmt)
     if list(ga) != list(gb):
         return [f"groups {list(ga)} != {list(gb)}"]
@@ -1073,7 +1075,7 @@ def single_write_faults(fx, d, cmd, moments=("start", "mid"), sigs=(signal.SIGTE
         two = os.path.join(d, "two300.h5")
         if not os.path.exists(two):
             from ellipslepc.io import write_packings
-            from ellipslepc.scenes import random_packing
+            from ellipslepc.core.packing import random_packing
             write_packings(two, {"/a": random_packing(300, 2, 1.5, 0.9, seed=1),
                                  "/b": random_packing(300, 2, 1.5, 0.9, seed=2)})
         args = lambda out: ["modes", two, "--out", out, "--vectors", "--dos"]  # noqa: E731
@@ -1190,9 +1192,9 @@ def test_mpi_usage_error_ends_promptly(tmp_path):
 
 def _relaxed(N, dim, alpha, phi, seed=1, model="pw"):
     """A random overlapping configuration relaxed to force balance (jammed-like, V > 0)."""
-    from ellipslepc.jamming import relax, to_packing
-    from ellipslepc.potential import system_from_packing
-    from ellipslepc.scenes import random_packing
+    from ellipslepc.relax import relax, to_packing
+    from ellipslepc.mechanics.potential import system_from_packing
+    from ellipslepc.core.packing import random_packing
     pk = random_packing(N, dim, alpha, phi, seed=seed)
     pk.contact_model = model
     system = system_from_packing(pk)
@@ -1202,7 +1204,7 @@ def _relaxed(N, dim, alpha, phi, seed=1, model="pw"):
 
 def _touching(N, A=0.5, B=0.5, gap=-1e-6):
     """N particles in a row along x, neighbours overlapping by -gap, box 4 A_max wide."""
-    from ellipslepc.packing import Packing
+    from ellipslepc.core.packing import Packing
     L = max(4.0 * A, N * 2 * A + 1.0)
     pos = np.c_[np.arange(N) * (2 * A + gap) + 0.5, np.full(N, L / 2)]
     ori = np.tile([1.0, 0.0], (N, 1))
@@ -1243,7 +1245,7 @@ def test_two_and_three_touching_particles(N, tmp_path):
 def test_all_rattlers(tmp_path):
     """A dilute packing: every particle a rattler (a few rattler-rattler overlaps remain)."""
     from ellipslepc import spectra
-    from ellipslepc.scenes import random_packing
+    from ellipslepc.core.packing import random_packing
     pk = random_packing(40, 2, 1.5, 0.05, seed=2)
     m = spectra.analyse(pk, solver="dense", dos=True)
     assert m.attrs["n_contacts"] == 0
@@ -1272,7 +1274,7 @@ def test_gay_berne_file_analysed_with_perram_wertheim(tmp_path):
 def test_clustered_eigenvalues_tiled_slepc_equals_dense():
     """A 2x2 tiling: every band 4-fold or 2-fold degenerate; SLEPc finds every copy."""
     from ellipslepc import spectra
-    from ellipslepc.packing import tile_packing
+    from ellipslepc.core.packing import tile_packing
     pk, r = _relaxed(32, 2, 1.3, 1.0)
     t = tile_packing(pk, (2, 2))
     dense = spectra.analyse(t, solver="dense", dos=False, quantities="m")
@@ -1285,7 +1287,7 @@ def test_clustered_eigenvalues_tiled_slepc_equals_dense():
 
 @pytest.mark.slow
 def test_dphi_1e9_near_the_round_off_floor(tmp_path):
-    from ellipslepc.jamming import jam
+    from ellipslepc.relax import jam
     res = jam(16, 2, 1.5, dphis=(1e-9,), seed=1)
     pk = res.packings[1e-9]
     assert abs(pk.dphi - 1e-9) < 1e-10

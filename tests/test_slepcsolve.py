@@ -18,12 +18,13 @@ from conftest import ROOT, mpi_env  # noqa: E402
 from ellipslepc.parallel import init  # noqa: E402
 
 PETSc = init([])
-from ellipslepc import slepcsolve as ss  # noqa: E402
-from ellipslepc.assembly import assemble_packing  # noqa: E402
-from ellipslepc.contacts import rattlers  # noqa: E402
+from ellipslepc.linalg import slepc as ss
+from ellipslepc.spectra import slepc as sps  # noqa: E402
+from ellipslepc.mechanics.assembly import assemble_packing  # noqa: E402
+from ellipslepc.core.contacts import rattlers  # noqa: E402
 from ellipslepc.io import read_packings, write_packings  # noqa: E402
-from ellipslepc.packing import tile_packing  # noqa: E402
-from ellipslepc.potential import system_from_packing  # noqa: E402
+from ellipslepc.core.packing import tile_packing  # noqa: E402
+from ellipslepc.mechanics.potential import system_from_packing  # noqa: E402
 
 # name: (N, dim, alpha, phi0); dphi = 1e-4 above the onset
 SPECS = {"e2": (48, 2, 1.5, 0.7), "e3": (32, 3, 1.1, 0.5), "d2": (48, 2, 1.0, 0.7)}
@@ -33,7 +34,7 @@ MPIRUN = shutil.which("mpirun")
 
 
 def make_packings(path):
-    from ellipslepc.jamming import jam
+    from ellipslepc.relax import jam
     packs = {}
     for name, (N, dim, alpha, phi0) in SPECS.items():
         packs["/" + name] = jam(N, dim, alpha, dphis=(DPHI,), seed=1, phi0=phi0).packings[DPHI]
@@ -75,7 +76,7 @@ def midpoints(w, k):
 def test_lowest_modes_equal_dense(packs, name):
     pk = packs[name]
     w, keep, Ad = dense_spectrum(pk)
-    op = ss.operator_from_packing(pk, "M")
+    op = sps.operator_from_packing(pk, "M")
     assert np.array_equal(op.keep, keep)
     with warnings.catch_warnings():
         warnings.simplefilter("error")          # no round-off-level eigenvalue: deflated
@@ -97,13 +98,13 @@ def test_lowest_modes_equal_dense(packs, name):
 def test_disks_drop_rotations(packs):
     """alpha = 1: every rotation is contact-free (exactly zero rows), so is a rattler with none."""
     pk = packs["d2"]
-    op = ss.operator_from_packing(pk, "M")
+    op = sps.operator_from_packing(pk, "M")
     dropped = ~op.keep.reshape(pk.N, pk.d_f)
     assert dropped[:, 2].all()                   # all rotations
     free = ~np.isin(np.arange(pk.N), system_from_packing(pk).contacts()[0])
     assert np.array_equal(dropped[:, 0], free) and np.array_equal(dropped[:, 1], free)
     # the full matrix (no dropping) has N zero eigenvalues more: deflation alone cannot cope
-    full = ss.operator_from_packing(pk, "M", drop_zero=False)
+    full = sps.operator_from_packing(pk, "M", drop_zero=False)
     assert full.n == pk.N * pk.d_f
 
 
@@ -111,7 +112,7 @@ def test_disks_drop_rotations(packs):
 def test_inertia_counts_equal_dense(packs, name):
     pk = packs[name]
     w, _, _ = dense_spectrum(pk)
-    op = ss.operator_from_packing(pk, "M")
+    op = sps.operator_from_packing(pk, "M")
     t = np.concatenate([[-1.0, 1e-12 * w.max()], midpoints(w, 25), [2 * w.max()]])
     counts, info = ss.inertia_counts(op.A, t, return_info=True)
     expect = np.searchsorted(w, t)              # #{w < t}
@@ -131,7 +132,7 @@ def test_inertia_zero_modes_of_H(packs, name):
     rank = int(np.argmax(ratios)) + 1           # the largest gap in the singular values
     assert ratios[rank - 1] > 1e6
     n_zero = Hd.shape[0] - rank
-    op = ss.operator_from_packing(pk, "H", contacts=cont)
+    op = sps.operator_from_packing(pk, "H", contacts=cont)
     assert op.n == Hd.shape[0]
     lo, hi = sv[rank], sv[rank - 1]             # gap (lo, hi)
     t = np.sqrt(lo * hi) * np.array([1e-2, 1.0, 1e2]) if hi / lo > 1e6 else [np.sqrt(lo * hi)]
@@ -144,7 +145,7 @@ def test_inertia_zero_modes_of_H(packs, name):
 def test_target_exactly_zero_and_roundoff(packs):
     pk = packs["e2"]
     w, _, _ = dense_spectrum(pk)
-    op = ss.operator_from_packing(pk, "M")
+    op = sps.operator_from_packing(pk, "M")
     ref = ss.lowest_modes(op.A, 10, deflation=op.deflation, vectors=False).eigenvalues
     with pytest.warns(RuntimeWarning, match="target 0"):
         r0 = ss.lowest_modes(op.A, 10, deflation=op.deflation, target=0.0, vectors=False)
@@ -160,7 +161,7 @@ def test_target_exactly_zero_and_roundoff(packs):
 def test_modes_in_interval(packs):
     pk = packs["e3"]
     w, _, Ad = dense_spectrum(pk)
-    op = ss.operator_from_packing(pk, "M")
+    op = sps.operator_from_packing(pk, "M")
     b = midpoints(w, 8)[2]
     with pytest.warns(RuntimeWarning, match="a = 0"):
         lam, X = ss.modes_in_interval(op.A, 0.0, b)
@@ -178,7 +179,7 @@ def test_tiled_packing_static_and_spectrum_contains_original(packs):
     system = system_from_packing(t)
     f = system.forces().force
     assert np.abs(f).max() < 1e-12                        # residual at the round-off floor
-    from ellipslepc.jamming import measured_residual
+    from ellipslepc.relax import measured_residual
     assert measured_residual(system)[1] < 1e-9
     pairs = system.contacts()[0]
     assert len(pairs) == 4 * len(system_from_packing(pk).contacts()[0])
@@ -187,7 +188,7 @@ def test_tiled_packing_static_and_spectrum_contains_original(packs):
     # quartic count of the tiled packing: K (N_iso - N_c) + (K - 1)(d - 1)
     assert te["n_iso"] - te["n_contacts"] == 4 * (ea["n_iso"] - ea["n_contacts"]) + 3
     w, _, _ = dense_spectrum(pk)
-    op = ss.operator_from_packing(t, "M")
+    op = sps.operator_from_packing(t, "M")
     with pytest.warns(RuntimeWarning, match="below the target"):
         res = ss.lowest_modes(op.A, 80, deflation=op.deflation, vectors=False, verify=True)
     assert res.stats["verified"]                 # no missed copy of a degenerate eigenvalue
@@ -212,7 +213,7 @@ def test_two_ranks_equal_serial(packs, tmp_path):
     ref = {}
     for name in ("e2", "e3"):
         pk = packs[name]
-        op = ss.operator_from_packing(pk, "M")
+        op = sps.operator_from_packing(pk, "M")
         ref[name + "_lam"] = ss.lowest_modes(op.A, NEV, deflation=op.deflation,
                                              vectors=False).eigenvalues
         w, _, _ = dense_spectrum(pk)
@@ -234,7 +235,7 @@ def _mpi_main(path, refpath):
     packs = {k.strip("/"): v for k, v in read_packings(path).items()}
     worst, ok = 0.0, True
     for name, pk in packs.items():
-        op = ss.operator_from_packing(pk, "M", comm=comm)
+        op = sps.operator_from_packing(pk, "M", comm=comm)
         lo, hi = op.A.getOwnershipRange()
         assert hi - lo < op.n or comm.getSize() == 1
         res = ss.lowest_modes(op.A, NEV, deflation=op.deflation)
@@ -262,7 +263,7 @@ def test_out_of_core_factorisation_same_modes_and_its_own_check(packs, monkeypat
     """-st_mat_mumps_icntl_22 1: the same eigenvalues as in core; the memory check then uses the
     out-of-core estimate INFOG(27), and the in-core refusal points to it when it would fit."""
     from ellipslepc import memory
-    op = ss.operator_from_packing(tile_packing(packs["e2"], (8, 8)), "M")
+    op = sps.operator_from_packing(tile_packing(packs["e2"], (8, 8)), "M")
     a = ss.mumps_analysis(op.A, prefix="st_")
     inc = ss.lowest_modes(op.A, 30, deflation=op.deflation, vectors=False)
     monkeypatch.setenv("MUMPS_OOC_TMPDIR", str(tmp_path))
@@ -290,7 +291,7 @@ def test_out_of_core_factorisation_same_modes_and_its_own_check(packs, monkeypat
 
 def test_mumps_analysis_reads_the_solver_prefix(packs):
     """-st_mat_mumps_icntl_7 4 (PORD) reaches the analysis made with the EPS PC prefix only."""
-    op = ss.operator_from_packing(tile_packing(packs["e2"], (4, 4)), "M")
+    op = sps.operator_from_packing(tile_packing(packs["e2"], (4, 4)), "M")
     opts = PETSc.Options()
     opts.setValue("st_mat_mumps_icntl_7", "4")
     try:

@@ -9,10 +9,10 @@ import pytest
 
 from conftest import ROOT, mpi_env
 from ellipslepc import spectra
-from ellipslepc.assembly import assemble_packing, mass_metric
+from ellipslepc.mechanics.assembly import assemble_packing, mass_metric
 from ellipslepc.io import write_packings
-from ellipslepc.jamming import jam
-from ellipslepc.potential import system_from_packing
+from ellipslepc.relax import jam
+from ellipslepc.mechanics.potential import system_from_packing
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,7 @@ def packfile(jammed, tmp_path_factory):
 
 def _fd_dynamical(pk, h=1e-7):
     """Mass-weighted finite-difference Hessian (central differences of the generalised forces)."""
-    from ellipslepc.minimize import apply_displacement
+    from ellipslepc.relax import apply_displacement
     system = system_from_packing(pk)
     n = pk.N * pk.d_f
     J = np.empty((n, n))
@@ -92,7 +92,7 @@ def test_h_zero_modes_equal_n_minus_rank(jammed, key):
     r = spectra.analyse(pk, solver="dense")
     cnt = spectra.counting(pk)
     system = system_from_packing(pk)
-    from ellipslepc.assembly import assemble
+    from ellipslepc.mechanics.assembly import assemble
     H = assemble(system, which=("H",), mass=pk.mass, inertia=pk.inertia, mass_weighted=True,
                  contacts=(cnt["pairs"][cnt["alive"]], cnt["lam"][cnt["alive"]]))["H"]
     keep = np.repeat(~cnt["rattler"], pk.d_f)
@@ -166,7 +166,7 @@ def test_modes_file_roundtrip_and_digest(jammed, tmp_path):
         assert np.array_equal(back[k], v, equal_nan=v.dtype.kind == "f"), k
     assert back.attrs["n_quartic"] == r.attrs["n_quartic"]
     assert back["eigenvectors"].shape == (pk.N * pk.d_f, 5)
-    from ellipslepc.resultsio import ResultsFormatError
+    from ellipslepc.io.results import ResultsFormatError
     with pytest.raises(ResultsFormatError, match="another packing"):
         spectra.read_modes(str(path), packing=jammed["2d_1e-7"])
 
@@ -299,7 +299,7 @@ def test_slepc_modes_cli_two_ranks_equal_serial(packfile, tmp_path):
 def test_unstable_tiled_packing_negative_modes_counted(jammed):
     """Periodic copies of a static packing are static but need not be stable: Bloch modes the
     small box could not hold may be negative.  Both paths count them and D(omega) survives."""
-    from ellipslepc.packing import tile_packing
+    from ellipslepc.core.packing import tile_packing
     pk = tile_packing(jammed["2d_1e-4"], (2, 2))
     d = spectra.analyse(pk, solver="dense", dos=True)
     s = spectra.analyse(pk, solver="slepc", nev=20, dos=True)
@@ -331,7 +331,7 @@ def test_band_by_spectrum_slicing_equals_dense(jammed):
 
 def test_dense_path_refuses_what_does_not_fit(jammed, monkeypatch):
     """A clear memory error before LAPACK starts, not an OOM kill (issue 7, load)."""
-    monkeypatch.setattr(spectra, "available_memory", lambda: 100 * 2**10)   # 100 KiB
+    monkeypatch.setattr(spectra.common, "available_memory", lambda: 100 * 2**10)   # 100 KiB
     with pytest.raises(MemoryError, match="--solver slepc"):
         spectra.analyse(jammed["2d_1e-4"], solver="dense")
     assert spectra.dense_memory(3000) < 0.5 * 2**30

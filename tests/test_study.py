@@ -11,9 +11,11 @@ import pytest
 
 from conftest import ROOT, mpi_env
 
-from ellipslepc import study
+from ellipslepc.studies import runner as study
+from ellipslepc.studies import config as study_config
 from ellipslepc.cli import main
-from ellipslepc.figures import FIGURES, fit_loglog
+from ellipslepc.studies.figures import FIGURES
+from ellipslepc.studies.fits import fit_loglog
 
 MPIRUN = shutil.which("mpirun")
 
@@ -75,8 +77,8 @@ def test_missing_config_and_bad_results(tmp_path, capsys):
 
 def test_shipped_studies_parse():
     for name in ("quick", "paper-2d", "paper-3d", "paper-2d-n64", "paper-3d-n64"):
-        cfg, _ = study.load_config(os.path.join(ROOT, "studies", f"{name}.toml"))
-        tasks = study.expand_tasks(cfg)
+        cfg, _ = study_config.load_config(os.path.join(ROOT, "studies", f"{name}.toml"))
+        tasks = study_config.expand_tasks(cfg)
         assert len(tasks) == len({t.name for t in tasks})
         # seed-major: every sample-1 task comes before any sample-2 task of its series
         firsts = [t.index for t in tasks if t.seed == cfg["series"][0]["seed0"]]
@@ -188,7 +190,7 @@ def test_quick_study_end_to_end_on_two_ranks(tmp_path):
 
 
 def test_quaternion_maps_x_onto_axis():
-    from ellipslepc.export import quaternion_from_x
+    from ellipslepc.io.xyz import quaternion_from_x
     rng = np.random.default_rng(3)
     mu = rng.normal(size=(20, 3))
     mu /= np.linalg.norm(mu, axis=1)[:, None]

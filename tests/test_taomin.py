@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, mpi_env
-from ellipslepc import geometry as geo
+from ellipslepc.core import geometry as geo
 from ellipslepc.parallel import init
-from ellipslepc.potential import system_from_packing
-from ellipslepc.scenes import random_packing
+from ellipslepc.mechanics.potential import system_from_packing
+from ellipslepc.core.packing import random_packing
 
 PETSc = init([])
-from ellipslepc.assembly import assemble  # noqa: E402
-from ellipslepc.taomin import _Problem, generalised_residual, tao_minimize  # noqa: E402
+from ellipslepc.mechanics.assembly import assemble  # noqa: E402
+from ellipslepc.relax.tao import _Problem, generalised_residual, tao_minimize  # noqa: E402
 
 # (dim, N, alpha, phi): 2D bidisperse ellipses, 3D prolate spheroids, both above jamming
 CASES = {2: (2, 30, 1.5, 0.9), 3: (3, 60, 1.3, 0.8)}
@@ -222,9 +222,9 @@ def test_tao_max_it_on_the_command_line():
         import sys
         from ellipslepc.parallel import init
         PETSc = init(sys.argv)
-        from ellipslepc.scenes import random_packing
-        from ellipslepc.potential import system_from_packing
-        from ellipslepc.taomin import tao_minimize
+        from ellipslepc.core.packing import random_packing
+        from ellipslepc.mechanics.potential import system_from_packing
+        from ellipslepc.relax.tao import tao_minimize
         s = system_from_packing(random_packing(30, 2, 1.5, 0.9, seed=1))
         r = tao_minimize(s, method=sys.argv[1], maxit=10000)
         print("RESULT", r.iterations, r.reason)
@@ -242,15 +242,15 @@ import sys
 import numpy as np
 from ellipslepc.parallel import init
 PETSc = init(sys.argv)
-from ellipslepc.scenes import random_packing
-from ellipslepc.potential import system_from_packing
-from ellipslepc.taomin import tao_minimize, generalised_residual
+from ellipslepc.core.packing import random_packing
+from ellipslepc.mechanics.potential import system_from_packing
+from ellipslepc.relax.tao import tao_minimize, generalised_residual
 comm = PETSc.COMM_WORLD
 rank = comm.getRank()
 for dim, N, alpha, phi in ((2, 30, 1.5, 0.9), (3, 60, 1.3, 0.8)):
     pk = random_packing(N, dim, alpha, phi, seed=1)
     # the pair kernel split over the ranks, summed with Allreduce, equals the serial forces
-    from ellipslepc.taomin import split_forces
+    from ellipslepc.mechanics.potential import split_forces
     s = system_from_packing(pk)
     fa, fb = s.forces(), split_forces(s, comm.tompi4py())
     assert abs(fa.energy - fb.energy) <= 1e-13 * fa.energy

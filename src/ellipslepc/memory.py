@@ -12,8 +12,13 @@ fitted to peak RSS measured with ``/usr/bin/time -f %M`` (``./run bench robustne
 points in benchmarks/out/memory.json; the table in docs/robustness.md, "Limits"), each with a
 safety factor SAFETY on the fitted slope.
 
-:func:`check` raises ``MemoryError("out of memory: <what> needs about X GiB, Y GiB available
-(set ELLIPSLEPC_MEMORY_LIMIT to override)")``; ``cli.main`` prints it as one line, status 1.
+:func:`check` raises :class:`~ellipslepc.errors.ResourceError` (a ``MemoryError``) "out of
+memory: <what> needs about X GiB, Y GiB available (set ELLIPSLEPC_MEMORY_LIMIT to override)";
+the command line prints it as one line, status 1.
+
+Layer: beside :mod:`ellipslepc.core` (it knows d_f from the geometry and nothing above).  The
+study estimate, which needs the spectral solver choice, is
+:func:`ellipslepc.studies.config.estimate_study`.
 """
 from __future__ import annotations
 
@@ -23,9 +28,12 @@ import re
 import resource
 from typing import Mapping, Optional
 
+from .core.geometry import dof_per_particle
+from .errors import InputError, ResourceError
+
 __all__ = ["budget", "parse_size", "check", "check_relax", "estimate_pack", "estimate_relax",
            "estimate_modes_dense", "estimate_modes_slepc", "estimate_matrix",
-           "estimate_quartic", "estimate_study", "estimate_figures", "estimate_modes",
+           "estimate_quartic", "estimate_figures", "dense_bytes", "estimate_modes",
            "estimate_random", "ENV", "SAFETY"]
 
 ENV = "ELLIPSLEPC_MEMORY_LIMIT"
@@ -43,10 +51,10 @@ def parse_size(text) -> int:
     """'2G', '500M', '1.5GiB', '4096' (bytes) -> bytes (binary units).  ValueError if bad."""
     m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][+-]?[0-9]+)?)\s*([A-Za-z]*)\s*", str(text))
     if not m or m.group(2).upper() not in _UNITS:
-        raise ValueError(f"{ENV}: expected a size like 2G or 500M, got {text!r}")
+        raise InputError(f"{ENV}: expected a size like 2G or 500M, got {text!r}")
     v = float(m.group(1)) * _UNITS[m.group(2).upper()]
     if not math.isfinite(v) or v < 0:
-        raise ValueError(f"{ENV}: expected a size like 2G or 500M, got {text!r}")
+        raise InputError(f"{ENV}: expected a size like 2G or 500M, got {text!r}")
     return int(v)
 
 
@@ -158,21 +166,21 @@ def budget() -> Optional[int]:
     return min(known) if known else None
 
 
-def _gib(b) -> str:
+def gib(b) -> str:
     g = b / GiB
     return f"{g:.2f}" if g < 10 else f"{g:.1f}"
 
 
 def check(what: str, need_bytes: float, available: Optional[float] = None,
           hint: Optional[str] = None) -> None:
-    """MemoryError (one line) if ``need_bytes`` exceeds the budget (``available``: a budget
+    """ResourceError (a MemoryError, one line) if ``need_bytes`` exceeds the budget (``available``: a budget
     given by the caller instead of :func:`budget`)."""
     avail = budget() if available is None else available
     if avail is None or need_bytes <= avail:
         return
     extra = f"{hint}, or set {ENV} to override" if hint else f"set {ENV} to override"
-    raise MemoryError(f"out of memory: {what} needs about {_gib(need_bytes)} GiB, "
-                      f"{_gib(max(avail, 0))} GiB available ({extra})")
+    raise ResourceError(f"out of memory: {what} needs about {gib(need_bytes)} GiB, "
+                      f"{gib(max(avail, 0))} GiB available ({extra})")
 
 
 # ------------------------------------------------------------------------------ the models
@@ -207,7 +215,6 @@ PACKING_PER_PARTICLE = 8 * 20
 
 
 def _dof(N, dim):
-    from .geometry import dof_per_particle
     return int(N) * dof_per_particle(int(dim))
 
 
@@ -250,8 +257,13 @@ def estimate_modes_dense(n, quantities="all"):
     plus dense H and S ("all"): spectra.dense_memory, 48 (32) bytes per n^2, plus DENSE_BASE.
     Measured 2D (all, with D(omega)): 38-52 bytes per n^2 at n = 900 .. 3000, and 58 MiB above
     the 175 MiB base at n = 900 (model 37 + 64)."""
-    from .spectra import dense_memory
-    return float(dense_memory(n, quantities)) + DENSE_BASE
+    return float(dense_bytes(n, quantities)) + DENSE_BASE
+
+
+def dense_bytes(n, quantities="all"):
+    """Peak bytes of the dense path: M, its deflated copy, the eigenvectors and LAPACK's work
+    (about 4 n^2 doubles), plus the dense H and S for their spectra ("all")."""
+    return (4 + (2 if quantities == "all" else 0)) * 8 * int(n) ** 2
 
 
 #: the intercept of the dense path (scipy / LAPACK set-up, the sparse matrices)
@@ -268,7 +280,7 @@ def estimate_modes_slepc(n, dim=2, nev=100, ranks=1, vectors=False):
     n = int(n)
     nev = int(nev or 100)
     ncv = max(2 * nev, nev + 32)
-    df = 3 if int(dim) == 2 else 5
+    df = dof_per_particle(int(dim))
     basis = 2 * 8.0 * ncv * n
     mat = 2 * 12.0 * 8 * df * n
     vec = 8.0 * nev * n if vectors else 0.0
@@ -305,25 +317,6 @@ def estimate_quartic(N, dim=2, n_modes=1, n_vectors=0, n_deltas=33):
     modes file (n_vectors x n doubles)."""
     n = _dof(N, dim)
     return SAFETY * (QUARTIC_PER_N2 * n * n + 8.0 * n * max(int(n_vectors), 1))
-
-
-def estimate_study(cfg) -> float:
-    """study: its largest task (one rank does one task at a time): jam + spectra (+ the
-    eigenvectors and the quartic response when the task has quartic)."""
-    from .spectra import choose_solver
-    worst = 0.0
-    sp = cfg["spectra"]
-    for s in cfg["series"]:
-        for dim in s["dims"]:
-            for N in s["N"]:
-                n = _dof(N, dim)
-                solver = sp["solver"] if sp["solver"] != "auto" else choose_solver(n, sp["nev"])
-                m = estimate_modes(N, dim, solver, sp["nev"], "all", vectors=s["quartic"])
-                need = max(estimate_pack(N, dim, len(s["dphi"])), m)
-                if s["quartic"]:
-                    need = max(need, m + estimate_quartic(N, dim, cfg["quartic"]["modes"]))
-                worst = max(worst, need)
-    return worst
 
 
 def estimate_figures(path) -> float:

@@ -1,0 +1,163 @@
+"""The one atomic, fsync'd writer every command uses (packings, results, modes, quartic,
+figures, report, matrices, XYZ, checkpoints).
+
+Contract: a file is written under a temporary name ``<path>.tmp-<pid>`` in the same directory,
+flushed to disk (fsync) and renamed over ``path`` (``os.replace``), then the directory entry is
+fsynced.  A crash or a kill leaves the old file or the new one, never a half-written file; a
+failed write removes its temporary and raises the OSError (full disk, size limit, read-only
+directory).  Temporaries of writers that were killed (SIGKILL, power loss) are removed the next
+time the same path is written, when their process no longer exists.
+
+* :func:`atomic_path` -- a context manager yielding the temporary name to write; committed on a
+  normal exit, removed on an exception.  ``suffix`` keeps an extension (matplotlib picks the
+  format from it).
+* :func:`write_bytes`, :func:`write_text` -- a whole file in one call.
+* :func:`h5_file` -- an HDF5 file to fill, committed on exit; up to ``IN_MEMORY_MAX`` bytes it
+  is built in memory and written with Python's file I/O, so write errors are ordinary OSErrors.
+* :func:`temporary_name`, :func:`commit` -- the two primitives, for writers that cannot use a
+  context manager (PETSc's collective binary viewer writes on every rank).
+* :func:`nbytes` -- the size estimate of an HDF5 file holding some arrays.
+"""
+from __future__ import annotations
+
+import errno
+import glob
+import io as _stdio
+import os
+import resource
+import shutil
+from contextlib import contextmanager
+from typing import Iterator, Optional
+
+import h5py
+import numpy as np
+
+__all__ = ["IN_MEMORY_MAX", "temporary_name", "commit", "atomic_path", "write_bytes",
+           "write_text", "h5_file", "nbytes", "space_check", "remove_stale"]
+
+# Files up to this size are built in memory and written with plain file I/O: a full disk or
+# a file-size limit (ulimit -f) is then a clean OSError.  libhdf5 meeting a write error itself
+# fails at close time, and h5py can crash (segfault) while unwinding it.
+IN_MEMORY_MAX = 1 << 30
+
+
+def temporary_name(path: str, pid: Optional[int] = None, suffix: str = "") -> str:
+    """``<path>.tmp-<pid><suffix>``: the temporary name of a write of ``path``."""
+    return f"{path}.tmp-{os.getpid() if pid is None else int(pid)}{suffix}"
+
+
+def _fsync(path: str) -> None:
+    with open(path, "rb+") as fh:
+        os.fsync(fh.fileno())
+
+
+def commit(tmp: str, path: str) -> None:
+    """Flush ``tmp`` to disk and rename it over ``path`` (then fsync the directory)."""
+    _fsync(tmp)
+    os.replace(tmp, path)
+    try:  # make the rename durable too (POSIX); harmless where unsupported
+        fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
+def remove_stale(path: str) -> None:
+    """Remove ``<path>.tmp-<pid>*`` left by a writer that was killed (SIGKILL, power loss):
+    only those whose process no longer exists on this machine."""
+    for old in glob.glob(glob.escape(path) + ".tmp-*"):
+        pid = old.rsplit(".tmp-", 1)[1].split(".", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            try:
+                os.remove(old)
+            except OSError:
+                pass
+        except (PermissionError, OverflowError, OSError):
+            pass
+
+
+@contextmanager
+def atomic_path(path: str, suffix: str = "") -> Iterator[str]:
+    """Yield a temporary name next to ``path``; commit it over ``path`` when the block ends
+    normally, remove it when the block raises (KeyboardInterrupt and SIGTERM included)."""
+    path = os.fspath(path)
+    remove_stale(path)
+    tmp = temporary_name(path, suffix=suffix)
+    try:
+        yield tmp
+        commit(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def space_check(path: str, nbytes: int) -> None:
+    """OSError before writing ``nbytes`` to ``path`` if the size limit or the free space is short."""
+    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if soft != resource.RLIM_INFINITY and nbytes > soft:
+        raise OSError(errno.EFBIG, f"{os.strerror(errno.EFBIG)} (needs about {nbytes} bytes, "
+                      f"the file size limit is {soft})", path)
+    try:
+        st = os.statvfs(os.path.dirname(os.path.abspath(path)))
+    except OSError:
+        return
+    free = st.f_bavail * st.f_frsize
+    if nbytes > free:
+        raise OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)} (needs about {nbytes} bytes, "
+                      f"{free} free)", path)
+
+
+def write_bytes(path: str, data) -> None:
+    """Write the bytes-like ``data`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        space_check(tmp, len(memoryview(data).cast("B")))
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+
+
+def write_text(path: str, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    write_bytes(path, text.encode("utf-8"))
+
+
+@contextmanager
+def h5_file(path: str, estimate: int, source: Optional[str] = None, **kw) -> Iterator[h5py.File]:
+    """An HDF5 file to fill; when the block ends normally it is committed over ``path``.
+
+    ``estimate``: its size in bytes (:func:`nbytes`), checked against the free space first.
+    ``source``: start from a copy of this file (append).  ``kw`` go to ``h5py.File``."""
+    path = os.fspath(path)
+    with atomic_path(path) as tmp:
+        if source is not None:
+            estimate += os.path.getsize(source)
+        space_check(tmp, estimate)
+        if estimate <= IN_MEMORY_MAX:
+            if source is not None:
+                with open(source, "rb") as fh:
+                    buf = _stdio.BytesIO(fh.read())
+                f = h5py.File(buf, "a", **kw)
+            else:
+                buf = _stdio.BytesIO()
+                f = h5py.File(buf, "w", **kw)
+            with f:
+                yield f
+            with open(tmp, "wb") as fh:
+                fh.write(buf.getbuffer())
+        else:
+            if source is not None:
+                shutil.copyfile(source, tmp)
+            with h5py.File(tmp, "a" if source is not None else "w", **kw) as f:
+                yield f
+
+
+def nbytes(arrays) -> int:
+    """Rough size of an HDF5 file holding ``arrays``: data plus per-dataset overhead."""
+    return sum(int(np.asarray(a).nbytes) + 4096 for a in arrays) + 65536

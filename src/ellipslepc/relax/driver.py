@@ -1,0 +1,202 @@
+"""The minimiser driver: :func:`relax` chooses and chains FIRE, Newton, TAO and damped MD.
+
+Contract: :func:`relax` minimises a :class:`~ellipslepc.mechanics.potential.System` in place at
+fixed box and sizes and returns a :class:`~ellipslepc.relax.fire.MinResult`; ``minimizer`` is one
+of :data:`MINIMIZERS` (docs/packing.md, "Minimisers").  :func:`to_packing` turns a relaxed
+system into a :class:`~ellipslepc.core.packing.Packing` with its contact statistics and
+residuals; :func:`floor` is the scale of the residual's double-precision floor.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..core.contacts import contact_stats
+from ..core.packing import Packing
+from ..errors import InputError
+from ..parallel import init
+from .fire import MinResult, fire_minimize, md_minimize, residual
+from .newton import newton_polish
+from .tao import tao_minimize
+
+#: Verlet skin of the protocol's and relax's systems, in units of B_min (System's default is
+#: 0.1): FIRE moves particles far at the start of a minimisation and rebuilt the list every few
+#: steps (368 rebuilds in 2000 steps, 2D N = 1e4); 0.3 costs 1-2 % more candidate pairs.
+SKIN = 0.3
+
+MINIMIZERS = ("auto", "fire", "cg", "newton", "md", "lbfgs")
+
+TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-search Newton
+
+#: protocol steps: FIRE runs in chunks of this many steps; after each chunk that did not decide
+#: the step, Newton's method on the contact network decides it (see relax)
+PROTOCOL_FIRE_CHUNK = 3000
+
+def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
+          minimizer="auto", ktol=1e-20, comm=None, progress=None):
+    """Minimise `system` in place with `minimizer` (docs/packing.md):
+
+    auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
+    floor (FIRE alone slows down badly near onset, along the flat quartic directions; Newton
+    converges in a few iterations from 1e-4); fire: FIRE alone to 1e-9 of the contact force;
+    cg / newton: TAO bncg / bnls; md: damped MD to K/N < ktol.  vstop >= 0 (protocol steps):
+    also stop once V/N <= vstop; a configuration without any overlap (V = 0 exactly) is
+    returned at once, and FIRE runs in chunks of PROTOCOL_FIRE_CHUNK steps, each followed by
+    Newton's method (which either finds the positive-energy minimum, or drives V/N below vstop
+    when the overlaps can be removed), so that nearly jammed states need not be relaxed by FIRE.
+    comm: an mpi4py communicator; with more than one rank the FIRE pair forces and TAO's
+    evaluations are split over the ranks (the Newton polish is replicated).  progress: called
+    as progress(stage, step, V/N, residual, config) by FIRE ("fire"), Newton ("newton") and TAO;
+    config is (position, orientation) of the live state, or None.
+    lbfgs: like auto outside the protocol, with TAO's limited-memory quasi-Newton (lmvm,
+    L-BFGS) in place of FIRE as the first stage:
+    2.8x less CPU than FIRE from a random overlapping start at 2D N = 1e4, but a 1-ulp change
+    of the input moves its minimum by 1e-2 (FIRE: 2e-16), so its result depends on the rank
+    count (docs/packing.md, "L-BFGS").  Returns a MinResult.
+    """
+    if minimizer not in MINIMIZERS:
+        raise InputError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
+    t0 = time.perf_counter()
+    if vstop >= 0:
+        fr = system.forces()
+        if fr.energy == 0.0:          # no overlap at all: exactly unjammed, nothing to do
+            return MinResult("energy below vstop", True, 0, 0.0, 0.0, 0, 0,
+                             time.perf_counter() - t0)
+    first_stage = "fire"
+    if minimizer == "lbfgs":
+        minimizer, first_stage = "auto", "lmvm"
+    if minimizer in TAO_METHOD:
+        return _tao_relax(system, TAO_METHOD[minimizer], ftol, maxsteps, vstop,
+                          ftol_rel if vstop >= 0 else 0.0, comm=comm, progress=progress)
+    if minimizer == "md" and vstop < 0:   # damped MD (Eqs. 3-4) to K/N < ktol
+        return md_minimize(system, mass, inertia, ktol=ktol)
+    if minimizer == "fire":   # FIRE alone, to 1e-9 of the mean contact force
+        r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=1e-9, vstop=vstop,
+                          maxsteps=min(maxsteps, 500_000), comm=comm, progress=progress)
+        r.converged = r.status != "maxsteps"
+        return r
+    N = system.N
+    if vstop >= 0:
+        # protocol step: FIRE in chunks, Newton decides when FIRE has not
+        total = 0
+        chunk = PROTOCOL_FIRE_CHUNK
+        while True:
+            r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
+                              maxsteps=min(chunk, maxsteps - total), comm=comm, progress=progress)
+            r.steps += total
+            total = r.steps
+            if r.status != "maxsteps" or total >= maxsteps:
+                break
+            res, _ = newton_polish(system, ftol=ftol, vstop=vstop, maxit=8, progress=progress)
+            fr = system.forces()
+            if fr.energy / N <= vstop:
+                r.status, r.converged, r.energy, r.residual = "energy below vstop", True, \
+                    fr.energy, res
+                r.wall_time = time.perf_counter() - t0
+                return r
+            if res <= max(ftol, 1e3 * floor(system), ftol_rel * _fmean(system, fr)):
+                # a positive-energy minimum (to ftol_rel at least): the step is decided
+                r.status, r.converged, r.energy, r.residual = "converged", True, fr.energy, res
+                r.wall_time = time.perf_counter() - t0
+                return r
+            chunk *= 2
+    elif first_stage == "lmvm":
+        r = _tao_relax(system, "lmvm", ftol, maxsteps, -1.0, ftol_rel, comm=comm,
+                       progress=progress)
+        fr = system.forces()
+        if r.residual <= max(ftol, 1e3 * floor(system), 10.0 * ftol_rel * _fmean(system, fr)):
+            r.status, r.converged = "converged", True
+        else:       # L-BFGS stopped short (line search, budget): FIRE goes on from there
+            more = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel,
+                                 maxsteps=maxsteps, comm=comm, progress=progress)
+            more.steps += r.steps
+            r = more
+    else:
+        r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
+                          maxsteps=maxsteps, comm=comm, progress=progress)
+    if r.status == "converged" and r.n_contacts > 0:
+        target = max(ftol, 1e3 * floor(system))
+        for cycle in range(4):
+            res, _ = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress)
+            if res <= target or (vstop >= 0 and system.energy() / N <= vstop):
+                break
+            # Newton stalled (a contact opening or closing in the step, or a saddle): let FIRE
+            # move on, three decades further, then polish again
+            more = fire_minimize(system, mass, inertia, ftol=max(1e-3 * res, ftol), ftol_rel=0.0,
+                                 maxsteps=maxsteps, comm=comm, vstop=vstop, progress=progress)
+            r.steps += more.steps
+        r.residual = res
+        r.energy = system.energy()
+        r.converged = res <= target or (vstop >= 0 and r.energy / N <= vstop)
+        if vstop >= 0 and r.energy / N <= vstop:
+            r.status = "energy below vstop"
+    r.wall_time = time.perf_counter() - t0
+    return r
+
+def _fmean(system, fr):
+    """Mean contact-force magnitude eps (1 - s) / sigma of a ForceResult (0 without contacts)."""
+    m = fr.s < 1.0
+    if not m.any():
+        return 0.0
+    pairs = fr.pairs[m]
+    r = system.position[pairs[:, 1]] - system.position[pairs[:, 0]]
+    r -= system.box * np.rint(r / system.box)
+    sigma = np.linalg.norm(r, axis=1) / fr.s[m]
+    return float(np.mean(system.eps * (1.0 - fr.s[m]) / sigma))
+
+def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0, comm=None, progress=None):
+    """PETSc TAO on this rank alone (COMM_SELF: a sweep runs one packing per rank).
+
+    In the protocol (vstop >= 0) it stops at V/N <= vstop or at ftol_rel of the contact force,
+    like FIRE; on the ladder it runs to the floor (10x the floor scale) or until it stalls.
+    """
+    PETSc = init()
+    target = max(ftol, 10.0 * floor(system))
+    pcomm = PETSc.COMM_SELF
+    if comm is not None and comm.Get_size() > 1:
+        pcomm = PETSc.Comm(comm)
+    monitor = None
+    if progress is not None:
+        def monitor(info):
+            if info["iteration"] % 100 == 0:
+                progress("tao " + str(info["method"]), int(info["iteration"]),
+                         info["energy"] / system.N, info["residual"],
+                         (system.position, system.orientation))    # TAO's last evaluation
+    r = tao_minimize(system, method=method, ftol=target, maxit=min(maxit, 200_000),
+                     comm=pcomm, vstop=vstop, ftol_rel=ftol_rel, monitor=monitor)
+    nc = int(np.sum(system.contacts()[1] < 1.0))
+    status = "converged"
+    if vstop >= 0 and r.energy / system.N <= vstop:
+        status = "energy below vstop"
+    ok = bool(r.converged) or r.residual <= max(ftol, 1e3 * floor(system)) or (
+        vstop >= 0 and "user" in r.message)
+    return MinResult(status if ok else str(r.reason), ok, int(r.iterations), float(r.energy),
+                     float(r.residual), nc, 0, float(r.wall_time))
+
+def floor(system):
+    """Scale of the double-precision floor of the residual: |F| from one-ulp position noise."""
+    sa = system.semi_axes
+    k = system.eps / (2.0 * sa[:, 1].min()) ** 2           # stiffest contact
+    return float(k * np.spacing(np.max(system.box)))
+
+def measured_residual(system):
+    """(absolute residual, residual / mean contact-force magnitude)."""
+    res, fr = residual(system)
+    if not (fr.s < 1.0).any():
+        return res, 0.0 if res == 0 else math.inf
+    # contact-force magnitude eps (1 - s) |ds/dx| ~ eps (1 - s) / sigma
+    return res, res / _fmean(system, fr)
+
+def to_packing(system, mass, inertia, phi_J, dphi, seed, extra=None):
+    fr = system.forces()
+    st = contact_stats(fr.contacts, system.N, system.dim)
+    res_abs, res_rel = measured_residual(system)
+    attrs = dict(residual=res_rel, residual_abs=res_abs, n_contacts=st.n_contacts,
+                 n_rattlers=st.n_rattlers, z=st.z, n_iso=st.n_iso, pressure=fr.pressure)
+    attrs.update(extra or {})
+    return Packing.from_arrays(system.position, system.orientation, system.semi_axes, system.box,
+                               mass=mass, inertia=inertia, phi_J=phi_J, dphi=dphi,
+                               energy=fr.energy, seed=seed,
+                               contact_model="pw" if system.model == 0 else "gb", **attrs)

@@ -1,0 +1,554 @@
+"""Energy minimisation at fixed box and particle sizes: FIRE with rotational DOFs, in Numba.
+
+FIRE (Bitzek et al., PRL 97, 170201 (2006), with the FIRE 2.0 half-step correction of Guenole et
+al., Comput. Mater. Sci. 175, 109584 (2020)) runs on the generalised coordinates of
+:mod:`ellipslepc.core.geometry`: translations and rotations, with masses m and moments of inertia I.
+Velocity mixing uses the mass-weighted metric (sqrt(m) v and F / sqrt(m)), so translations and
+rotations are mixed consistently.  The whole loop (frames, pair forces, integration) is one Numba
+call; it hands control back to Python only when the Verlet list must be rebuilt.  With an MPI
+communicator of several ranks (``fire_minimize(comm=...)``) the step loop runs in Python around the
+same compiled parts: each rank evaluates its block of the pair list, the forces are summed with an
+Allreduce, and every rank integrates the whole (replicated) configuration.
+
+Stopping rules (whichever comes first):
+  * residual = max_i max(|F_i|, |T_i| / B_i) <= max(ftol, ftol_rel * mean contact force);
+  * V/N <= vstop (the protocol's "unjammed" test, paper Sec. II B);
+  * maxsteps.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from ..core import geometry as geo
+from ..core.packing import default_inertia
+from ..parallel import block_range
+
+CONVERGED, UNJAMMED, MAXSTEPS, REBUILD = 0, 1, 2, 3
+STATUS = {CONVERGED: "converged", UNJAMMED: "energy below vstop", MAXSTEPS: "maxsteps",
+          REBUILD: "rebuild"}
+
+# FIRE parameters (Bitzek 2006 defaults)
+N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99
+
+
+@njit(cache=True, inline="always")
+def _tangent(mu, k, e1, e2):
+    """Numba twin of geometry.tangent_basis for one 3D axis (same tie-breaking)."""
+    c = 0
+    if abs(mu[k, 1]) < abs(mu[k, c]):
+        c = 1
+    if abs(mu[k, 2]) < abs(mu[k, c]):
+        c = 2
+    for p in range(3):
+        e1[p] = -mu[k, c] * mu[k, p]
+    e1[c] += 1.0
+    nrm = np.sqrt(e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2)
+    for p in range(3):
+        e1[p] /= nrm
+    e2[0] = mu[k, 1] * e1[2] - mu[k, 2] * e1[1]
+    e2[1] = mu[k, 2] * e1[0] - mu[k, 0] * e1[2]
+    e2[2] = mu[k, 0] * e1[1] - mu[k, 1] * e1[0]
+
+
+def _make_fire(d, dr):
+    df = d + dr
+    n = 2 * df
+
+    @njit(cache=True)
+    def frames(mu, semi, Q, dQ):
+        """Q = B^2 + (A^2-B^2) mu mu^T; dQ_k = (A^2-B^2)(t mu^T + mu t^T), t = e_k x mu."""
+        e1 = np.empty(3)
+        e2 = np.empty(3)
+        t = np.empty(3)
+        for k in range(mu.shape[0]):
+            A2 = semi[k, 0] ** 2
+            B2 = semi[k, 1] ** 2
+            g = A2 - B2
+            for p in range(d):
+                for q in range(d):
+                    Q[k, p, q] = g * mu[k, p] * mu[k, q]
+                Q[k, p, p] += B2
+            if d == 2:
+                t[0] = -mu[k, 1]
+                t[1] = mu[k, 0]
+                for p in range(2):
+                    for q in range(2):
+                        dQ[k, 0, p, q] = g * (t[p] * mu[k, q] + mu[k, p] * t[q])
+            else:
+                _tangent(mu, k, e1, e2)
+                for u in range(2):
+                    e = e1 if u == 0 else e2
+                    t[0] = e[1] * mu[k, 2] - e[2] * mu[k, 1]
+                    t[1] = e[2] * mu[k, 0] - e[0] * mu[k, 2]
+                    t[2] = e[0] * mu[k, 1] - e[1] * mu[k, 0]
+                    for p in range(3):
+                        for q in range(3):
+                            dQ[k, u, p, q] = g * (t[p] * mu[k, q] + mu[k, p] * t[q])
+
+    @njit(cache=True)
+    def forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf, k0, k1):
+        """V, generalised forces F (N, d_f), number of contacts and sum of |contact force|,
+        from the pairs k0..k1 (an MPI rank's share; 0..P for all)."""
+        for k in range(F.shape[0]):
+            for m in range(df):
+                F[k, m] = 0.0
+        E = 0.0
+        nc = 0
+        fsum = 0.0
+        for k in range(k0, k1):
+            i = pairs[k, 0]
+            j = pairs[k, 1]
+            geo.load_separation(pos, box, i, j, V, d)
+            s, lk, _ = geo.pair_kernel_d(i, j, Q, dQ, d2Q, lam[k], model, 1, 1.0, grad, 0, h, W,
+                                         V, wf, d, dr)
+            lam[k] = lk
+            if s < 1.0:
+                w = eps * (1.0 - s)
+                E += 0.5 * w * (1.0 - s)
+                nc += 1
+                fx = 0.0
+                for m in range(df):
+                    F[i, m] += w * grad[0, m]
+                    F[j, m] += w * grad[0, df + m]
+                for p in range(d):
+                    fx += grad[0, p] ** 2
+                fsum += w * np.sqrt(fx)
+        return E, nc, fsum
+
+    @njit(cache=True)
+    def rotate(mu, k, w, e1, e2, ax):
+        """mu_k <- exp([w]x) mu_k with w the rotation increment (2D angle; 3D tangent comps)."""
+        if d == 2:
+            c = np.cos(w[0])
+            s = np.sin(w[0])
+            x = mu[k, 0]
+            y = mu[k, 1]
+            mu[k, 0] = c * x - s * y
+            mu[k, 1] = s * x + c * y
+        else:
+            _tangent(mu, k, e1, e2)
+            for p in range(3):
+                ax[p] = w[0] * e1[p] + w[1] * e2[p]
+            th = np.sqrt(ax[0] ** 2 + ax[1] ** 2 + ax[2] ** 2)
+            if th > 0.0:
+                for p in range(3):
+                    ax[p] /= th
+                cx = ax[1] * mu[k, 2] - ax[2] * mu[k, 1]
+                cy = ax[2] * mu[k, 0] - ax[0] * mu[k, 2]
+                cz = ax[0] * mu[k, 1] - ax[1] * mu[k, 0]
+                ct = np.cos(th)
+                st = np.sin(th)
+                mu[k, 0] = ct * mu[k, 0] + st * cx
+                mu[k, 1] = ct * mu[k, 1] + st * cy
+                mu[k, 2] = ct * mu[k, 2] + st * cz
+        nrm = 0.0
+        for p in range(d):
+            nrm += mu[k, p] ** 2
+        nrm = np.sqrt(nrm)
+        for p in range(d):
+            mu[k, p] /= nrm
+
+    @njit(cache=True)
+    def move(pos, mu, vel, dt, e1, e2, wbuf, om, ax):
+        """x += dt v; rotations by dt omega, carrying omega into the new tangent basis (3D)."""
+        N = pos.shape[0]
+        for k in range(N):
+            for p in range(d):
+                pos[k, p] += dt * vel[k, p]
+            for u in range(dr):
+                wbuf[u] = dt * vel[k, d + u]
+            if d == 3:
+                _tangent(mu, k, e1, e2)
+                for p in range(3):
+                    om[p] = vel[k, 3] * e1[p] + vel[k, 4] * e2[p]
+                rotate(mu, k, wbuf, e1, e2, ax)
+                _tangent(mu, k, e1, e2)
+                vel[k, 3] = om[0] * e1[0] + om[1] * e1[1] + om[2] * e1[2]
+                vel[k, 4] = om[0] * e2[0] + om[1] * e2[1] + om[2] * e2[2]
+            else:
+                rotate(mu, k, wbuf, e1, e2, ax)
+
+    @njit(cache=True)
+    def workspace(N):
+        """Frames and kernel scratch shared by the FIRE and MD loops."""
+        return (np.empty((N, d, d)), np.empty((N, dr, d, d)), np.zeros((1, dr, dr, d, d)),
+                np.empty((1, n)), np.empty((n, n)), np.empty((5, d, d)),
+                np.empty((6 + 2 * dr, d)), np.empty(n), np.empty(3), np.empty(3), np.empty(2),
+                np.empty(3), np.empty(3))
+
+    @njit(cache=True)
+    def max_residual(F, semi):
+        """max_i max(|F_i|, |T_i| / B_i)."""
+        res = 0.0
+        for k in range(F.shape[0]):
+            ft = 0.0
+            for p in range(d):
+                ft += F[k, p] ** 2
+            tt = 0.0
+            for u in range(dr):
+                tt += F[k, d + u] ** 2
+            r1 = max(np.sqrt(ft), np.sqrt(tt) / semi[k, 1])
+            if r1 > res:
+                res = r1
+        return res
+
+    @njit(cache=True)
+    def moved_far(pos, ref, box, half2):
+        """Has any particle moved by more than sqrt(half2) since the Verlet list was built?"""
+        for k in range(pos.shape[0]):
+            dd = 0.0
+            for p in range(d):
+                x = pos[k, p] - ref[k, p]
+                x -= box[p] * np.rint(x / box[p])
+                dd += x * x
+            if dd > half2:
+                return True
+        return False
+
+    @njit(cache=True)
+    def fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax):
+        """One FIRE step (velocity mixing, dt/alpha update, move).  st: [dt, alpha, npos, steps];
+        prm: [N_min, f_inc, f_dec, alpha0, f_alpha]."""
+        N = pos.shape[0]
+        dt = st[0]
+        alpha = st[1]
+        npos = int(st[2])
+        P = 0.0
+        for k in range(N):
+            for m in range(df):
+                P += F[k, m] * vel[k, m]
+        if P > 0.0:
+            npos += 1
+            if npos > prm[0]:
+                dt = min(dt * prm[1], dtmax)
+                alpha *= prm[4]
+        else:
+            npos = 0
+            dt = dt * prm[2]
+            alpha = prm[3]
+            move(pos, mu, vel, -0.5 * dt, e1, e2, wbuf, om, ax)   # FIRE 2.0: undo half a step
+            for k in range(N):
+                for m in range(df):
+                    vel[k, m] = 0.0
+        vn = 0.0
+        fn = 0.0
+        for k in range(N):
+            for m in range(df):
+                vel[k, m] += dt * F[k, m] * minv[k, m]
+                vn += vel[k, m] ** 2 / minv[k, m]
+                fn += F[k, m] ** 2 * minv[k, m]
+        if fn > 0.0:
+            c = alpha * np.sqrt(vn / fn)
+            for k in range(N):
+                for m in range(df):
+                    vel[k, m] = (1.0 - alpha) * vel[k, m] + c * F[k, m] * minv[k, m]
+        move(pos, mu, vel, dt, e1, e2, wbuf, om, ax)
+        st[0] = dt
+        st[1] = alpha
+        st[2] = npos
+        st[3] += 1
+
+    @njit(cache=True)
+    def run(pos, mu, semi, box, pairs, lam, minv, ref, skin, model, eps, vel, st, maxsteps,
+            ftol, ftol_rel, vstop, dtmax, F, prm):
+        """FIRE steps until a stopping rule or a needed rebuild.
+
+        st (float array): [dt, alpha, npos, steps_done, resume, V, n_c, sum f]; updated in
+        place.  A MAXSTEPS return stores the last evaluation (F, V, n_c, sum f) and sets resume,
+        so that the next call carries on without evaluating the forces again (a second
+        evaluation at the same point would differ in round-off: the PW lambda is warm-started).
+        minv (N, d_f): inverse masses/inertias.  Returns (status, V, residual, n_contacts).
+        """
+        N = pos.shape[0]
+        Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = workspace(N)
+        half2 = (0.5 * skin) ** 2
+        status = MAXSTEPS
+        E = 0.0
+        res = 0.0
+        nc = 0
+        fsum = 0.0
+        resume = st[4] != 0.0
+        st[4] = 0.0
+        while True:
+            if resume:
+                E, nc, fsum = st[5], int(st[6]), st[7]
+                resume = False
+            else:
+                frames(mu, semi, Q, dQ)
+                E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h,
+                                     W, V, wf, 0, pairs.shape[0])
+            res = max_residual(F, semi)
+            fmean = fsum / nc if nc > 0 else 0.0
+            if res <= max(ftol, ftol_rel * fmean):
+                status = CONVERGED
+                break
+            if E / N <= vstop:
+                status = UNJAMMED
+                break
+            if st[3] >= maxsteps:
+                status = MAXSTEPS
+                st[4], st[5], st[6], st[7] = 1.0, E, nc, fsum
+                break
+            fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
+            if moved_far(pos, ref, box, half2):     # the Verlet list must be rebuilt
+                status = REBUILD
+                break
+        return status, E, res, nc
+
+    @njit(cache=True)
+    def run_md(pos, mu, semi, box, pairs, lam, minv, ref, skin, model, eps, vel, st, maxsteps,
+               ktol, gamma, dt, F):
+        """Damped MD, paper Eqs. 3-4 (m r'' = F - b_r v, I theta'' = T - b_theta theta', with
+        b = gamma m, gamma I), by velocity Verlet with the damping treated implicitly.  Stops when
+        K/N < ktol.  st: [unused, unused, unused, steps].  Returns (status, V, residual, nc)."""
+        N = pos.shape[0]
+        Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = workspace(N)
+        steps = int(st[3])
+        half2 = (0.5 * skin) ** 2
+        frames(mu, semi, Q, dQ)
+        E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf,
+                             0, pairs.shape[0])
+        status = MAXSTEPS
+        damp = 1.0 / (1.0 + 0.5 * dt * gamma)
+        while steps < maxsteps:
+            for k in range(N):
+                for m in range(df):
+                    vel[k, m] += 0.5 * dt * (F[k, m] * minv[k, m] - gamma * vel[k, m])
+            move(pos, mu, vel, dt, e1, e2, wbuf, om, ax)
+            frames(mu, semi, Q, dQ)
+            E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V,
+                                 wf, 0, pairs.shape[0])
+            K = 0.0
+            for k in range(N):
+                for m in range(df):
+                    vel[k, m] = (vel[k, m] + 0.5 * dt * F[k, m] * minv[k, m]) * damp
+                    K += 0.5 * vel[k, m] ** 2 / minv[k, m]
+            steps += 1
+            if K / N < ktol:
+                status = CONVERGED
+                break
+            if moved_far(pos, ref, box, half2):
+                status = REBUILD
+                break
+        res = max_residual(F, semi)
+        st[3] = steps
+        return status, E, res, nc
+
+    parts = dict(frames=frames, forces=forces, fire_step=fire_step, max_residual=max_residual,
+                 moved_far=moved_far, workspace=workspace)
+    return run, run_md, parts
+
+
+_FIRE = {}
+_MD = {}
+_PARTS = {}
+_FIRE[2], _MD[2], _PARTS[2] = _make_fire(2, 1)
+_FIRE[3], _MD[3], _PARTS[3] = _make_fire(3, 2)
+
+
+@dataclass
+class MinResult:
+    status: str
+    converged: bool      # residual criterion met (or energy below vstop when that was asked)
+    steps: int
+    energy: float
+    residual: float      # max_i max(|F_i|, |T_i|/B_i), absolute
+    n_contacts: int
+    rebuilds: int
+    wall_time: float
+
+
+def inverse_masses(mass, inertia, dim):
+    df = geo.dof_per_particle(dim)
+    minv = np.empty((len(mass), df))
+    minv[:, :dim] = 1.0 / np.asarray(mass, dtype=float)[:, None]
+    minv[:, dim:] = 1.0 / np.asarray(inertia, dtype=float)[:, None]
+    return minv
+
+
+#: default dt_max of FIRE in units of the stiffest contact's time 2 B_min sqrt(m_min / eps).
+#: 0.1 was the first choice; a scan on 2D N = 1e3 / 1e4 random overlapping starts at phi = 0.92
+#: (to 1e-4 of the mean contact force) took 25,433 / 37,231 steps at 0.1 and 3,520 / 15,577
+#: at 0.4 (0.2: 11,077, 0.5: 2,635, 0.6: 3,917, 0.8: 19,699, 1.0: 71,224 at N = 1e3);
+#: above about 0.6 the integration is near its stability limit and FIRE keeps restarting.
+DT_MAX = 0.4
+
+
+# FIRE returns to Python at least this often (to report progress); a return that is not a
+# Verlet rebuild leaves the state untouched, so the result does not depend on it.
+PROGRESS_STEPS = 1000
+
+
+def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vstop=-1.0,
+                  maxsteps=1_000_000, dtmax=None, dt0=None, comm=None, params=None,
+                  progress=None):
+    """Minimise the energy of a :class:`~ellipslepc.mechanics.potential.System` in place with FIRE.
+
+    ftol: absolute residual target; ftol_rel: relative to the mean contact force; vstop: stop
+    when V/N <= vstop.  dtmax defaults to DT_MAX * 2 B_min * sqrt(m_min / eps) (DT_MAX = 0.4:
+    0.4 / sqrt(k_max), k_max = eps / (2 B_min)^2 the stiffest contact).
+    params: FIRE's (N_min, f_inc, f_dec, alpha0, f_alpha), default Bitzek et al.'s.
+    comm: an mpi4py communicator with more than one rank: every rank holds the whole
+      configuration, evaluates the pair forces of its share of the candidate pairs (contiguous
+      blocks of the pair list), and the forces are summed with an Allreduce each step; the
+      integration is replicated, so every rank keeps the same configuration.  Call
+      collectively with the same system on every rank.
+    progress: called as progress("fire", steps, V/N, residual, (position, orientation)) every
+      PROGRESS_STEPS steps (the arrays are FIRE's live state: copy them to keep them).
+    """
+    t0 = time.perf_counter()
+    N, dim = system.N, system.dim
+    if mass is None:
+        mass = np.ones(N)
+    if inertia is None:
+        inertia = default_inertia(mass, system.semi_axes, dim)
+    minv = inverse_masses(mass, inertia, dim)
+    if dtmax is None:
+        dtmax = DT_MAX * 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
+    prm = np.array((N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA) if params is None else params,
+                   dtype=float)
+    st = np.array([dtmax / 10.0 if dt0 is None else dt0, prm[3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    vel = np.zeros((N, system.d_f))
+    F = np.empty((N, system.d_f))
+    pos = system.position.copy()
+    mu = system.orientation.copy()
+    builds0 = system.n_builds
+    if comm is not None and comm.Get_size() > 1:
+        status, E, res, nc = _fire_mpi(system, pos, mu, minv, vel, st, int(maxsteps),
+                                       float(ftol), float(ftol_rel), float(vstop),
+                                       float(dtmax), F, prm, comm, progress)
+    else:
+        run = _FIRE[dim]
+        while True:
+            stop = min(int(maxsteps), (int(st[3]) // PROGRESS_STEPS + 1) * PROGRESS_STEPS)
+            status, E, res, nc = run(pos, mu, system.semi_axes, system.box, system.pairs,
+                                     system.lam, minv, system.verlet.position_at_build,
+                                     system.skin, system.model, system.eps, vel, st,
+                                     stop, float(ftol), float(ftol_rel), float(vstop),
+                                     float(dtmax), F, prm)
+            if status == MAXSTEPS and st[3] < maxsteps:
+                # only a progress stop: pos, mu, vel and st carry on unchanged
+                if progress is not None:
+                    progress("fire", int(st[3]), E / N, res, (pos, mu))
+                continue
+            system.set_configuration(pos % system.box, mu)
+            pos = system.position.copy()
+            mu = system.orientation.copy()
+            if status != REBUILD:
+                break
+            if progress is not None and int(st[3]) % PROGRESS_STEPS == 0:
+                progress("fire", int(st[3]), E / N, res, (pos, mu))
+    conv = status == CONVERGED or (status == UNJAMMED and vstop >= 0)
+    return MinResult(STATUS[status], conv, int(st[3]), float(E), float(res), int(nc),
+                     system.n_builds - builds0, time.perf_counter() - t0)
+
+
+def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, dtmax, F, prm,
+              comm, progress=None):
+    """FIRE with the pair forces split over the ranks of `comm` (see fire_minimize)."""
+    from mpi4py import MPI
+    P_ = _PARTS[system.dim]
+    frames, forces, step = P_["frames"], P_["forces"], P_["fire_step"]
+    N = system.N
+    Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = P_["workspace"](N)
+    size, rank = comm.Get_size(), comm.Get_rank()
+    semi, box = system.semi_axes, system.box
+    half2 = (0.5 * system.skin) ** 2
+    red = np.empty(3)
+    status = MAXSTEPS
+    E = res = 0.0
+    nc = 0
+    k0, k1 = block_range(len(system.pairs), size, rank)
+    while True:
+        frames(mu, semi, Q, dQ)
+        e, n_c, fsum = forces(pos, box, Q, dQ, d2Q, system.pairs, system.lam, system.model,
+                              system.eps, F, grad, h, W, V, wf, k0, k1)
+        comm.Allreduce(MPI.IN_PLACE, F, op=MPI.SUM)
+        red[:] = (e, n_c, fsum)
+        comm.Allreduce(MPI.IN_PLACE, red, op=MPI.SUM)
+        E, nc, fsum = float(red[0]), int(round(red[1])), float(red[2])
+        res = P_["max_residual"](F, semi)
+        fmean = fsum / nc if nc > 0 else 0.0
+        if res <= max(ftol, ftol_rel * fmean):
+            status = CONVERGED
+            break
+        if E / N <= vstop:
+            status = UNJAMMED
+            break
+        if st[3] >= maxsteps:
+            status = MAXSTEPS
+            break
+        if progress is not None and st[3] > 0 and int(st[3]) % PROGRESS_STEPS == 0:
+            progress("fire", int(st[3]), E / N, res, (pos, mu))
+        step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
+        if P_["moved_far"](pos, system.verlet.position_at_build, box, half2):
+            system.set_configuration(pos % box, mu)     # identical on every rank
+            pos = system.position.copy()
+            mu = system.orientation.copy()
+            k0, k1 = block_range(len(system.pairs), size, rank)
+    system.set_configuration(pos % box, mu)
+    return status, E, res, nc
+
+
+def force_residual(force, semi_axes, dim):
+    """max_i max(|F_i|, |T_i| / B_i), B_i the minor semi-axis: the residual used everywhere."""
+    f = np.asarray(force)
+    F = np.linalg.norm(f[:, :dim], axis=1)
+    T = np.linalg.norm(f[:, dim:], axis=1) / semi_axes[:, 1]
+    return float(max(F.max(initial=0.0), T.max(initial=0.0)))
+
+
+def md_minimize(system, mass=None, inertia=None, ktol=1e-20, gamma=None, dt=None,
+                maxsteps=5_000_000):
+    """Damped molecular dynamics (paper Eqs. 3-4) until the kinetic energy per particle K/N < ktol.
+
+    The paper integrates with a fifth-order Gear predictor-corrector; this uses velocity Verlet
+    with implicit damping.  Defaults: t_c = 2 B_min sqrt(m_min / eps) (the contact time scale),
+    dt = 0.05 t_c, damping rate gamma = 1 / t_c (b_r = gamma m, b_theta = gamma I).
+    """
+    t0 = time.perf_counter()
+    N, dim = system.N, system.dim
+    if mass is None:
+        mass = np.ones(N)
+    if inertia is None:
+        inertia = default_inertia(mass, system.semi_axes, dim)
+    minv = inverse_masses(mass, inertia, dim)
+    tc = 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
+    dt = 0.05 * tc if dt is None else dt
+    gamma = 1.0 / tc if gamma is None else gamma
+    st = np.zeros(4)
+    vel = np.zeros((N, system.d_f))
+    F = np.empty((N, system.d_f))
+    pos, mu = system.position.copy(), system.orientation.copy()
+    builds0 = system.n_builds
+    while True:
+        status, E, res, nc = _MD[dim](pos, mu, system.semi_axes, system.box, system.pairs,
+                                      system.lam, minv, system.verlet.position_at_build,
+                                      system.skin, system.model, system.eps, vel, st,
+                                      int(maxsteps), float(ktol), float(gamma), float(dt), F)
+        system.set_configuration(pos % system.box, mu)
+        pos, mu = system.position.copy(), system.orientation.copy()
+        if status != REBUILD:
+            break
+    return MinResult(STATUS[status], status == CONVERGED, int(st[3]), float(E), float(res),
+                     int(nc), system.n_builds - builds0, time.perf_counter() - t0)
+
+
+def residual(system):
+    """(force_residual of the current configuration, its ForceResult)."""
+    fr = system.forces()
+    return force_residual(fr.force, system.semi_axes, system.dim), fr
+
+
+def apply_displacement(system, u):
+    """Move a System by the generalised displacement u (N, d_f): x + u_x, exp-map rotations."""
+    d = system.dim
+    u = np.asarray(u, dtype=float).reshape(system.N, system.d_f)
+    system.set_configuration((system.position + u[:, :d]) % system.box,
+                             geo.rotate_orientation(system.orientation, u[:, d:]))
+
+

@@ -1,0 +1,182 @@
+"""The paper's compression protocol to jamming onset and a ladder of compressions (Sec. II B).
+
+Random positions and orientations at phi0 = 0.2 in the periodic unit box; compress in steps of
+dphi_step = 1e-3 (particles grow, box fixed), each followed by energy minimisation; switch between
+compression and decompression, halving the step, whenever the minimised V/N crosses 2 V_tol
+(upwards) or V_tol (downwards); stop when V_tol < V/N < 2 V_tol (V_tol = 1e-16): that packing
+fraction is phi_J.  Each asked dphi is then reached from the onset packing by compression plus
+minimisation, polished with Newton's method on the exact Hessian to the round-off floor.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+
+from ..core.packing import Packing, packing_fraction, random_packing
+from ..errors import SolveError
+from ..io.packings import read_packings, write_packings
+from ..io.resume import load_state, save_state
+from ..mechanics.potential import System
+from .driver import SKIN, relax, to_packing
+
+V_TOL = 1e-16
+
+
+@dataclass
+class JammingResult:
+    onset: Packing
+    packings: Dict[float, Packing]          # dphi -> packing (dphi = 0: the onset)
+    steps: int                              # compression/decompression steps to onset
+    history: List[tuple] = field(default_factory=list)   # (phi, V/N, direction, step)
+    wall_time: float = 0.0
+
+
+def _scaled(semi_axes, phi_from, phi_to, dim):
+    return semi_axes * (phi_to / phi_from) ** (1.0 / dim)
+
+
+def _system(pos, mu, semi, box, model):
+    return System(pos, mu, semi, box, model=model, skin=SKIN * float(np.min(semi[:, 1])))
+
+
+def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
+               progress: Optional[Callable] = None, minimizer="auto", comm=None,
+               checkpoint=None, checkpoint_every=60.0):
+    """Compress/decompress pk (at its phi) until vtol < V/N < 2 vtol; returns (system, phi, log).
+
+    minimizer: "cg" or "newton" run the protocol's minimisations with TAO too (the paper used CG
+    throughout); anything else uses FIRE + Newton ("md" and "fire" only change the ladder).
+    checkpoint: a .npz path; the protocol state (step k, phi, step size, direction, positions,
+    orientations, semi-axes, history) is written there every `checkpoint_every` seconds and
+    when the onset is found, and a call that finds it there carries on from it.  Every protocol
+    step starts from the previous configuration with zero velocities, so a resumed search is
+    bitwise the same as an uninterrupted one.  Only rank 0 of `comm` writes it.
+    """
+    dim, N = pk.dim, pk.N
+    pos, mu, semi = pk.position.copy(), pk.orientation.copy(), pk.semi_axes.copy()
+    phi = pk.phi
+    step = step0
+    direction = +1
+    history = []
+    k0 = 0
+    writer = checkpoint is not None and (comm is None or comm.Get_rank() == 0)
+    st = load_state(checkpoint)
+    if st is not None and st["position"].shape != (N, dim):
+        st = None                         # a checkpoint of another packing: start afresh
+    if st is not None:
+        pos, mu, semi = st["position"].copy(), st["orientation"].copy(), st["semi_axes"].copy()
+        phi, step, direction = float(st["phi"]), float(st["step"]), int(st["direction"])
+        history = [tuple(h) for h in st["history"].tolist()]
+        k0 = int(st["k"])
+        if int(st["found"]):
+            return _system(pos, mu, semi, pk.box, model), phi, history
+
+    def save(k, found):
+        if writer:
+            save_state(checkpoint, k=k, phi=phi, step=step, direction=direction,
+                        position=pos, orientation=mu, semi_axes=semi, found=int(found),
+                        history=np.array(history, dtype=float).reshape(-1, 4))
+
+    last = time.perf_counter()
+    for k in range(k0, max_steps):
+        phi_new = phi + direction * step
+        semi = _scaled(semi, phi, phi_new, dim)
+        phi = phi_new
+        system = _system(pos, mu, semi, pk.box, model)
+        r = relax(system, pk.mass, pk.inertia, vstop=vtol, ftol=1e-15 * semi[:, 1].min(),
+                  minimizer=minimizer if minimizer in ("cg", "newton") else "auto", comm=comm)
+        vn = r.energy / N
+        pos, mu = system.position.copy(), system.orientation.copy()
+        history.append((phi, vn, direction, step))
+        if progress is not None:
+            progress(k, phi, vn, direction, step)
+        if vn > 2 * vtol:
+            if direction > 0:
+                direction, step = -1, step / 2
+        elif vn < vtol:
+            if direction < 0:
+                direction, step = +1, step / 2
+        else:
+            save(k + 1, True)
+            return system, phi, history
+        if step < 1e-15:
+            break
+        if checkpoint is not None and time.perf_counter() - last >= checkpoint_every:
+            save(k + 1, False)
+            last = time.perf_counter()
+    raise SolveError(f"no jamming onset found after {len(history)} steps "
+                       f"(phi = {phi:.10f}, V/N = {history[-1][1]:.3e})")
+
+
+def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
+        model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto",
+        ktol=1e-20, comm=None, checkpoint=None, checkpoint_every=60.0) -> JammingResult:
+    """Make the onset packing and one packing per asked dphi (paper Sec. II B).
+
+    comm: an mpi4py communicator whose ranks all work on this one packing (call collectively).
+    checkpoint: a path prefix for resumable state: PREFIX.onset.ckpt (see find_onset) and
+    PREFIX.ladder.ckpt (the packings finished so far, rewritten after each dphi).  A call with
+    the same arguments and prefix resumes where the last one stopped, with the same result;
+    the caller removes the files once it has stored the result.
+    """
+    t0 = time.perf_counter()
+    pk0 = random_packing(N, dim, alpha, phi0, seed=seed, ratio=ratio,
+                         large_fraction=large_fraction)
+    system, _, history = find_onset(
+        pk0, vtol=vtol, step0=step0, model=model, progress=progress, minimizer=minimizer,
+        comm=comm, checkpoint=None if checkpoint is None else checkpoint + ".onset.ckpt",
+        checkpoint_every=checkpoint_every)
+    # phi_J is the packing fraction of the onset packing, computed from its sizes and box
+    phi_J = packing_fraction(system.semi_axes, system.box, dim)
+    extra = dict(alpha_nominal=float(alpha), protocol="compress-decompress", v_tol=vtol,
+                 phi0=phi0)
+    onset = to_packing(system, pk0.mass, pk0.inertia, phi_J, 0.0, seed, extra)
+    out = {0.0: onset}
+    pos, mu = onset.position, onset.orientation
+    done = 0.0
+    ladder = None if checkpoint is None else checkpoint + ".ladder.ckpt"
+    if ladder is not None and os.path.exists(ladder):
+        try:
+            saved = {float(p.dphi): p for p in read_packings(ladder).values()}
+        except Exception:           # an unreadable ladder file: redo the ladder
+            saved = {}
+        if 0.0 in saved and np.array_equal(saved[0.0].position, onset.position):
+            out = {d: p for d, p in saved.items() if d == 0.0 or d in set(map(float, dphis))}
+            done = max(out)
+            onset = out[0.0]
+            pos, mu = out[done].position, out[done].orientation
+    writer = ladder is not None and (comm is None or comm.Get_rank() == 0)
+    for dphi in sorted(float(x) for x in dphis):
+        if dphi <= done:
+            continue
+        # compress in geometric sub-steps (ratio <= sqrt(10)) so that the packing follows its
+        # basin: one jump from 1e-3 to 1e-2 let a 64-particle packing rearrange and unjam
+        rungs = []
+        x = dphi
+        while done > 0 and x / done > np.sqrt(10.0) * (1 + 1e-12):
+            x /= np.sqrt(10.0)
+            rungs.append(x)
+        rungs = sorted(rungs) + [dphi]
+        for x in rungs:
+            semi = _scaled(onset.semi_axes, phi_J, phi_J + x, dim)   # from the onset sizes
+            sysd = _system(pos, mu, semi, onset.box, model)
+            r = relax(sysd, onset.mass, onset.inertia,
+                      minimizer=minimizer if x == dphi else "auto", ktol=ktol, comm=comm)
+            pos, mu = sysd.position, sysd.orientation
+        done = dphi
+        unjammed = r.energy / N < vtol
+        if progress is not None:
+            progress(-1, phi_J + dphi, r.energy / N, 0, dphi)
+        pk = to_packing(sysd, onset.mass, onset.inertia, phi_J, dphi, seed,
+                        dict(extra, converged=int(r.converged and not unjammed),
+                             unjammed=int(unjammed)))
+        out[dphi] = pk
+        if writer:
+            write_packings(ladder, {f"/dphi{i}": p for i, p in enumerate(out.values())},
+                           overwrite=True)
+    return JammingResult(onset, out, len(history), history, time.perf_counter() - t0)

@@ -1,0 +1,10 @@
+"""Studies (layer 8): a TOML configuration (:mod:`.config`) run as resumable tasks over MPI ranks
+(:mod:`.runner`), the scaling-law fits (:mod:`.fits`), the paper's figures (:mod:`.figures`),
+the Markdown report (:mod:`.report`), the extended-XYZ export of packings and modes
+(:mod:`.export`) and the default scene of ``./run`` (:mod:`.scene`).
+"""
+from .config import StudyError, Task, config_digest, expand_tasks, load_config, parse_config
+from .runner import Results, read_study, run_study, run_task
+
+__all__ = ["StudyError", "Task", "config_digest", "expand_tasks", "load_config", "parse_config",
+           "Results", "read_study", "run_study", "run_task"]

@@ -1,0 +1,279 @@
+"""Study configuration: the TOML schema of docs/studies.md, validated in one place.
+
+Contract: :func:`parse_config` / :func:`load_config` turn TOML text into the configuration (every
+default filled in, every value checked: :class:`StudyError`, one line, otherwise);
+:func:`expand_tasks` turns it into :class:`Task` objects; :func:`config_digest` says which
+configurations give the same tasks; :func:`estimate_study` is the study's memory model.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass
+from typing import List
+
+import tomllib
+
+from .. import memory
+from ..core.geometry import dof_per_particle
+from ..core.packing import random_packing
+from ..errors import InputError
+from ..spectra import choose_solver
+
+class StudyError(InputError):
+    """Bad study input (configuration or results file): one line, exit status 2."""
+
+# key: (type check, default)
+_SERIES_KEYS = {
+    "dims": [2], "N": [64], "alpha": [1.05], "dphi": [1e-6], "samples": 1, "seed0": 1,
+    "variants": None, "quartic": True, "quartic_dphi": None, "label": "",
+}
+
+_VARIANT_KEYS = {"label": None, "contact": "pw", "minimizer": "auto", "vtol": 1e-16,
+                 "ktol": 1e-20}
+
+_SPECTRA_KEYS = {"solver": "auto", "bins": 50, "nev": None}
+
+_QUARTIC_KEYS = {"modes": 3, "above_band": 2, "per_decade": 2, "delta_min": 1e-9,
+                 "delta_max": 1e-1, "free": True}
+
+_FIT_KEYS = {"alpha_max": 0.5, "alpha_min": 0.0}
+
+_TOP_KEYS = {"name", "description", "study", "spectra", "quartic", "fits", "series"}
+
+def _err(where, msg):
+    raise StudyError(f"{where}: {msg}")
+
+def _num(where, v, lo=None, hi=None, lo_open=False, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        _err(where, f"must be a number, got {v!r}")
+    if integer and not isinstance(v, int):
+        _err(where, f"must be an integer, got {v!r}")
+    if not math.isfinite(v):
+        _err(where, f"must be finite, got {v!r}")
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        _err(where, f"must be {'>' if lo_open else '>='} {lo:g}, got {v!r}")
+    if hi is not None and v >= hi:
+        _err(where, f"must be < {hi:g}, got {v!r}")
+    return v
+
+def _list(where, v):
+    if not isinstance(v, list):
+        v = [v]
+    if not v:
+        _err(where, "must not be empty")
+    return v
+
+def _check_keys(where, table, allowed):
+    if not isinstance(table, dict):
+        _err(where, f"must be a table, got {type(table).__name__}")
+    bad = sorted(set(table) - set(allowed))
+    if bad:
+        _err(where, f"unknown key{'s' if len(bad) > 1 else ''} {', '.join(bad)} "
+                    f"(allowed: {', '.join(sorted(allowed))})")
+
+def _variant(where, v):
+    _check_keys(where, v, _VARIANT_KEYS)
+    out = dict(_VARIANT_KEYS)
+    out.update(v)
+    if out["contact"] not in ("pw", "gb"):
+        _err(f"{where}.contact", f"must be 'pw' or 'gb', got {out['contact']!r}")
+    if out["minimizer"] not in ("auto", "fire", "cg", "newton", "md"):
+        _err(f"{where}.minimizer", "must be one of auto, fire, cg, newton, md, got "
+                                   f"{out['minimizer']!r}")
+    _num(f"{where}.vtol", out["vtol"], 0, lo_open=True)
+    _num(f"{where}.ktol", out["ktol"], 0, lo_open=True)
+    out["vtol"], out["ktol"] = float(out["vtol"]), float(out["ktol"])
+    if out["label"] is None:
+        lab = out["contact"].upper()
+        if out["minimizer"] == "md":
+            lab += f" MD K_tol={out['ktol']:.0e}"
+        else:
+            lab += f" {out['minimizer']} V_tol={out['vtol']:.0e}"
+        out["label"] = lab
+    elif not isinstance(out["label"], str):
+        _err(f"{where}.label", "must be a string")
+    return out
+
+def _series(where, s, base):
+    _check_keys(where, s, set(_SERIES_KEYS) | {"name"})
+    out = dict(base)
+    out.update({k: v for k, v in s.items()})
+    dims = [_num(f"{where}.dims", d, integer=True) for d in _list(f"{where}.dims", out["dims"])]
+    for d in dims:
+        if d not in (2, 3):
+            _err(f"{where}.dims", f"must be 2 or 3, got {d}")
+    Ns = [_num(f"{where}.N", n, 4, integer=True) for n in _list(f"{where}.N", out["N"])]
+    alphas = [float(_num(f"{where}.alpha", a, 1.0)) for a in _list(f"{where}.alpha",
+                                                                     out["alpha"])]
+    dphis = [float(_num(f"{where}.dphi", x, 0.0, 0.5, lo_open=True))
+             for x in _list(f"{where}.dphi", out["dphi"])]
+    samples = _num(f"{where}.samples", out["samples"], 1, integer=True)
+    seed0 = _num(f"{where}.seed0", out["seed0"], 0, integer=True)
+    variants = out["variants"] if out["variants"] is not None else [{}]
+    if not isinstance(variants, list) or not variants:
+        _err(f"{where}.variants", "must be a non-empty array of tables")
+    variants = [_variant(f"{where}.variants[{k}]", v) for k, v in enumerate(variants)]
+    if not isinstance(out["quartic"], bool):
+        _err(f"{where}.quartic", "must be true or false")
+    qd = out["quartic_dphi"]
+    if qd is None:
+        qd = [min(dphis)]
+    qd = [float(_num(f"{where}.quartic_dphi", x, 0.0, 0.5)) for x in _list(
+        f"{where}.quartic_dphi", qd)]
+    for x in qd:
+        if x != 0.0 and not any(math.isclose(x, d, rel_tol=1e-9) for d in dphis):
+            _err(f"{where}.quartic_dphi", f"{x:g} is not one of the dphi (or 0 = onset)")
+    if not isinstance(out.get("label", ""), str):
+        _err(f"{where}.label", "must be a string")
+    return dict(name=out["name"], label=out.get("label", ""), dims=sorted(set(dims)),
+                N=sorted(set(Ns)), alpha=sorted(set(alphas)), dphi=sorted(set(dphis)),
+                samples=int(samples), seed0=int(seed0), variants=variants,
+                quartic=out["quartic"], quartic_dphi=sorted(set(qd)))
+
+def parse_config(text, where="config"):
+    """The study configuration (a dict, defaults filled in) from TOML text; StudyError if bad."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        _err(where, f"invalid TOML: {e}")
+    _check_keys(where, raw, _TOP_KEYS)
+    name = raw.get("name", "study")
+    if not isinstance(name, str) or not name or "/" in name:
+        _err(f"{where}: name", "must be a non-empty string without '/'")
+    cfg = dict(name=name, description=str(raw.get("description", "")))
+    for sec, keys in (("spectra", _SPECTRA_KEYS), ("quartic", _QUARTIC_KEYS),
+                      ("fits", _FIT_KEYS)):
+        t = raw.get(sec, {})
+        _check_keys(f"{where}: [{sec}]", t, keys)
+        d = dict(keys)
+        d.update(t)
+        cfg[sec] = d
+    sp = cfg["spectra"]
+    if sp["solver"] not in ("auto", "dense", "slepc"):
+        _err(f"{where}: spectra.solver", f"must be auto, dense or slepc, got {sp['solver']!r}")
+    _num(f"{where}: spectra.bins", sp["bins"], 5, integer=True)
+    if sp["nev"] is not None:
+        _num(f"{where}: spectra.nev", sp["nev"], 1, integer=True)
+    q = cfg["quartic"]
+    _num(f"{where}: quartic.modes", q["modes"], 0, integer=True)
+    _num(f"{where}: quartic.above_band", q["above_band"], 0, integer=True)
+    _num(f"{where}: quartic.per_decade", q["per_decade"], 1, integer=True)
+    _num(f"{where}: quartic.delta_min", q["delta_min"], 0, lo_open=True)
+    _num(f"{where}: quartic.delta_max", q["delta_max"], q["delta_min"], lo_open=True)
+    if not isinstance(q["free"], bool):
+        _err(f"{where}: quartic.free", "must be true or false")
+    f = cfg["fits"]
+    _num(f"{where}: fits.alpha_max", f["alpha_max"], 0, lo_open=True)
+    _num(f"{where}: fits.alpha_min", f["alpha_min"], 0)
+    if "study" not in raw:
+        _err(where, "a [study] table is needed (dims, N, alpha, dphi, samples, ...)")
+    base = dict(_SERIES_KEYS)
+    main = dict(raw["study"]) if isinstance(raw["study"], dict) else raw["study"]
+    _check_keys(f"{where}: [study]", main, _SERIES_KEYS)
+    series = [_series(f"{where}: [study]", dict(main, name="main"), base)]
+    extra = raw.get("series", [])
+    if not isinstance(extra, list):
+        _err(f"{where}: series", "must be an array of tables ([[series]])")
+    names = {"main"}
+    for k, s in enumerate(extra):
+        w = f"{where}: [[series]] #{k + 1}"
+        if not isinstance(s, dict) or not isinstance(s.get("name"), str) or not s["name"] \
+                or "/" in s["name"]:
+            _err(w, "needs a name (a non-empty string without '/')")
+        if s["name"] in names:
+            _err(w, f"duplicate series name {s['name']!r}")
+        names.add(s["name"])
+        series.append(_series(w, s, base))
+    cfg["series"] = series
+    return cfg
+
+def load_config(path):
+    """(config dict, TOML text) of a study file; StudyError (one line) if missing or bad."""
+    if not os.path.isfile(path):
+        _err(path, "no such study file")
+    try:
+        with open(path, "rb") as fh:
+            text = fh.read().decode("utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        _err(path, f"cannot read: {e}")
+    cfg = parse_config(text, where=path)
+    check_sizes(cfg)
+    return cfg, text
+
+@dataclass
+class Task:
+    index: int
+    series: str
+    dim: int
+    N: int
+    alpha: float
+    variant: dict
+    variant_index: int
+    seed: int
+    dphi: list
+    quartic: bool
+    quartic_dphi: list
+
+    @property
+    def name(self):
+        return (f"{self.series}/d{self.dim}_N{self.N}_a{self.alpha:.6g}_v{self.variant_index}"
+                f"_s{self.seed}")
+
+def expand_tasks(cfg) -> List[Task]:
+    """Every task of the study, seed-major: the first sample of everything comes first, so a
+    study stopped early has covered all aspect ratios and series."""
+    rows = []
+    for si, s in enumerate(cfg["series"]):
+        for k in range(s["samples"]):
+            for dim in s["dims"]:
+                for N in s["N"]:
+                    for alpha in s["alpha"]:
+                        for vi, v in enumerate(s["variants"]):
+                            rows.append((k, si, dim, N, alpha, vi, s, v))
+    rows.sort(key=lambda r: r[:6])
+    tasks = []
+    for i, (k, si, dim, N, alpha, vi, s, v) in enumerate(rows):
+        tasks.append(Task(i, s["name"], dim, N, alpha, v, vi, s["seed0"] + k, s["dphi"],
+                          s["quartic"], s["quartic_dphi"]))
+    return tasks
+
+def check_sizes(cfg):
+    """Every (dim, N, alpha) must fit its periodic box at the onset density (4 A_max <= L):
+    StudyError before any work otherwise."""
+    for s in cfg["series"]:
+        for dim in s["dims"]:
+            for N in s["N"]:
+                for alpha in s["alpha"]:
+                    try:
+                        random_packing(N, dim, alpha, 0.9 if dim == 2 else 0.7, seed=1)
+                    except ValueError as e:
+                        raise StudyError(f"series {s['name']}: dim={dim} N={N} alpha={alpha:g} "
+                                         f"is too small for its box ({e})") from None
+
+def config_digest(cfg):
+    """Digest of what determines the tasks and their results (not [fits] or description)."""
+    keep = {k: v for k, v in cfg.items() if k not in ("fits", "description")}
+    return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()
+
+
+def estimate_study(cfg) -> float:
+    """study: its largest task (one rank does one task at a time): jam + spectra (+ the
+    eigenvectors and the quartic response when the task has quartic)."""
+    worst = 0.0
+    sp = cfg["spectra"]
+    for s in cfg["series"]:
+        for dim in s["dims"]:
+            for N in s["N"]:
+                n = N * dof_per_particle(dim)
+                solver = sp["solver"] if sp["solver"] != "auto" else choose_solver(n, sp["nev"])
+                m = memory.estimate_modes(N, dim, solver, sp["nev"], "all", vectors=s["quartic"])
+                need = max(memory.estimate_pack(N, dim, len(s["dphi"])), m)
+                if s["quartic"]:
+                    need = max(need, m + memory.estimate_quartic(N, dim, cfg["quartic"]["modes"]))
+                worst = max(worst, need)
+    return worst
+
+

@@ -1,0 +1,370 @@
+"""Studies: many packings, their spectra and quartic response, in one resumable MPI run.
+
+A study is a TOML file (docs/studies.md).  It expands into *tasks*, one per (series, dim, N,
+alpha, variant, seed); a variant is a contact model / minimiser / tolerance choice.  A task makes
+the onset packing and the dphi ladder (jamming.jam), the modes of every packing
+(spectra.analyse, with eigenvectors) and the quartic response of the lowest modes at the chosen
+dphi (quartic.analyse).  Tasks go to MPI ranks round robin (COMM_WORLD); each finished task is
+written atomically to its own shard OUT.parts/task<k>.h5, so a killed study restarts where it
+stopped.  When every task is done one rank merges the shards into OUT (atomically).
+
+Results file (format "ellipslepc-study", version 1): root attrs format, format_version, config
+(the TOML text), config_digest, n_tasks, n_done, partial, wall_time; one group per packing
+/<task id>/<onset|dphi...> with the summary attributes (ATTRS) and the arrays the figures need
+(DATASETS, quartic_* for the quartic curves) plus the packing itself (position, orientation,
+semi_axes, box, mass, inertia), so that the packings can be exported from the results alone.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional
+
+import h5py
+import numpy as np
+
+from .. import spectra
+from ..analysis import quartic
+from ..errors import SolveError
+from ..io import atomic
+from ..io.packings import plain_value
+from ..io.results import write_groups
+from ..io.resume import PartsDir
+from ..relax.protocol import jam
+from .config import StudyError, Task, config_digest, expand_tasks
+
+FORMAT = "ellipslepc-study"
+FORMAT_VERSION = 1
+
+
+# ------------------------------------------------------------------------------- configuration
+
+
+# ------------------------------------------------------------------------------- one packing
+
+#: summary attributes of every packing group
+ATTRS = ("series", "task", "dim", "N", "alpha", "dphi", "phi", "phi_J", "seed", "contact",
+         "minimizer", "vtol", "ktol", "variant", "z", "z_iso", "n_contacts", "n_iso",
+         "n_rattlers", "n_quartic", "nz_rule", "h_gap", "omega_unit", "omega_1", "omega_2",
+         "omega_3", "energy_per_n", "residual", "delta_unit", "delta_star_low", "n_modes_quartic")
+#: arrays kept from spectra.analyse
+DATASETS = ("eigenvalues", "trivial", "h_projection", "s_projection", "translational",
+            "h_eigenvalues", "s_eigenvalues", "dos_edges", "dos")
+#: arrays kept from quartic.analyse (stored as quartic_<name>)
+QUARTIC_DATASETS = ("mode_index", "eigenvalue", "delta", "dV_fixed", "dV_free", "n_new",
+                    "n_broken", "delta_star", "c4", "first_new_contact_delta",
+                    "first_open_delta", "quartic_band", "null_defect")
+
+
+def quartic_deltas(packing_delta_unit, q):
+    lo, hi = math.log10(q["delta_min"]), math.log10(q["delta_max"])
+    n = max(2, int(round((hi - lo) * q["per_decade"])) + 1)
+    return np.logspace(lo, hi, n) * packing_delta_unit
+
+
+def analyse_packing(pk, cfg, info, do_quartic, progress=None):
+    """(datasets, attrs) of one packing: spectra + (optionally) quartic response."""
+    sp = cfg["spectra"]
+    model = pk.contact_model
+    m = spectra.analyse(pk, solver=sp["solver"], nev=sp["nev"], vectors=do_quartic, dos=True,
+                        model=model, bins=sp["bins"])
+    ds = {k: np.asarray(m.datasets[k]) for k in DATASETS if k in m.datasets}
+    at = dict(info)
+    ea = pk.extra_attrs
+    at.update(dim=pk.dim, N=pk.N, alpha=float(f"{float(pk.alpha):.10g}"), dphi=float(pk.dphi), phi=float(pk.phi),
+              phi_J=float(pk.phi_J), seed=int(pk.seed), contact=model,
+              energy_per_n=float(pk.energy / pk.N), residual=float(ea.get("residual", math.nan)))
+    for k in ("z", "z_iso", "n_contacts", "n_iso", "n_rattlers", "n_quartic", "nz_rule",
+              "h_gap", "omega_unit", "omega_1", "omega_2", "omega_3"):
+        v = m.attrs.get(k, math.nan)
+        at[k] = v if v is not None else math.nan
+    at["delta_star_low"] = math.nan
+    at["n_modes_quartic"] = 0
+    if do_quartic and cfg["quartic"]["modes"] > 0:
+        qd = _quartic(pk, m, cfg, progress)
+        if qd is not None:
+            qds, qat = qd
+            for k in QUARTIC_DATASETS:
+                if k in qds:
+                    ds["quartic_" + k] = np.asarray(qds[k])
+            at["delta_unit"] = float(qat["delta_unit_bs"])
+            at["delta_star_low"] = float(qat["delta_star_low"]) / at["delta_unit"]
+            at["n_modes_quartic"] = int(len(qds["mode_index"]))
+    ds.update(position=pk.position, orientation=pk.orientation, semi_axes=pk.semi_axes,
+              box=pk.box, mass=pk.mass, inertia=pk.inertia)
+    return ds, at
+
+
+def _quartic(pk, m, cfg, progress=None):
+    """Quartic response of the lowest `modes` modes of the quartic band and `above_band`
+    modes just above it (quartic.analyse, fixed and free networks)."""
+    q = cfg["quartic"]
+    modes = quartic.modes_from_group(m.datasets, m.attrs, pk)
+    nt = modes.nontrivial
+    if len(nt) == 0:
+        return None
+    nq = int(modes.n_quartic)
+    low = list(nt[: min(q["modes"], nq)]) if nq > 0 else [nt[0]]
+    above = list(nt[nq: nq + q["above_band"]]) if nq > 0 else []
+    idx = np.array(sorted(set(int(k) for k in low + above)), dtype=np.int64)
+    ref = quartic.Reference(pk, reach=1e-300, model=pk.contact_model)
+    deltas = quartic_deltas(ref.delta_unit, q)
+    r = quartic.analyse(pk, modes=modes, select=idx, deltas=deltas,
+                        networks=("fixed", "free") if q["free"] else ("fixed",),
+                        model=pk.contact_model, progress=progress)
+    return r.datasets, r.attrs
+
+
+def run_task(task: Task, cfg, progress=None, log=None):
+    """All packing groups of one task: {group: (datasets, attrs)}."""
+    v = task.variant
+    t0 = time.perf_counter()
+    res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v["contact"],
+              vtol=v["vtol"], minimizer=v["minimizer"], ktol=v["ktol"], progress=progress)
+    out = {}
+    info = dict(series=task.series, task=task.name, minimizer=v["minimizer"], vtol=v["vtol"],
+                ktol=v["ktol"], variant=v["label"])
+    skipped = []
+    for dphi, pk in sorted(res.packings.items()):
+        if dphi > 0 and not pk.extra_attrs.get("converged", 1):
+            # keep the other packings of the ladder; this one is left out (and said so)
+            skipped.append(dphi)
+            if log is not None:
+                log(f"dphi{dphi:.3g}: minimisation did not converge (or the packing unjammed): "
+                    "left out")
+            continue
+        do_q = task.quartic and any(math.isclose(dphi, x, rel_tol=1e-9, abs_tol=0.0)
+                                    or (x == 0.0 and dphi == 0.0) for x in task.quartic_dphi)
+        tag = "onset" if dphi == 0 else f"dphi{dphi:.3g}"
+        ds, at = analyse_packing(pk, cfg, info, do_q)
+        at["wall_time_jam"] = float(res.wall_time)
+        out[f"/{task.name}/{tag}"] = (ds, at)
+        if log is not None:
+            log(f"{tag}: phi={pk.phi:.8f} z={at['z']:.3f} N_z={at['n_quartic']} "
+                f"N_iso-N_c={at['n_iso'] - at['n_contacts']} omega_1={at['omega_1']:.3g}"
+                + (f" delta*={at['delta_star_low']:.3g}" if do_q else ""))
+    if not out or skipped and len(skipped) == len(task.dphi):
+        raise SolveError(f"minimisation did not converge (or unjammed) at every dphi "
+                           f"{skipped}")
+    return out, time.perf_counter() - t0, skipped
+
+
+# ------------------------------------------------------------------------------- files
+
+def write_study_groups(path, groups, root_attrs):
+    """Atomic write of {group: (datasets, attrs)} with root attrs (io.results.write_groups)."""
+    write_groups(path, groups, root_attrs, bool_as_int8=True)
+
+
+def _packing_groups(f):
+    out = []
+
+    def visit(name, obj):
+        if hasattr(obj, "attrs") and "task" in obj.attrs and "eigenvalues" in obj:
+            out.append("/" + name)
+    f.visititems(visit)
+    return sorted(out)
+
+
+def _merge(out, shards, root_attrs):
+    """Copy the packing groups of every shard into `out`, atomically (io's writer)."""
+    size = sum(os.path.getsize(p) for p in shards) + 65536
+    with atomic.h5_file(out, size) as fo:
+        for k, v in root_attrs.items():
+            if v is not None:
+                fo.attrs[k] = v
+        for p in shards:
+            with h5py.File(p, "r") as fi:
+                for g in _packing_groups(fi):
+                    parent = g.rsplit("/", 1)[0] or "/"
+                    fo.require_group(parent)
+                    fi.copy(fi[g], fo[parent], name=g.rsplit("/", 1)[1])
+
+
+def shard_path(parts, task):
+    return os.path.join(parts, f"task{task.index:05d}.h5")     # PartsDir(out).shard(...)
+
+
+def _shard_ok(path):
+    try:
+        with h5py.File(path, "r") as f:
+            return f.attrs.get("complete", 0) == 1
+    except Exception:
+        return False
+
+
+def run_study(cfg, text, out, comm=None, partial=False, quiet=False, max_tasks=None,
+              slice_=None):
+    """Run (or resume) the study `cfg` into `out`.  Returns a dict (n_tasks, n_done, failed,
+    merged).  partial: merge whatever tasks are finished (a report of a study in progress);
+    max_tasks: run at most this many new tasks on each rank (then stop, resumable);
+    slice_ = (k, m): only the tasks with index % m == k (independent jobs of a job array share
+    one OUT.parts; no merge then: a last run without slice_ merges)."""
+    rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
+    tasks = expand_tasks(cfg)
+    pdir = PartsDir(out)
+    parts = pdir.path
+    digest = config_digest(cfg)
+    t_start = time.perf_counter()
+    err = None
+    if rank == 0:
+        try:
+            old = pdir.read_manifest()
+            if old is not None:
+                if old.get("config_digest") != digest:
+                    err = (f"{parts} was started with another configuration; remove it or use "
+                           "the same study file")
+            else:
+                pdir.start(dict(config_digest=digest, n_tasks=len(tasks), config=text))
+        except OSError as e:
+            err = f"{parts}: {e}"
+    if comm is not None:
+        err = comm.bcast(err, root=0)
+    if err:
+        raise StudyError(err)
+
+    def say(msg):
+        if not quiet:
+            print(f"[rank {rank}] {msg}", file=sys.stderr, flush=True)
+
+    failed = []
+    ran = 0
+    mine = tasks if slice_ is None else [t for t in tasks if t.index % slice_[1] == slice_[0]]
+    todo = mine[rank::size]
+    for t in todo:
+        shard = shard_path(parts, t)
+        if os.path.exists(shard) and _shard_ok(shard):
+            continue
+        if partial or (max_tasks is not None and ran >= max_tasks):
+            break
+        say(f"task {t.index + 1}/{len(tasks)} {t.name}: {t.variant['label']}")
+        last = [0.0]
+
+        def prog(k, phi, vn, direction, step, t=t):
+            now = time.perf_counter()
+            if k < 0 or now - last[0] >= 5.0:
+                last[0] = now
+                what = f"dphi={step:.1e} done" if k < 0 else f"step {k}"
+                say(f"task {t.index + 1}/{len(tasks)}: {what} phi={phi:.10f} V/N={vn:.3e}")
+        try:
+            groups, wall, skipped = run_task(t, cfg, progress=None if quiet else prog,
+                                    log=lambda m, t=t: say(f"task {t.index + 1}/{len(tasks)} "
+                                                           + m))
+        except Exception as e:  # noqa: BLE001 - one bad task must not hang the other ranks
+            e = f"{type(e).__name__}: {e}" if not isinstance(e, RuntimeError) else str(e)
+            failed.append((t.name, str(e)))
+            say(f"task {t.index + 1}/{len(tasks)} {t.name}: FAILED: {e}")
+            # a failed task is recorded as done (no packings) so that resuming does not loop
+            write_study_groups(shard, {}, dict(complete=1, failed=str(e), task=t.name))
+            ran += 1
+            continue
+        write_study_groups(shard, groups, dict(complete=1, task=t.name, wall_time=wall,
+                                          skipped_dphi=json.dumps(skipped)))
+        if skipped:
+            failed.append((t.name, f"left out dphi {skipped} (not converged or unjammed)"))
+        ran += 1
+        say(f"task {t.index + 1}/{len(tasks)} {t.name}: done in {wall:.1f} s")
+    if comm is not None:
+        failed = sum(comm.allgather(failed), [])
+        comm.Barrier()
+    merged = False
+    n_done = 0
+    if rank == 0:
+        shards = [shard_path(parts, t) for t in tasks]
+        done = [p for p in shards if os.path.exists(p) and _shard_ok(p)]
+        n_done = len(done)
+        complete = n_done == len(tasks)
+        if slice_ is not None:
+            complete = False           # the slices of a job array: a plain run merges
+        if complete or (partial and done and slice_ is None):
+            _merge(out, done, dict(format=FORMAT, format_version=FORMAT_VERSION, config=text,
+                                   config_digest=digest, name=cfg["name"], n_tasks=len(tasks),
+                                   n_done=n_done, partial=np.int8(not complete),
+                                   failed=json.dumps(failed),
+                                   wall_time=time.perf_counter() - t_start))
+            merged = True
+        if complete:
+            pdir.remove()
+    if comm is not None:
+        n_done, merged = comm.bcast((n_done, merged), root=0)
+    return dict(n_tasks=len(tasks), n_done=n_done, failed=failed, merged=merged)
+
+
+# ------------------------------------------------------------------------------- reading
+
+@dataclass
+class Record:
+    group: str
+    attrs: Dict[str, object]
+    data: Dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __getitem__(self, k):
+        return self.data[k] if k in self.data else self.attrs[k]
+
+    def get(self, k, default=None):
+        if k in self.data:
+            return self.data[k]
+        return self.attrs.get(k, default)
+
+
+@dataclass
+class Results:
+    path: str
+    root: Dict[str, object]
+    records: List[Record]
+    fit_range: Optional[tuple] = None     # (alpha_min, alpha_max) overriding the config
+
+    @property
+    def config(self):
+        return parse_config(self.root["config"], where=self.path)
+
+    def select(self, **kw):
+        out = []
+        for r in self.records:
+            ok = True
+            for k, v in kw.items():
+                rv = r.attrs.get(k)
+                if isinstance(v, float) and isinstance(rv, (float, np.floating)):
+                    ok = math.isclose(float(rv), v, rel_tol=1e-9, abs_tol=1e-300) \
+                        or (v == 0.0 and rv == 0.0)
+                else:
+                    ok = rv == v
+                if not ok:
+                    break
+            if ok:
+                out.append(r)
+        return out
+
+
+def read_study(path) -> Results:
+    """Every packing record of a study results file (StudyError if it is not one)."""
+    if not os.path.isfile(path):
+        raise StudyError(f"{path}: no such results file")
+    try:
+        f = h5py.File(path, "r")
+    except Exception as e:  # h5py raises OSError for non-HDF5 files
+        raise StudyError(f"{path}: not an HDF5 file ({type(e).__name__})") from None
+    with f:
+        root = {k: plain_value(v) for k, v in f.attrs.items()}
+        if root.get("format") != FORMAT:
+            raise StudyError(f"{path}: not a study results file (format "
+                             f"{root.get('format')!r}, expected {FORMAT!r})")
+        if int(root.get("format_version", -1)) > FORMAT_VERSION:
+            raise StudyError(f"{path}: format_version {root.get('format_version')} is newer "
+                             f"than this program ({FORMAT_VERSION})")
+        recs = []
+        for g in _packing_groups(f):
+            grp = f[g]
+            at = {k: plain_value(v) for k, v in grp.attrs.items()}
+            for b in ("nz_rule",):
+                if b in at:
+                    at[b] = bool(at[b])
+            if "alpha" in at:   # the measured A/B of a packing: nominal to 10 digits
+                at["alpha"] = float(f"{float(at['alpha']):.10g}")
+            data = {k: grp[k][()] for k in grp.keys()}
+            recs.append(Record(g, at, data))
+    return Results(path, root, recs)
