@@ -1,7 +1,8 @@
-"""Independent oracle: the paper's 2D closed forms (shared/paper.md, Sec. II A-C).
+"""Independent oracle: the paper's 2D closed forms (Schreck et al., Phys. Rev. E 85, 061305
+(2012), Sec. II A-C).
 
 Everything here is written from the paper's equations, in the paper's own variables, and does not
-import ``ellipslepc``.  Conventions (shared/MATH.md):
+import ``ellipslepc``.  Conventions (docs/geometry.md, "Conventions"):
 
 * a_k, b_k are FULL axis lengths (major, minor): a = 2A, b = 2B with A, B the semi-axes used by
   the package.  Eq. (2)'s sigma0 gives (b_i + b_j)/2 for disks, Eq. (10)'s prefactor is b_i/2.

@@ -7,7 +7,7 @@ complex vector), so s(u + i h e_k) = s(u) + i h ds/du_k + O(h^2) and the gradien
 
 is exact to round-off.  The Hessian is a central difference of that gradient.
 
-Conventions (shared/MATH.md, module docstring of ellipslepc.geometry):
+Conventions (docs/geometry.md, "Conventions"; module docstring of ellipslepc.core.geometry):
 
 * x0 (2, d): reference centres of i and j; mu0 (2, d): reference major axes; semi (2, 2): (A, B)
   of i and j.  u (2 d_f,) = [dx_i (d), rot_i (d_r), dx_j (d), rot_j (d_r)], a displacement from

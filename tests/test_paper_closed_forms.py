@@ -1,4 +1,5 @@
-"""The kernel against the paper's 2D closed forms (shared/paper.md Eqs. 2, 5-12, 14, B25).
+"""The kernel against the paper's 2D closed forms (Schreck et al., Phys. Rev. E 85, 061305
+(2012), Eqs. 2, 5-12, 14, B25).
 
 The oracle is tests/paper2d.py, written from the paper with FULL axes a = 2A, b = 2B.
 Pairs overlap (s = r/sigma in 0.8..0.999) with random orientations and directions; monodisperse

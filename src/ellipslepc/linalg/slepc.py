@@ -582,10 +582,11 @@ def modes_in_interval(A, a, b, comm=None, vectors=True, tol=1e-12, options_prefi
     """All eigenpairs of A with eigenvalue in [a, b], by Krylov-Schur spectrum slicing.
 
     EPS Which.ALL + setInterval(a, b); shift-and-invert with MUMPS Cholesky, whose inertia
-    SLEPc uses to know how many eigenvalues each slice holds.  SOLVERS.md pitfall: the slicing
-    inner solver ignores a programmatic setFactorSolverType('mumps') and silently uses PETSc's
-    native Cholesky (and the PC type likewise: a programmatic Cholesky is lost and MUMPS LU has no
-    inertia), so the defaults go in through the options DB before setFromOptions:
+    SLEPc uses to know how many eigenvalues each slice holds.  Pitfall (docs/solvers.md, "Facts
+    of this stack (measured)", "Inertia and spectrum slicing"): the slicing inner solver ignores a
+    programmatic setFactorSolverType('mumps') and silently uses PETSc's native Cholesky (and the
+    PC type likewise: a programmatic Cholesky is lost and MUMPS LU has no inertia), so the
+    defaults go in through the options DB before setFromOptions:
     ``-[prefix]st_ksp_type preonly``, ``-[prefix]st_pc_type cholesky``,
     ``-[prefix]st_pc_factor_mat_solver_type mumps``, ``-[prefix]st_mat_mumps_icntl_13 1`` (needed
     in parallel) and ``-[prefix]st_mat_mumps_icntl_24 1``; options already given on the command

@@ -19,16 +19,16 @@ iterations, when max |w| exceeds `max_rotation`, or when TAO stops for its own r
 
 Convergence is a custom test on the generalised force residual
 ``max_i max(|F_i|, |T_i| / B_i)`` (absolute, in the system's units, B_i the minor semi-axis):
-gradient norms have a round-off floor (SOLVERS.md).  TAO's grtol and gttol are off and gatol is
-0 unless set with -tao_gatol etc.
+gradient norms have a round-off floor (docs/solvers.md, "Facts of this stack (measured)",
+"TAO").  TAO's grtol and gttol are off and gatol is 0 unless set with -tao_gatol etc.
 
-Newton methods (bnls, bntr, bntl, nls, ntr, ntl) get the defaults of SOLVERS.md in the options
-database unless the user set them: ``-tao_<bnk|nls|ntr|ntl>_pc_type jacobi`` and
-``..._ksp_rtol 1e-12``; the exact M has the d uniform translations as a null space, which is
-attached to the matrix (rattlers add further zero modes; the Steihaug CG copes).  Far from a
-minimum (residual > `newton_switch`) a first-order stage (`first_order`, default bncg) runs
-first, with options prefix ``pre_`` (``-pre_tao_*``), so that -tao_type etc. address the main
-method only.
+Newton methods (bnls, bntr, bntl, nls, ntr, ntl) get the defaults of docs/solvers.md ("Facts of
+this stack (measured)", "TAO") in the options database unless the user set them:
+``-tao_<bnk|nls|ntr|ntl>_pc_type jacobi`` and ``..._ksp_rtol 1e-12``; the exact M has the d
+uniform translations as a null space, which is attached to the matrix (rattlers add further
+zero modes; the Steihaug CG copes).  Far from a minimum (residual > `newton_switch`) a
+first-order stage (`first_order`, default bncg) runs first, with options prefix ``pre_``
+(``-pre_tao_*``), so that -tao_type etc. address the main method only.
 
 All ``-tao_*`` options in the PETSc options database apply (``setFromOptions`` after the
 defaults); ``-tao_max_it`` is the total iteration budget over all rounds and replaces `maxit`;
