@@ -8,7 +8,11 @@ import pytest
 import scipy.sparse as sp
 
 from ellipslepc.cli import main
+from ellipslepc.cli.main import build_parser
+from ellipslepc.core.packing import CONTACT_MODELS
 from ellipslepc.io import read_packing
+from ellipslepc.relax.driver import MINIMIZERS, PROTOCOL_MINIMIZERS
+from ellipslepc.spectra import SOLVERS
 
 
 def run_cli(*args):
@@ -82,3 +86,23 @@ def test_petsc_options_are_split_off():
                                     "-st_type", "sinvert", "--", "-foo"])
     assert ours == ["matrix", "f.h5", "--out", "x.npz"]
     assert petsc == ["-eps_nev", "5", "-st_type", "sinvert", "-foo"]
+
+
+def test_choices_are_the_named_constants():
+    """--contact, --solver and --minimizer offer the package's named lists (relax: every
+    minimiser; pack: the protocol's, all but lbfgs)."""
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    want = dict(contact=CONTACT_MODELS, solver=SOLVERS)
+    seen = set()
+    for name, p in sub.choices.items():
+        for a in p._actions:
+            if a.dest in want:
+                assert tuple(a.choices) == want[a.dest], (name, a.dest)
+                seen.add((name, a.dest))
+            if a.dest == "minimizer":
+                expect = MINIMIZERS if name == "relax" else PROTOCOL_MINIMIZERS
+                assert tuple(a.choices) == expect, name
+                seen.add((name, a.dest))
+    assert {("pack", "contact"), ("relax", "contact"), ("modes", "solver"),
+            ("pack", "minimizer"), ("relax", "minimizer")} <= seen
+    assert "lbfgs" in MINIMIZERS and "lbfgs" not in PROTOCOL_MINIMIZERS

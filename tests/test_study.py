@@ -1,10 +1,14 @@
 """Studies (issue 6): configuration checks, the runner (resumable, MPI), figures, report, export."""
+import dataclasses
+import hashlib
+import json
 import math
 import os
 import re
 import shutil
 import subprocess
 import sys
+import tomllib
 
 import numpy as np
 import pytest
@@ -14,6 +18,10 @@ from conftest import ROOT, mpi_env
 from ellipslepc.studies import runner as study
 from ellipslepc.studies import config as study_config
 from ellipslepc.cli import main
+from ellipslepc.core.packing import CONTACT_MODELS
+from ellipslepc.relax.driver import PROTOCOL_MINIMIZERS
+from ellipslepc.spectra import SOLVERS
+from ellipslepc.studies.scene import DEFAULT_SCENE_TOML
 from ellipslepc.studies.figures import FIGURES
 from ellipslepc.studies.fits import fit_loglog
 
@@ -81,8 +89,110 @@ def test_shipped_studies_parse():
         tasks = study_config.expand_tasks(cfg)
         assert len(tasks) == len({t.name for t in tasks})
         # seed-major: every sample-1 task comes before any sample-2 task of its series
-        firsts = [t.index for t in tasks if t.seed == cfg["series"][0]["seed0"]]
+        firsts = [t.index for t in tasks if t.seed == cfg.series[0].seed0]
         assert firsts == list(range(len(firsts)))
+
+
+def _dict_config_digest(text):
+    """config_digest as the dict-based parse_config (before the dataclasses) computed it,
+    rebuilt independently of the package: the TOML with the old defaults filled in, the same
+    conversions and sorting, then sha256 of the sorted-key JSON without [fits] and description.
+    (Only for valid files: no checks.)"""
+    raw = tomllib.loads(text)
+
+    def lst(v):
+        return v if isinstance(v, list) else [v]
+
+    def variant(v):
+        v = dict(dict(label=None, contact="pw", minimizer="auto", vtol=1e-16, ktol=1e-20), **v)
+        v["vtol"], v["ktol"] = float(v["vtol"]), float(v["ktol"])
+        if v["label"] is None:
+            v["label"] = v["contact"].upper() + (
+                f" MD K_tol={v['ktol']:.0e}" if v["minimizer"] == "md"
+                else f" {v['minimizer']} V_tol={v['vtol']:.0e}")
+        return v
+
+    def series(s):
+        s = dict(dict(dims=[2], N=[64], alpha=[1.05], dphi=[1e-6], samples=1, seed0=1,
+                      variants=None, quartic=True, quartic_dphi=None, label=""), **s)
+        dphi = sorted({float(x) for x in lst(s["dphi"])})
+        qd = s["quartic_dphi"] if s["quartic_dphi"] is not None else [min(dphi)]
+        return dict(name=s["name"], label=s["label"], dims=sorted(set(lst(s["dims"]))),
+                    N=sorted(set(lst(s["N"]))), alpha=sorted({float(a) for a in lst(s["alpha"])}),
+                    dphi=dphi, samples=s["samples"], seed0=s["seed0"],
+                    variants=[variant(v) for v in (s["variants"] if s["variants"] is not None
+                                                   else [{}])],
+                    quartic=s["quartic"], quartic_dphi=sorted({float(x) for x in lst(qd)}))
+
+    cfg = dict(name=raw.get("name", "study"),
+               spectra=dict(dict(solver="auto", bins=50, nev=None), **raw.get("spectra", {})),
+               quartic=dict(dict(modes=3, above_band=2, per_decade=2, delta_min=1e-9,
+                                 delta_max=1e-1, free=True), **raw.get("quartic", {})),
+               series=[series(dict(raw["study"], name="main"))]
+               + [series(s) for s in raw.get("series", [])])
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()
+
+
+@pytest.mark.parametrize("name", ["quick", "paper-2d", "paper-3d", "paper-2d-n64",
+                                  "paper-3d-n64", "default-scene", "integers"])
+def test_config_digest_is_the_dict_configs(name):
+    """A study interrupted before the configuration became dataclasses resumes: its OUT.parts
+    manifest holds the digest of the old dict configuration, which must not change."""
+    if name == "default-scene":
+        text = DEFAULT_SCENE_TOML.format(N=64, alphas="1.05, 2.0", dphis="1e-06, 0.0001",
+                                         qdphis="0.0, 1e-06, 0.0001")
+    elif name == "integers":    # integers where floats are usual: kept as TOML gave them
+        text = (TINY + "[quartic]\ndelta_max = 1\ndelta_min = 1e-3\n[fits]\nalpha_max = 2\n"
+                "[[series]]\nname = 'b'\nalpha = [2, 3]\ndphi = 1e-4\nN = 16\ndims = [2, 2]\n"
+                "variants = [{vtol = 1, minimizer = 'md', ktol = 1}, {contact = 'gb', "
+                "label = 'x'}]\n")
+    else:
+        with open(os.path.join(ROOT, "studies", f"{name}.toml")) as fh:
+            text = fh.read()
+    cfg = study_config.parse_config(text)
+    assert study_config.config_digest(cfg) == _dict_config_digest(text)
+    # [fits] and description do not enter it
+    other = dataclasses.replace(cfg, description="x", fits=study_config.FitsConfig(0.1, 0.01))
+    assert study_config.config_digest(other) == study_config.config_digest(cfg)
+
+
+def test_config_objects():
+    cfg = study_config.parse_config(TINY + "[[series]]\nname = 'b'\nvariants = [{contact = "
+                                    "'gb', minimizer = 'md'}, {vtol = 1e-8}]\n")
+    assert isinstance(cfg, study_config.StudyConfig)
+    assert cfg.spectra == study_config.SpectraConfig() and cfg.fits == study_config.FitsConfig()
+    main_, b = cfg.series
+    assert main_.name == "main" and main_.alpha == [1.05, 2.0] and main_.quartic is False
+    assert main_.variants == [study_config.Variant("PW auto V_tol=1e-16", "pw", "auto", 1e-16,
+                                                   1e-20)]
+    assert [v.label for v in b.variants] == ["GB MD K_tol=1e-20", "PW auto V_tol=1e-08"]
+    assert b.quartic_dphi == [1e-6]
+    tasks = study_config.expand_tasks(cfg)
+    assert all(isinstance(t.variant, study_config.Variant) for t in tasks)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.name = "other"
+    # the TOML keys are the fields
+    for cls, keys in ((study_config.Variant, study_config._VARIANT_KEYS),
+                      (study_config.Series, set(study_config._SERIES_KEYS) | {"name"}),
+                      (study_config.SpectraConfig, study_config._SPECTRA_KEYS),
+                      (study_config.QuarticConfig, study_config._QUARTIC_KEYS),
+                      (study_config.FitsConfig, study_config._FIT_KEYS)):
+        assert {f.name for f in dataclasses.fields(cls)} == set(keys), cls
+    # the names come from the packages that own them
+    for key, names in (("contact", CONTACT_MODELS), ("minimizer", PROTOCOL_MINIMIZERS)):
+        with pytest.raises(study_config.StudyError) as e:
+            study_config.parse_config(TINY + f"[[series]]\nname = 'b'\nvariants = [{{{key} = "
+                                      "'bogus'}]\n")
+        assert all(n in str(e.value) for n in names) and "lbfgs" not in str(e.value)
+    with pytest.raises(study_config.StudyError, match="must be auto, dense or slepc"):
+        study_config.parse_config(TINY + "[spectra]\nsolver = 'lapack'\n")
+    assert SOLVERS == ("auto", "dense", "slepc")
+
+
+def test_results_config_reparses_the_toml():
+    """figures and report read the configuration back from the results file's TOML text."""
+    res = study.Results("r.h5", {"config": TINY + "[fits]\nalpha_max = 1.5\n"}, [])
+    assert res.config.name == "tiny" and res.config.fits.alpha_max == 1.5
 
 
 def test_fit_loglog_recovers_exponents():

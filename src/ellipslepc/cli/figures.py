@@ -6,7 +6,7 @@ import os
 import sys
 
 from .. import memory
-from ..studies.config import StudyError
+from ..studies.config import FitsConfig, StudyError
 from ..studies.figures import FIGURES, draw_all
 from ..studies.report import write_report
 from ..studies.runner import read_study
@@ -41,11 +41,11 @@ def run(a, petsc_args):
         raise UsageError(f"ellipslepc figures: {a.results}: no packings in the results file")
     if a.fit_alpha_max is not None or a.fit_alpha_min is not None:
         try:
-            f = res.config["fits"]
+            f = res.config.fits
         except Exception:
-            f = dict(alpha_min=0.0, alpha_max=0.5)
-        lo = f["alpha_min"] if a.fit_alpha_min is None else a.fit_alpha_min
-        hi = f["alpha_max"] if a.fit_alpha_max is None else a.fit_alpha_max
+            f = FitsConfig()
+        lo = f.alpha_min if a.fit_alpha_min is None else a.fit_alpha_min
+        hi = f.alpha_max if a.fit_alpha_max is None else a.fit_alpha_max
         if not (lo >= 0 and hi > lo):
             raise UsageError("ellipslepc figures: need 0 <= --fit-alpha-min < --fit-alpha-max")
         res.fit_range = (float(lo), float(hi))

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core.packing import CONTACT_MODELS
 from ..errors import UsageError
 from ..io.packings import read_packings
 from ..mechanics.potential import system_from_packing
@@ -12,7 +13,7 @@ HELP = 'summary of the packings in a file'
 
 def add_arguments(p):
     p.add_argument("file")
-    p.add_argument("--contact", choices=("pw", "gb"), default=None,
+    p.add_argument("--contact", choices=CONTACT_MODELS, default=None,
                    help="contact model for the evaluation (default: the file's)")
 
 

@@ -7,6 +7,7 @@ import os
 import scipy.sparse as sp
 
 from .. import memory
+from ..core.packing import CONTACT_MODELS
 from ..errors import UsageError
 from ..io import atomic
 from ..io.packings import read_packing
@@ -25,7 +26,7 @@ def add_arguments(p):
     p.add_argument("--group", default=None, help="packing group (default: the only one)")
     p.add_argument("--out", required=True, help=".npz (scipy) or .petsc/.bin (PETSc binary)")
     p.add_argument("--force", action="store_true")
-    p.add_argument("--contact", choices=("pw", "gb"), default=None)
+    p.add_argument("--contact", choices=CONTACT_MODELS, default=None)
 
 
 def cmd_matrix(a, petsc_args):

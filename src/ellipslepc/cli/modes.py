@@ -9,6 +9,7 @@ import sys
 import time
 
 from .. import memory, spectra
+from ..core.packing import CONTACT_MODELS
 from ..io.packings import read_packing, read_packings
 from ..parallel import init
 from .args import UsageError, check_output, finite, positive_int
@@ -19,7 +20,7 @@ HELP = "spectra of M = H - S, H and S; zero modes of H; D(omega) (docs/format.md
 def add_arguments(p):
     p.add_argument("file")
     p.add_argument("--out", required=True)
-    p.add_argument("--solver", choices=("auto", "dense", "slepc"), default="auto",
+    p.add_argument("--solver", choices=spectra.SOLVERS, default="auto",
                    help="dense LAPACK, SLEPc shift-and-invert + MUMPS, or auto by size")
     p.add_argument("--nev", type=positive_int("--nev"), default=None,
                    help="the K lowest non-trivial eigenpairs (default: all on the dense path, "
@@ -37,7 +38,7 @@ def add_arguments(p):
                    help="every mode with omega (paper units) in this range, by SLEPc spectrum "
                         "slicing")
     p.add_argument("--group", default=None, help="only this packing group")
-    p.add_argument("--contact", choices=("pw", "gb"), default=None,
+    p.add_argument("--contact", choices=CONTACT_MODELS, default=None,
                    help="contact model for the matrices (default: the file's)")
     p.add_argument("--force", action="store_true")
     p.add_argument("--quiet", action="store_true")

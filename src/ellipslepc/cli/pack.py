@@ -6,16 +6,17 @@ import os
 import sys
 
 from .. import memory
-from ..core.packing import random_packing
+from ..core.packing import CONTACT_MODELS, random_packing
 from ..errors import SolveError, UsageError
 from ..io.resume import PartsDir
 from ..parallel import mpi_comm
-from ..relax import MINIMIZERS
+from ..relax.driver import PROTOCOL_MINIMIZERS
 from ..relax.sweep import parse_seeds, run_sweep
 from .args import check_output, finite, positive_int
 
-#: the minimisers of the dphi ladder (lbfgs is relax-only: not reproducible across ranks)
-PACK_MINIMIZERS = tuple(m for m in MINIMIZERS if m != "lbfgs")
+#: the minimisers of the dphi ladder (all but lbfgs, which is relax-only: not reproducible
+#: across ranks)
+PACK_MINIMIZERS = PROTOCOL_MINIMIZERS
 
 HELP = 'jammed packings: onset and a dphi ladder (paper Sec. II B)'
 
@@ -28,7 +29,7 @@ def add_arguments(p):
                    help="compressions above onset, each in (0, 0.5)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--seeds", default=None, help="a sweep: e.g. 1-16 or 1,3,5 (spread over MPI ranks)")
-    p.add_argument("--contact", choices=("pw", "gb"), default="pw")
+    p.add_argument("--contact", choices=CONTACT_MODELS, default="pw")
     p.add_argument("--minimizer", choices=PACK_MINIMIZERS, default="auto",
                    help="final minimiser of each dphi: auto (FIRE + Newton on the exact "
                         "Hessian), fire, cg (TAO nonlinear CG), newton (TAO bnls), md (damped "

@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from .. import memory
+from ..core.packing import CONTACT_MODELS
 from ..errors import UsageError
 from ..io.packings import read_packings, write_packings
 from ..io.results import packing_digest
@@ -33,7 +34,7 @@ def add_arguments(p):
     p.add_argument("--ftol", type=finite("--ftol"), default=None,
                    help="target of max_i max(|F_i|, |T_i|/B_i), absolute, in the file's units "
                         "(default: 1e-12 or 10x the round-off floor, whichever is larger)")
-    p.add_argument("--contact", choices=("pw", "gb"), default=None)
+    p.add_argument("--contact", choices=CONTACT_MODELS, default=None)
     p.add_argument("--force", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--checkpoint-every", type=finite("--checkpoint-every"), default=300.0,

@@ -56,12 +56,12 @@ def run(a, petsc_args):
         if not (m >= 1 and 0 <= k < m):
             raise UsageError(f"ellipslepc study: --slice K/M needs 0 <= K < M, got {a.slice}")
         slice_ = (k, m)
-    out = a.out or os.path.join("out", cfg["name"], "results.h5")
+    out = a.out or os.path.join("out", cfg.name, "results.h5")
     parent = os.path.dirname(os.path.abspath(out))
     comm = _comm()
     if not a.partial:               # memory (issue 7): its largest task on every rank at once
         size = 1 if comm is None else comm.Get_size()
-        memory.check(f"study {cfg['name']} (its largest task{f' x {size} ranks' if size > 1 else ''})",
+        memory.check(f"study {cfg.name} (its largest task{f' x {size} ranks' if size > 1 else ''})",
                      size * study_config.estimate_study(cfg))
     rank = 0 if comm is None else comm.Get_rank()
     if not os.path.isdir(parent):
@@ -77,7 +77,7 @@ def run(a, petsc_args):
         comm.Barrier()
     n_tasks = len(study_config.expand_tasks(cfg))
     if rank == 0 and not a.quiet:
-        print(f"study {cfg['name']}: {n_tasks} tasks on {1 if comm is None else comm.Get_size()}"
+        print(f"study {cfg.name}: {n_tasks} tasks on {1 if comm is None else comm.Get_size()}"
               f" rank(s) -> {out}", file=sys.stderr, flush=True)
     try:
         r = study.run_study(cfg, text, out, comm=comm, partial=a.partial, quiet=a.quiet,
@@ -86,7 +86,7 @@ def run(a, petsc_args):
         raise UsageError(f"ellipslepc study: {e}") from None
     status = 0
     if rank == 0:
-        print(f"study {cfg['name']}: {r['n_done']}/{r['n_tasks']} tasks done"
+        print(f"study {cfg.name}: {r['n_done']}/{r['n_tasks']} tasks done"
               + (f", {len(r['failed'])} failed" if r["failed"] else "")
               + (f"; results in {out}" if r["merged"] else "; not merged yet (resume to finish)"))
         if r["merged"] and not a.no_figures:

@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from ..core.contacts import contact_stats
+from ..core.geometry import MODELS
 from ..core.packing import Packing
 from ..errors import InputError
 from ..parallel import init
@@ -27,6 +28,13 @@ from .tao import tao_minimize
 SKIN = 0.3
 
 MINIMIZERS = ("auto", "fire", "cg", "newton", "md", "lbfgs")
+
+#: the minimisers of the jamming protocol's dphi ladder (`ellipslepc pack`, a study's variants):
+#: all but lbfgs, which is relax-only (its minimum depends on the rank count)
+PROTOCOL_MINIMIZERS = tuple(m for m in MINIMIZERS if m != "lbfgs")
+
+#: contact model name of each integer code of core.geometry (System.model)
+MODEL_NAMES = {code: name for name, code in MODELS.items()}
 
 TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-search Newton
 
@@ -199,4 +207,4 @@ def to_packing(system, mass, inertia, phi_J, dphi, seed, extra=None):
     return Packing.from_arrays(system.position, system.orientation, system.semi_axes, system.box,
                                mass=mass, inertia=inertia, phi_J=phi_J, dphi=dphi,
                                energy=fr.energy, seed=seed,
-                               contact_model="pw" if system.model == 0 else "gb", **attrs)
+                               contact_model=MODEL_NAMES[system.model], **attrs)

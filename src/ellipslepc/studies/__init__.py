@@ -3,8 +3,10 @@
 the Markdown report (:mod:`.report`), the extended-XYZ export of packings and modes
 (:mod:`.export`) and the default scene of ``./run`` (:mod:`.scene`).
 """
-from .config import StudyError, Task, config_digest, expand_tasks, load_config, parse_config
+from .config import (FitsConfig, QuarticConfig, Series, SpectraConfig, StudyConfig, StudyError,
+                     Task, Variant, config_digest, expand_tasks, load_config, parse_config)
 from .runner import Results, read_study, run_study, run_task
 
-__all__ = ["StudyError", "Task", "config_digest", "expand_tasks", "load_config", "parse_config",
+__all__ = ["FitsConfig", "QuarticConfig", "Series", "SpectraConfig", "StudyConfig", "StudyError",
+           "Task", "Variant", "config_digest", "expand_tasks", "load_config", "parse_config",
            "Results", "read_study", "run_study", "run_task"]

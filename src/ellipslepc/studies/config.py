@@ -1,31 +1,121 @@
 """Study configuration: the TOML schema of docs/studies.md, validated in one place.
 
-Contract: :func:`parse_config` / :func:`load_config` turn TOML text into the configuration (every
-default filled in, every value checked: :class:`StudyError`, one line, otherwise);
-:func:`expand_tasks` turns it into :class:`Task` objects; :func:`config_digest` says which
-configurations give the same tasks; :func:`estimate_study` is the study's memory model.
+Contract: :func:`parse_config` / :func:`load_config` turn TOML text into a :class:`StudyConfig`
+(typed, frozen dataclasses: every default filled in, every value checked -- :class:`StudyError`,
+one line, otherwise); :func:`expand_tasks` turns it into :class:`Task` objects;
+:func:`config_digest` says which configurations give the same tasks; :func:`estimate_study` is
+the study's memory model.
+
+The dataclass fields are the TOML keys (``StudyConfig.series[0]`` is the ``[study]`` table, named
+"main"; the others are the ``[[series]]``), and :meth:`StudyConfig.as_dict` is the configuration
+as a plain dict of those keys, which is what :func:`config_digest` hashes.  Numbers keep the type
+TOML gave them where no conversion is documented (an integer ``delta_max = 1`` stays 1), so that
+the digest of a study file does not change.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
 import os
 from dataclasses import dataclass
-from typing import List
+from typing import List, Optional
 
 import tomllib
 
 from .. import memory
 from ..core.geometry import dof_per_particle
-from ..core.packing import random_packing
+from ..core.packing import CONTACT_MODELS, random_packing
 from ..errors import InputError
-from ..spectra import choose_solver
+from ..relax.driver import PROTOCOL_MINIMIZERS
+from ..spectra import SOLVERS, choose_solver
+
+__all__ = ["StudyError", "StudyConfig", "SpectraConfig", "QuarticConfig", "FitsConfig", "Series",
+           "Variant", "Task", "parse_config", "load_config", "expand_tasks", "check_sizes",
+           "config_digest", "estimate_study"]
+
 
 class StudyError(InputError):
     """Bad study input (configuration or results file): one line, exit status 2."""
 
-# key: (type check, default)
+
+# ------------------------------------------------------------------------------- the objects
+
+@dataclass(frozen=True)
+class Variant:
+    """A contact model / minimiser / tolerance choice of a series (``variants = [{...}]``)."""
+    label: str                  # default: e.g. "PW auto V_tol=1e-16", "GB MD K_tol=1e-24"
+    contact: str                # one of core.packing.CONTACT_MODELS
+    minimizer: str              # one of relax.driver.PROTOCOL_MINIMIZERS
+    vtol: float
+    ktol: float
+
+
+@dataclass(frozen=True)
+class Series:
+    """The ``[study]`` table (name "main") or one ``[[series]]``: sorted, de-duplicated lists."""
+    name: str
+    label: str
+    dims: List[int]
+    N: List[int]
+    alpha: List[float]
+    dphi: List[float]
+    samples: int
+    seed0: int
+    variants: List[Variant]
+    quartic: bool
+    quartic_dphi: List[float]   # 0.0 = the onset
+
+
+@dataclass(frozen=True)
+class SpectraConfig:
+    """``[spectra]``: spectra.analyse on every packing."""
+    solver: str = "auto"        # one of spectra.SOLVERS
+    bins: int = 50
+    nev: Optional[int] = None
+
+
+@dataclass(frozen=True)
+class QuarticConfig:
+    """``[quartic]``: analysis.quartic.analyse at quartic_dphi (delta in b_s sqrt(m))."""
+    modes: int = 3
+    above_band: int = 2
+    per_decade: int = 2
+    delta_min: float = 1e-9
+    delta_max: float = 1e-1
+    free: bool = True
+
+
+@dataclass(frozen=True)
+class FitsConfig:
+    """``[fits]``: the scaling fits over alpha_min < alpha - 1 <= alpha_max."""
+    alpha_max: float = 0.5
+    alpha_min: float = 0.0
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """A study file: ``series[0]`` is the main series ([study]), then the [[series]]."""
+    name: str
+    description: str
+    spectra: SpectraConfig
+    quartic: QuarticConfig
+    fits: FitsConfig
+    series: List[Series]
+
+    def as_dict(self) -> dict:
+        """The configuration as nested dicts and lists keyed by the TOML keys."""
+        return dataclasses.asdict(self)
+
+
+# ------------------------------------------------------------------------------- the schema
+
+def _defaults(cls):
+    return {f.name: f.default for f in dataclasses.fields(cls)}
+
+
+# TOML key: default (None: derived from the other keys)
 _SERIES_KEYS = {
     "dims": [2], "N": [64], "alpha": [1.05], "dphi": [1e-6], "samples": 1, "seed0": 1,
     "variants": None, "quartic": True, "quartic_dphi": None, "label": "",
@@ -34,17 +124,24 @@ _SERIES_KEYS = {
 _VARIANT_KEYS = {"label": None, "contact": "pw", "minimizer": "auto", "vtol": 1e-16,
                  "ktol": 1e-20}
 
-_SPECTRA_KEYS = {"solver": "auto", "bins": 50, "nev": None}
+_SPECTRA_KEYS = _defaults(SpectraConfig)
 
-_QUARTIC_KEYS = {"modes": 3, "above_band": 2, "per_decade": 2, "delta_min": 1e-9,
-                 "delta_max": 1e-1, "free": True}
+_QUARTIC_KEYS = _defaults(QuarticConfig)
 
-_FIT_KEYS = {"alpha_max": 0.5, "alpha_min": 0.0}
+_FIT_KEYS = _defaults(FitsConfig)
 
 _TOP_KEYS = {"name", "description", "study", "spectra", "quartic", "fits", "series"}
 
+
 def _err(where, msg):
     raise StudyError(f"{where}: {msg}")
+
+
+def _alternatives(names, quote=False):
+    """'a, b or c' (quote: "'a' or 'b'")."""
+    names = [repr(n) if quote else str(n) for n in names]
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+
 
 def _num(where, v, lo=None, hi=None, lo_open=False, integer=False):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -78,10 +175,11 @@ def _variant(where, v):
     _check_keys(where, v, _VARIANT_KEYS)
     out = dict(_VARIANT_KEYS)
     out.update(v)
-    if out["contact"] not in ("pw", "gb"):
-        _err(f"{where}.contact", f"must be 'pw' or 'gb', got {out['contact']!r}")
-    if out["minimizer"] not in ("auto", "fire", "cg", "newton", "md"):
-        _err(f"{where}.minimizer", "must be one of auto, fire, cg, newton, md, got "
+    if out["contact"] not in CONTACT_MODELS:
+        _err(f"{where}.contact", f"must be {_alternatives(CONTACT_MODELS, quote=True)}, got "
+                                 f"{out['contact']!r}")
+    if out["minimizer"] not in PROTOCOL_MINIMIZERS:
+        _err(f"{where}.minimizer", f"must be one of {', '.join(PROTOCOL_MINIMIZERS)}, got "
                                    f"{out['minimizer']!r}")
     _num(f"{where}.vtol", out["vtol"], 0, lo_open=True)
     _num(f"{where}.ktol", out["ktol"], 0, lo_open=True)
@@ -95,7 +193,7 @@ def _variant(where, v):
         out["label"] = lab
     elif not isinstance(out["label"], str):
         _err(f"{where}.label", "must be a string")
-    return out
+    return Variant(**out)
 
 def _series(where, s, base):
     _check_keys(where, s, set(_SERIES_KEYS) | {"name"})
@@ -128,13 +226,13 @@ def _series(where, s, base):
             _err(f"{where}.quartic_dphi", f"{x:g} is not one of the dphi (or 0 = onset)")
     if not isinstance(out.get("label", ""), str):
         _err(f"{where}.label", "must be a string")
-    return dict(name=out["name"], label=out.get("label", ""), dims=sorted(set(dims)),
-                N=sorted(set(Ns)), alpha=sorted(set(alphas)), dphi=sorted(set(dphis)),
-                samples=int(samples), seed0=int(seed0), variants=variants,
-                quartic=out["quartic"], quartic_dphi=sorted(set(qd)))
+    return Series(name=out["name"], label=out.get("label", ""), dims=sorted(set(dims)),
+                  N=sorted(set(Ns)), alpha=sorted(set(alphas)), dphi=sorted(set(dphis)),
+                  samples=int(samples), seed0=int(seed0), variants=variants,
+                  quartic=out["quartic"], quartic_dphi=sorted(set(qd)))
 
-def parse_config(text, where="config"):
-    """The study configuration (a dict, defaults filled in) from TOML text; StudyError if bad."""
+def parse_config(text, where="config") -> StudyConfig:
+    """The study configuration (defaults filled in) from TOML text; StudyError if bad."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -143,31 +241,31 @@ def parse_config(text, where="config"):
     name = raw.get("name", "study")
     if not isinstance(name, str) or not name or "/" in name:
         _err(f"{where}: name", "must be a non-empty string without '/'")
-    cfg = dict(name=name, description=str(raw.get("description", "")))
+    tables = {}
     for sec, keys in (("spectra", _SPECTRA_KEYS), ("quartic", _QUARTIC_KEYS),
                       ("fits", _FIT_KEYS)):
         t = raw.get(sec, {})
         _check_keys(f"{where}: [{sec}]", t, keys)
         d = dict(keys)
         d.update(t)
-        cfg[sec] = d
-    sp = cfg["spectra"]
-    if sp["solver"] not in ("auto", "dense", "slepc"):
-        _err(f"{where}: spectra.solver", f"must be auto, dense or slepc, got {sp['solver']!r}")
-    _num(f"{where}: spectra.bins", sp["bins"], 5, integer=True)
-    if sp["nev"] is not None:
-        _num(f"{where}: spectra.nev", sp["nev"], 1, integer=True)
-    q = cfg["quartic"]
-    _num(f"{where}: quartic.modes", q["modes"], 0, integer=True)
-    _num(f"{where}: quartic.above_band", q["above_band"], 0, integer=True)
-    _num(f"{where}: quartic.per_decade", q["per_decade"], 1, integer=True)
-    _num(f"{where}: quartic.delta_min", q["delta_min"], 0, lo_open=True)
-    _num(f"{where}: quartic.delta_max", q["delta_max"], q["delta_min"], lo_open=True)
-    if not isinstance(q["free"], bool):
+        tables[sec] = d
+    sp = SpectraConfig(**tables["spectra"])
+    if sp.solver not in SOLVERS:
+        _err(f"{where}: spectra.solver", f"must be {_alternatives(SOLVERS)}, got {sp.solver!r}")
+    _num(f"{where}: spectra.bins", sp.bins, 5, integer=True)
+    if sp.nev is not None:
+        _num(f"{where}: spectra.nev", sp.nev, 1, integer=True)
+    q = QuarticConfig(**tables["quartic"])
+    _num(f"{where}: quartic.modes", q.modes, 0, integer=True)
+    _num(f"{where}: quartic.above_band", q.above_band, 0, integer=True)
+    _num(f"{where}: quartic.per_decade", q.per_decade, 1, integer=True)
+    _num(f"{where}: quartic.delta_min", q.delta_min, 0, lo_open=True)
+    _num(f"{where}: quartic.delta_max", q.delta_max, q.delta_min, lo_open=True)
+    if not isinstance(q.free, bool):
         _err(f"{where}: quartic.free", "must be true or false")
-    f = cfg["fits"]
-    _num(f"{where}: fits.alpha_max", f["alpha_max"], 0, lo_open=True)
-    _num(f"{where}: fits.alpha_min", f["alpha_min"], 0)
+    f = FitsConfig(**tables["fits"])
+    _num(f"{where}: fits.alpha_max", f.alpha_max, 0, lo_open=True)
+    _num(f"{where}: fits.alpha_min", f.alpha_min, 0)
     if "study" not in raw:
         _err(where, "a [study] table is needed (dims, N, alpha, dphi, samples, ...)")
     base = dict(_SERIES_KEYS)
@@ -187,11 +285,11 @@ def parse_config(text, where="config"):
             _err(w, f"duplicate series name {s['name']!r}")
         names.add(s["name"])
         series.append(_series(w, s, base))
-    cfg["series"] = series
-    return cfg
+    return StudyConfig(name=name, description=str(raw.get("description", "")), spectra=sp,
+                       quartic=q, fits=f, series=series)
 
 def load_config(path):
-    """(config dict, TOML text) of a study file; StudyError (one line) if missing or bad."""
+    """(StudyConfig, TOML text) of a study file; StudyError (one line) if missing or bad."""
     if not os.path.isfile(path):
         _err(path, "no such study file")
     try:
@@ -205,12 +303,13 @@ def load_config(path):
 
 @dataclass
 class Task:
+    """One (series, dim, N, alpha, variant, seed) of a study: one jamming run and its ladder."""
     index: int
     series: str
     dim: int
     N: int
     alpha: float
-    variant: dict
+    variant: Variant
     variant_index: int
     seed: int
     dphi: list
@@ -222,58 +321,58 @@ class Task:
         return (f"{self.series}/d{self.dim}_N{self.N}_a{self.alpha:.6g}_v{self.variant_index}"
                 f"_s{self.seed}")
 
-def expand_tasks(cfg) -> List[Task]:
+def expand_tasks(cfg: StudyConfig) -> List[Task]:
     """Every task of the study, seed-major: the first sample of everything comes first, so a
     study stopped early has covered all aspect ratios and series."""
     rows = []
-    for si, s in enumerate(cfg["series"]):
-        for k in range(s["samples"]):
-            for dim in s["dims"]:
-                for N in s["N"]:
-                    for alpha in s["alpha"]:
-                        for vi, v in enumerate(s["variants"]):
+    for si, s in enumerate(cfg.series):
+        for k in range(s.samples):
+            for dim in s.dims:
+                for N in s.N:
+                    for alpha in s.alpha:
+                        for vi, v in enumerate(s.variants):
                             rows.append((k, si, dim, N, alpha, vi, s, v))
     rows.sort(key=lambda r: r[:6])
     tasks = []
     for i, (k, si, dim, N, alpha, vi, s, v) in enumerate(rows):
-        tasks.append(Task(i, s["name"], dim, N, alpha, v, vi, s["seed0"] + k, s["dphi"],
-                          s["quartic"], s["quartic_dphi"]))
+        tasks.append(Task(i, s.name, dim, N, alpha, v, vi, s.seed0 + k, s.dphi, s.quartic,
+                          s.quartic_dphi))
     return tasks
 
-def check_sizes(cfg):
+def check_sizes(cfg: StudyConfig):
     """Every (dim, N, alpha) must fit its periodic box at the onset density (4 A_max <= L):
     StudyError before any work otherwise."""
-    for s in cfg["series"]:
-        for dim in s["dims"]:
-            for N in s["N"]:
-                for alpha in s["alpha"]:
+    for s in cfg.series:
+        for dim in s.dims:
+            for N in s.N:
+                for alpha in s.alpha:
                     try:
                         random_packing(N, dim, alpha, 0.9 if dim == 2 else 0.7, seed=1)
                     except ValueError as e:
-                        raise StudyError(f"series {s['name']}: dim={dim} N={N} alpha={alpha:g} "
+                        raise StudyError(f"series {s.name}: dim={dim} N={N} alpha={alpha:g} "
                                          f"is too small for its box ({e})") from None
 
-def config_digest(cfg):
-    """Digest of what determines the tasks and their results (not [fits] or description)."""
-    keep = {k: v for k, v in cfg.items() if k not in ("fits", "description")}
+def config_digest(cfg: StudyConfig):
+    """Digest of what determines the tasks and their results (not [fits] or description):
+    sha256 of the JSON of :meth:`StudyConfig.as_dict` (sorted keys), the manifest of
+    OUT.parts/ holds it, so it must not change for a given study file."""
+    keep = {k: v for k, v in cfg.as_dict().items() if k not in ("fits", "description")}
     return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()
 
 
-def estimate_study(cfg) -> float:
+def estimate_study(cfg: StudyConfig) -> float:
     """study: its largest task (one rank does one task at a time): jam + spectra (+ the
     eigenvectors and the quartic response when the task has quartic)."""
     worst = 0.0
-    sp = cfg["spectra"]
-    for s in cfg["series"]:
-        for dim in s["dims"]:
-            for N in s["N"]:
+    sp = cfg.spectra
+    for s in cfg.series:
+        for dim in s.dims:
+            for N in s.N:
                 n = N * dof_per_particle(dim)
-                solver = sp["solver"] if sp["solver"] != "auto" else choose_solver(n, sp["nev"])
-                m = memory.estimate_modes(N, dim, solver, sp["nev"], "all", vectors=s["quartic"])
-                need = max(memory.estimate_pack(N, dim, len(s["dphi"])), m)
-                if s["quartic"]:
-                    need = max(need, m + memory.estimate_quartic(N, dim, cfg["quartic"]["modes"]))
+                solver = sp.solver if sp.solver != "auto" else choose_solver(n, sp.nev)
+                m = memory.estimate_modes(N, dim, solver, sp.nev, "all", vectors=s.quartic)
+                need = max(memory.estimate_pack(N, dim, len(s.dphi)), m)
+                if s.quartic:
+                    need = max(need, m + memory.estimate_quartic(N, dim, cfg.quartic.modes))
                 worst = max(worst, need)
     return worst
-
-

@@ -11,6 +11,9 @@ from typing import List
 
 import numpy as np
 
+from .config import FitsConfig
+
+
 def main(res, dim, series="main"):
     return [r for r in res.records if (r.attrs.get("series") == series
                                        or str(r.attrs.get("series")).startswith(series + "-"))
@@ -157,10 +160,10 @@ def _fit_range(res):
     if getattr(res, "fit_range", None) is not None:
         return res.fit_range
     try:
-        f = res.config["fits"]
+        f = res.config.fits
     except Exception:
-        f = dict(alpha_min=0.0, alpha_max=0.5)
-    return float(f["alpha_min"]), float(f["alpha_max"])
+        f = FitsConfig()
+    return float(f.alpha_min), float(f.alpha_max)
 
 def compute_fits(res) -> List[dict]:
     """The scaling laws of the paper, fitted to this study: list of dicts (quantity, law,

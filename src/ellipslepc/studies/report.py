@@ -96,8 +96,8 @@ def write_report(res, drawn, path, figdir):
     try:
         cfg = res.config
         L.append("Configuration: " + ", ".join(
-            f"{s['name']}: dims {s['dims']}, N {s['N']}, alpha {s['alpha']}, dphi {s['dphi']}, "
-            f"{s['samples']} sample(s), {len(s['variants'])} variant(s)" for s in cfg["series"])
+            f"{s.name}: dims {s.dims}, N {s.N}, alpha {s.alpha}, dphi {s.dphi}, "
+            f"{s.samples} sample(s), {len(s.variants)} variant(s)" for s in cfg.series)
             + ".\n")
     except Exception:
         pass

@@ -35,13 +35,11 @@ from ..io.packings import plain_value
 from ..io.results import write_groups
 from ..io.resume import PartsDir
 from ..relax.protocol import jam
-from .config import StudyError, Task, config_digest, expand_tasks
+from .config import (QuarticConfig, StudyConfig, StudyError, Task, Variant, config_digest,
+                     expand_tasks, parse_config)
 
 FORMAT = "ellipslepc-study"
 FORMAT_VERSION = 1
-
-
-# ------------------------------------------------------------------------------- configuration
 
 
 # ------------------------------------------------------------------------------- one packing
@@ -60,18 +58,25 @@ QUARTIC_DATASETS = ("mode_index", "eigenvalue", "delta", "dV_fixed", "dV_free", 
                     "first_open_delta", "quartic_band", "null_defect")
 
 
-def quartic_deltas(packing_delta_unit, q):
-    lo, hi = math.log10(q["delta_min"]), math.log10(q["delta_max"])
-    n = max(2, int(round((hi - lo) * q["per_decade"])) + 1)
+def quartic_deltas(packing_delta_unit, q: QuarticConfig):
+    """The delta grid of [quartic] (per_decade points a decade), in the packing's units."""
+    lo, hi = math.log10(q.delta_min), math.log10(q.delta_max)
+    n = max(2, int(round((hi - lo) * q.per_decade)) + 1)
     return np.logspace(lo, hi, n) * packing_delta_unit
 
 
-def analyse_packing(pk, cfg, info, do_quartic, progress=None):
+def variant_info(v: Variant, series, task):
+    """The attributes of a packing group that say which series, task and variant made it."""
+    return dict(series=series, task=task, minimizer=v.minimizer, vtol=v.vtol, ktol=v.ktol,
+                variant=v.label)
+
+
+def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
     """(datasets, attrs) of one packing: spectra + (optionally) quartic response."""
-    sp = cfg["spectra"]
+    sp = cfg.spectra
     model = pk.contact_model
-    m = spectra.analyse(pk, solver=sp["solver"], nev=sp["nev"], vectors=do_quartic, dos=True,
-                        model=model, bins=sp["bins"])
+    m = spectra.analyse(pk, solver=sp.solver, nev=sp.nev, vectors=do_quartic, dos=True,
+                        model=model, bins=sp.bins)
     ds = {k: np.asarray(m.datasets[k]) for k in DATASETS if k in m.datasets}
     at = dict(info)
     ea = pk.extra_attrs
@@ -84,7 +89,7 @@ def analyse_packing(pk, cfg, info, do_quartic, progress=None):
         at[k] = v if v is not None else math.nan
     at["delta_star_low"] = math.nan
     at["n_modes_quartic"] = 0
-    if do_quartic and cfg["quartic"]["modes"] > 0:
+    if do_quartic and cfg.quartic.modes > 0:
         qd = _quartic(pk, m, cfg, progress)
         if qd is not None:
             qds, qat = qd
@@ -99,35 +104,34 @@ def analyse_packing(pk, cfg, info, do_quartic, progress=None):
     return ds, at
 
 
-def _quartic(pk, m, cfg, progress=None):
+def _quartic(pk, m, cfg: StudyConfig, progress=None):
     """Quartic response of the lowest `modes` modes of the quartic band and `above_band`
     modes just above it (quartic.analyse, fixed and free networks)."""
-    q = cfg["quartic"]
+    q = cfg.quartic
     modes = quartic.modes_from_group(m.datasets, m.attrs, pk)
     nt = modes.nontrivial
     if len(nt) == 0:
         return None
     nq = int(modes.n_quartic)
-    low = list(nt[: min(q["modes"], nq)]) if nq > 0 else [nt[0]]
-    above = list(nt[nq: nq + q["above_band"]]) if nq > 0 else []
+    low = list(nt[: min(q.modes, nq)]) if nq > 0 else [nt[0]]
+    above = list(nt[nq: nq + q.above_band]) if nq > 0 else []
     idx = np.array(sorted(set(int(k) for k in low + above)), dtype=np.int64)
     ref = quartic.Reference(pk, reach=1e-300, model=pk.contact_model)
     deltas = quartic_deltas(ref.delta_unit, q)
     r = quartic.analyse(pk, modes=modes, select=idx, deltas=deltas,
-                        networks=("fixed", "free") if q["free"] else ("fixed",),
+                        networks=("fixed", "free") if q.free else ("fixed",),
                         model=pk.contact_model, progress=progress)
     return r.datasets, r.attrs
 
 
-def run_task(task: Task, cfg, progress=None, log=None):
+def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
     """All packing groups of one task: {group: (datasets, attrs)}."""
     v = task.variant
     t0 = time.perf_counter()
-    res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v["contact"],
-              vtol=v["vtol"], minimizer=v["minimizer"], ktol=v["ktol"], progress=progress)
+    res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v.contact,
+              vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress)
     out = {}
-    info = dict(series=task.series, task=task.name, minimizer=v["minimizer"], vtol=v["vtol"],
-                ktol=v["ktol"], variant=v["label"])
+    info = variant_info(v, task.series, task.name)
     skipped = []
     for dphi, pk in sorted(res.packings.items()):
         if dphi > 0 and not pk.extra_attrs.get("converged", 1):
@@ -197,7 +201,7 @@ def _shard_ok(path):
         return False
 
 
-def run_study(cfg, text, out, comm=None, partial=False, quiet=False, max_tasks=None,
+def run_study(cfg: StudyConfig, text, out, comm=None, partial=False, quiet=False, max_tasks=None,
               slice_=None):
     """Run (or resume) the study `cfg` into `out`.  Returns a dict (n_tasks, n_done, failed,
     merged).  partial: merge whatever tasks are finished (a report of a study in progress);
@@ -241,7 +245,7 @@ def run_study(cfg, text, out, comm=None, partial=False, quiet=False, max_tasks=N
             continue
         if partial or (max_tasks is not None and ran >= max_tasks):
             break
-        say(f"task {t.index + 1}/{len(tasks)} {t.name}: {t.variant['label']}")
+        say(f"task {t.index + 1}/{len(tasks)} {t.name}: {t.variant.label}")
         last = [0.0]
 
         def prog(k, phi, vn, direction, step, t=t):
@@ -282,7 +286,7 @@ def run_study(cfg, text, out, comm=None, partial=False, quiet=False, max_tasks=N
             complete = False           # the slices of a job array: a plain run merges
         if complete or (partial and done and slice_ is None):
             _merge(out, done, dict(format=FORMAT, format_version=FORMAT_VERSION, config=text,
-                                   config_digest=digest, name=cfg["name"], n_tasks=len(tasks),
+                                   config_digest=digest, name=cfg.name, n_tasks=len(tasks),
                                    n_done=n_done, partial=np.int8(not complete),
                                    failed=json.dumps(failed),
                                    wall_time=time.perf_counter() - t_start))
@@ -319,7 +323,8 @@ class Results:
     fit_range: Optional[tuple] = None     # (alpha_min, alpha_max) overriding the config
 
     @property
-    def config(self):
+    def config(self) -> StudyConfig:
+        """The study configuration, parsed again from the TOML text the file holds."""
         return parse_config(self.root["config"], where=self.path)
 
     def select(self, **kw):

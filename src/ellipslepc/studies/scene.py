@@ -57,6 +57,7 @@ def default_scene(petsc_args=(), out_dir=None, N=64, alphas=(1.05, 2.0), dphis=(
                                      dphis=", ".join(repr(float(d)) for d in dphis),
                                      qdphis=", ".join(["0.0"] + [repr(float(d)) for d in dphis]))
     cfg = config.parse_config(text, where="default scene")
+    v = cfg.series[0].variants[0]          # the default variant: PW, auto, V_tol = 1e-16
     t0 = time.perf_counter()
     mine, recs = {}, {}
     for k, alpha in enumerate(alphas):
@@ -68,13 +69,13 @@ def default_scene(petsc_args=(), out_dir=None, N=64, alphas=(1.05, 2.0), dphis=(
                 print(f"[rank {rank}] alpha={alpha:g}: "
                       + (f"dphi={dstep:.0e}" if step < 0 else f"step {step}")
                       + f" phi={phi:.8f} V/N={vn:.2e}", flush=True)
-        res = jam(N, 2, alpha, dphis=dphis, seed=1, progress=progress)
+        res = jam(N, 2, alpha, dphis=dphis, seed=1, model=v.contact, vtol=v.vtol,
+                  minimizer=v.minimizer, ktol=v.ktol, progress=progress)
         for dphi, pk in res.packings.items():
             tag = "onset" if dphi == 0 else f"dphi{dphi:g}"
             mine[f"/alpha{alpha:g}/{tag}"] = pk
             t1 = time.perf_counter()
-            info = dict(series="main", task=f"main/d2_N{N}_a{alpha:g}_v0_s1", minimizer="auto",
-                        vtol=1e-16, ktol=1e-20, variant="PW auto V_tol=1e-16")
+            info = runner.variant_info(v, "main", f"main/d2_N{N}_a{alpha:g}_v0_s1")
             ds, at = runner.analyse_packing(pk, cfg, info, do_quartic=True)
             recs[f"/{info['task']}/{tag}"] = (ds, at)
             print(f"[rank {rank}] alpha={alpha:g} {tag}: modes + quartic response of "
