@@ -606,3 +606,122 @@ def test_symmetries(d, model, kind, key):
                         + (nax @ e1i) * g[3] + (nax @ e2i) * g[4]
                         + (nax @ e1j) * g[8] + (nax @ e2j) * g[9])
                 assert abs(rate) < 1e-13 * gs * max(1.0, np.abs(x0 - p).max())
+
+
+# --------------------------------------------------------------------------------------------
+# one implementation serves every caller: frames, the exp map, the lambda solve
+# --------------------------------------------------------------------------------------------
+
+def _numpy_frames(mu, semi):
+    """Independent matrix formulas: Q = B^2 + (A^2-B^2) mu mu^T, dQ = E Q - Q E,
+    d2Q = sym(E_k E_l) Q + Q sym(E_k E_l) - E_k Q E_l - E_l Q E_k."""
+    E = geometry.rotation_generators(mu)
+    d = mu.shape[1]
+    A, B = semi[:, 0], semi[:, 1]
+    Q = ((A**2 - B**2)[:, None, None] * mu[:, :, None] * mu[:, None, :]
+         + (B**2)[:, None, None] * np.eye(d))
+    dQ = E @ Q[:, None] - Q[:, None] @ E
+    dr = E.shape[1]
+    d2Q = np.empty((len(mu), dr, dr, d, d))
+    for k in range(dr):
+        for m in range(dr):
+            Ek, Em = E[:, k], E[:, m]
+            sym = 0.5 * (Ek @ Em + Em @ Ek)
+            d2Q[:, k, m] = sym @ Q + Q @ sym - Ek @ Q @ Em - Em @ Q @ Ek
+    return Q, dQ, d2Q
+
+
+@pytest.mark.parametrize("d", DIMS)
+def test_frames_kernel_equals_matrix_formulas_and_finite_differences(d):
+    rng = np.random.default_rng(40 + d)
+    N = 50
+    mu = np.array([rand_unit(rng, d) for _ in range(N)])
+    mu = mu / np.linalg.norm(mu, axis=1)[:, None]          # as particle_frames normalises
+    semi = np.column_stack([rng.uniform(1.0, 3.0, N), np.ones(N)])
+    fr = geometry.particle_frames(mu, semi)
+    Q, dQ, d2Q = _numpy_frames(mu, semi)
+    np.testing.assert_allclose(fr.Q, Q, rtol=0, atol=4e-15 * np.abs(Q).max())
+    np.testing.assert_allclose(fr.dQ, dQ, rtol=0, atol=4e-15 * np.abs(Q).max())
+    np.testing.assert_allclose(fr.d2Q, d2Q, rtol=0, atol=1e-14 * np.abs(Q).max())
+    mun = mu / np.linalg.norm(mu, axis=1)[:, None]         # particle_frames normalises again
+    assert np.array_equal(geometry.shape_matrices(mun, semi[:, 0], semi[:, 1]), fr.Q)
+    # derivatives along the exp map: central differences of Q(rotate_orientation(mu, w))
+    dr = fr.dQ.shape[1]
+    h = 1e-4
+    for k in range(dr):
+        w = np.zeros((N, dr))
+        w[:, k] = h
+        Qp = geometry.shape_matrices(geometry.rotate_orientation(mu, w), semi[:, 0], semi[:, 1])
+        Qm = geometry.shape_matrices(geometry.rotate_orientation(mu, -w), semi[:, 0], semi[:, 1])
+        np.testing.assert_allclose((Qp - Qm) / (2 * h), fr.dQ[:, k], atol=1e-9)
+        np.testing.assert_allclose((Qp - 2 * fr.Q + Qm) / h**2, fr.d2Q[:, k, k], atol=2e-6)
+
+
+@pytest.mark.parametrize("d", DIMS)
+def test_fire_uses_the_same_frames_and_exp_map(d):
+    """FIRE's compiled loop calls geometry's kernels: its Q, dQ and rotations are the bits
+    particle_frames and rotate_orientation give."""
+    from ellipslepc.relax import fire
+    rng = np.random.default_rng(7 + d)
+    N = 20
+    mu = np.array([rand_unit(rng, d) for _ in range(N)])
+    mu = np.ascontiguousarray(mu / np.linalg.norm(mu, axis=1)[:, None])
+    semi = np.ascontiguousarray(np.column_stack([rng.uniform(1.0, 3.0, N), np.ones(N)]))
+    dr = 1 if d == 2 else 2
+    Q, dQ = np.empty((N, d, d)), np.empty((N, dr, d, d))
+    fr = geometry.particle_frames(mu, semi)
+    mun = np.ascontiguousarray(mu / np.linalg.norm(mu, axis=1)[:, None])   # as particle_frames
+    fire._PARTS[d]["frames"](mun, semi, Q, dQ)
+    assert np.array_equal(Q, fr.Q) and np.array_equal(dQ, fr.dQ)
+
+
+@pytest.mark.parametrize("d", DIMS)
+def test_rotation_delta_is_the_exp_map_without_cancellation(d):
+    rng = np.random.default_rng(21 + d)
+    dr = ndof(d) - d
+    mu = np.array([rand_unit(rng, d) for _ in range(40)])
+    for scale in (1e-12, 1e-6, 1e-2, 1.0):
+        rot = rng.normal(size=(40, dr)) * scale
+        dmu = geometry.rotation_delta(mu, rot)
+        full = geometry.rotate_orientation(mu, rot)
+        np.testing.assert_allclose(dmu, full - mu, rtol=0, atol=1e-15)
+    # tiny rotations: the difference itself keeps full relative accuracy (a plain difference
+    # mu' - mu would lose ~12 digits at t = 1e-12); reference: w x mu - |w|^2 mu / 2 + O(t^3)
+    rot = rng.normal(size=(40, dr)) * 1e-12
+    dmu = geometry.rotation_delta(mu, rot)
+    if d == 2:
+        w = np.column_stack([np.zeros((40, 2)), rot[:, 0]])
+        mu3 = np.column_stack([mu, np.zeros(40)])
+    else:
+        e1, e2 = geometry.tangent_basis(mu)
+        w = rot[:, :1] * e1 + rot[:, 1:2] * e2
+        mu3 = mu
+    expect = np.cross(w, mu3) - 0.5 * np.sum(w * w, axis=1)[:, None] * mu3
+    err = np.abs(dmu - expect[:, :d]).max(axis=1) / np.abs(expect).max(axis=1)
+    assert err.max() < 1e-14, err.max()
+
+
+@pytest.mark.parametrize("d", DIMS)
+def test_solve_lambda_is_the_kernels_and_maximises_F(d):
+    """The vectorised lambda solve (used by the quartic analysis) is the pair kernel's own:
+    the same lambda as pair_contact, cold or warm, and F_lam = 0 to round-off."""
+    rng = np.random.default_rng(60 + d)
+    P = 30
+    rs, Qis, Qjs, lams = [], [], [], []
+    for seed in range(P):
+        x0, mu0, semi = random_pair(seed, d, "pw")
+        r = x0[1] - x0[0]
+        res = contact(x0, mu0, semi, "pw", order=0)
+        Q = geometry.particle_frames(mu0, semi).Q           # the frames pair_contact uses
+        rs.append(r)
+        Qis.append(Q[0])
+        Qjs.append(Q[1])
+        lams.append(res.lam)
+    rs, Qis, Qjs, lams = map(np.array, (rs, Qis, Qjs, lams))
+    cold = geometry.solve_lambda(rs, Qis, Qjs)
+    assert np.array_equal(cold, lams)
+    warm = geometry.solve_lambda(rs * (1 + 1e-6), Qis, Qjs, lam=cold)
+    for k in range(P):
+        _, Fl, Fll = ref._F_parts(warm[k], rs[k] * (1 + 1e-6), Qis[k], Qjs[k])
+        assert abs(Fl) <= 1e-14 * abs(Fll)
+        assert abs(warm[k] - ref.ref_lambda(rs[k] * (1 + 1e-6), Qis[k], Qjs[k])) < 1e-14

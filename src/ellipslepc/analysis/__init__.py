@@ -1,4 +1,4 @@
-"""Response of packings along their modes (layer 7): the quartic analysis of Sec. III B-C
+"""Response of packings along their modes (layer 6): the quartic analysis of Sec. III B-C
 (Eqs. 20-23, Appendix A) in :mod:`.quartic`.
 """
 from . import quartic

@@ -54,8 +54,8 @@ from typing import Dict, Optional, Sequence
 import numpy as np
 
 from .. import spectra
-from ..core.geometry import (dof_per_particle, model_code, particle_frames, rotate_orientation,
-                             tangent_basis)
+from ..core.geometry import (GB, dof_per_particle, model_code, particle_frames, rotate_orientation,
+                             rotation_delta, shape_matrices, solve_lambda, tangent_basis)
 from ..core.neighbours import VerletList
 from ..errors import InputError
 from ..io.results import (ResultsFormatError, check_digest, packing_digest, read_results,
@@ -190,10 +190,6 @@ def parse_index_list(text):
 
 # ------------------------------------------------------------------------------- geometry
 
-def _inv(C):
-    """Inverse of a stack of symmetric 2x2 or 3x3 matrices (adjugate; exact symmetry)."""
-    return np.linalg.inv(C)
-
 
 def _mv(G, v):
     return np.einsum("pab,pb->pa", G, v)
@@ -201,68 +197,6 @@ def _mv(G, v):
 
 def _dot(a, b):
     return np.einsum("pa,pa->p", a, b)
-
-
-def solve_lambda(r, Qi, Qj, lam=None, maxit=80):
-    """Perram-Wertheim lambda* (vectorised Newton on F_lam = 0 inside the bracket (0, 1)),
-    iterated to round-off.  Returns lam (P,)."""
-    P = len(r)
-    D = Qj - Qi
-    if lam is None or np.any(~((lam > 0) & (lam < 1))):
-        p = np.sqrt(_dot(r, _mv(_inv(Qi), r)))
-        q = np.sqrt(_dot(r, _mv(_inv(Qj), r)))
-        cold = q / (p + q)
-        lam = cold if lam is None else np.where((lam > 0) & (lam < 1), lam, cold)
-    lam = np.array(lam, dtype=float)
-    lo = np.zeros(P)
-    hi = np.ones(P)
-    small = 0
-    for it in range(maxit):
-        C = (1.0 - lam)[:, None, None] * Qi + lam[:, None, None] * Qj
-        G = _inv(C)
-        a = _mv(G, r)
-        Da = _mv(D, a)
-        ra, aDa, aDGDa = _dot(r, a), _dot(a, Da), _dot(Da, _mv(G, Da))
-        c = lam * (1.0 - lam)
-        Fl = (1.0 - 2.0 * lam) * ra - c * aDa
-        Fll = -2.0 * ra - 2.0 * (1.0 - 2.0 * lam) * aDa + 2.0 * c * aDGDa
-        lo = np.where(Fl > 0, lam, lo)
-        hi = np.where(Fl <= 0, lam, hi)
-        step = -Fl / Fll
-        new = lam + step
-        bad = ~((new >= lo) & (new <= hi))
-        new = np.where(bad, 0.5 * (lo + hi), new)
-        done = np.abs(new - lam) <= 1e-12 * np.minimum(lam, 1.0 - lam)
-        lam = new
-        if done.all():
-            small += 1          # one more Newton step after |step| < 1e-12: error ~ 1e-24
-            if small >= 2:
-                break
-    return lam
-
-
-def _shape(mu, A, B):
-    d = mu.shape[1]
-    return ((A * A - B * B)[:, None, None] * mu[:, :, None] * mu[:, None, :]
-            + (B * B)[:, None, None] * np.eye(d)[None])
-
-
-def rotation_delta(mu, rot):
-    """dmu = mu' - mu for the exp-map rotation `rot` (N, d_r) of unit axes mu (N, d), computed
-    without cancellation (cos t - 1 = -2 sin^2(t/2))."""
-    mu = np.asarray(mu, dtype=float)
-    rot = np.asarray(rot, dtype=float).reshape(len(mu), -1)
-    if mu.shape[1] == 2:
-        t = rot[:, 0]
-        cm1 = -2.0 * np.sin(0.5 * t) ** 2
-        s = np.sin(t)
-        return np.stack([cm1 * mu[:, 0] - s * mu[:, 1], s * mu[:, 0] + cm1 * mu[:, 1]], axis=1)
-    e1, e2 = tangent_basis(mu)
-    w = rot[:, :1] * e1 + rot[:, 1:2] * e2
-    th = np.linalg.norm(w, axis=1)
-    sinc = np.where(th > 0, np.sin(th) / np.where(th > 0, th, 1.0), 1.0)
-    cm1 = -2.0 * np.sin(0.5 * th) ** 2
-    return cm1[:, None] * mu + sinc[:, None] * np.cross(w, mu)
 
 
 class Reference:
@@ -288,7 +222,7 @@ class Reference:
         self.b_s = 2.0 * float(self.semi[:, 1].min())
         self.delta_unit = self.b_s * math.sqrt(float(np.mean(packing.mass)))
         self.reach = 0.3 * self.b_s if reach is None else float(reach)
-        self.Q = _shape(self.mu, self.semi[:, 0], self.semi[:, 1])
+        self.Q = shape_matrices(self.mu, self.semi[:, 0], self.semi[:, 1])
         vl = VerletList(self.semi[:, 0], self.box, 2.0 * self.reach + 1e-12 * self.b_s)
         vl.update(self.pos)
         self.pairs = np.asarray(vl.pairs, dtype=np.int64).reshape(-1, 2)
@@ -296,12 +230,12 @@ class Reference:
         r = self.pos[j] - self.pos[i]
         self.r = r - self.box * np.rint(r / self.box)
         self.sigma_scale = self.semi[i, 0] + self.semi[j, 0]
-        if self.model == 1:
+        if self.model == GB:
             self.lam0 = np.full(len(i), 0.5)
         else:
             self.lam0 = solve_lambda(self.r, self.Q[i], self.Q[j])
         C0 = (1 - self.lam0)[:, None, None] * self.Q[i] + self.lam0[:, None, None] * self.Q[j]
-        self.G0 = _inv(C0)
+        self.G0 = np.linalg.inv(C0)
         self.a0 = _mv(self.G0, self.r)
         self.F0 = self.lam0 * (1 - self.lam0) * _dot(self.r, self.a0)
         self.s0 = np.sqrt(self.F0)
@@ -332,7 +266,7 @@ class Reference:
         Qi, Qj = self.Q[i], self.Q[j]
         Qi1, Qj1 = Qi + dQ[i], Qj + dQ[j]
         lam0 = self.lam0[idx]
-        if self.model == 1:
+        if self.model == GB:
             lam1 = lam0.copy()
         else:
             lam1 = solve_lambda(r1, Qi1, Qj1, lam=lam0.copy())
@@ -340,8 +274,8 @@ class Reference:
         C1 = (1 - l1) * Qi + l1 * Qj           # reference shapes at lam1
         C1p = (1 - l1) * Qi1 + l1 * Qj1         # displaced shapes at lam1
         dC = (1 - l1) * dQ[i] + l1 * dQ[j]
-        G1 = _inv(C1)
-        G1p = _inv(C1p)
+        G1 = np.linalg.inv(C1)
+        G1p = np.linalg.inv(C1p)
         a1 = _mv(G1, r)                         # G(lam1) r
         a1p = _mv(G1p, r)                       # G'(lam1) r
         c1 = lam1 * (1 - lam1)

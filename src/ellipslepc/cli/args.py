@@ -17,8 +17,6 @@ __all__ = ["PETSC_PREFIXES", "UsageError", "Parser", "split_petsc_args", "finite
 PETSC_PREFIXES = ("-eps_", "-st_", "-tao_", "-mat_", "-ksp_", "-pc_", "-log_", "-options_",
                   "-malloc", "-info", "-help_petsc")
 
-class UsageError(Exception):
-    """Bad input: reported as one line, exit status 2."""
 
 class Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2, no usage dump

@@ -1,6 +1,6 @@
 """Contact geometry of ellipses (2D) and prolate spheroids (3D).
 
-One dimension-generic formulation (../shared/MATH.md):
+One dimension-generic formulation (docs/geometry.md, "Contact function" and "Derivatives"):
 
 * particle k: centre x_k, unit major axis mu_k, semi-axes A_k >= B_k;
   shape matrix Q_k = A_k^2 mu mu^T + B_k^2 (1 - mu mu^T);
@@ -58,22 +58,187 @@ def model_code(model) -> int:
 
 
 # --------------------------------------------------------------------------------------------
-# per-particle frames: Q, dQ/drot, d2Q/drot2
+# per-particle frames and rotations: the one implementation (Numba), for the kernels and numpy
+#
+# Q_k = B^2 + (A^2 - B^2) mu mu^T; the generator of the rotational DOF u is E_u = [e_u]x (3D,
+# e_u the tangent basis of mu) or the 90-degree rotation J (2D), t_u = E_u mu, and
+#   dQ_u = E_u Q - Q E_u = (A^2 - B^2) (t_u mu^T + mu t_u^T),
+#   d2Q_uv = (A^2 - B^2) (s mu^T + mu s^T + t_u t_v^T + t_v t_u^T),  s = (E_u t_v + E_v t_u) / 2
+# (docs/geometry.md, "Rotations"; the B^2 part of Q commutes with every E and drops out).
+# FIRE (relax.fire) calls these inside its compiled loop; the numpy-facing functions below
+# loop over particles with the same code, so every caller gets the same bits.
 # --------------------------------------------------------------------------------------------
+
+@njit(cache=True, inline="always")
+def tangent_of(mu, k, e1, e2):
+    """e1, e2 <- the tangent basis of the 3D unit axis mu[k]: e1 is the coordinate axis least
+    aligned with mu (lowest index on ties) made orthogonal to mu, e2 = mu x e1."""
+    c = 0
+    if abs(mu[k, 1]) < abs(mu[k, c]):
+        c = 1
+    if abs(mu[k, 2]) < abs(mu[k, c]):
+        c = 2
+    for p in range(3):
+        e1[p] = -mu[k, c] * mu[k, p]
+    e1[c] += 1.0
+    nrm = np.sqrt(e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2)
+    for p in range(3):
+        e1[p] /= nrm
+    e2[0] = mu[k, 1] * e1[2] - mu[k, 2] * e1[1]
+    e2[1] = mu[k, 2] * e1[0] - mu[k, 0] * e1[2]
+    e2[2] = mu[k, 0] * e1[1] - mu[k, 1] * e1[0]
+
+
+@njit(cache=True, inline="always")
+def _generator_t(mu, k, u, e1, e2, t, d):
+    """t <- E_u mu[k] (2D: J mu = (-mu_y, mu_x); 3D: e_u x mu with e1, e2 already set)."""
+    if d == 2:
+        t[0] = -mu[k, 1]
+        t[1] = mu[k, 0]
+    else:
+        e = e1 if u == 0 else e2
+        t[0] = e[1] * mu[k, 2] - e[2] * mu[k, 1]
+        t[1] = e[2] * mu[k, 0] - e[0] * mu[k, 2]
+        t[2] = e[0] * mu[k, 1] - e[1] * mu[k, 0]
+
+
+@njit(cache=True, inline="always")
+def frames_into(mu, semi, Q, dQ, d2Q, d, second):
+    """Q (N,d,d), dQ (N,d_r,d,d) and, when `second`, d2Q (N,d_r,d_r,d,d) of unit axes mu."""
+    dr = 1 if d == 2 else 2
+    e1 = np.empty(3)
+    e2 = np.empty(3)
+    t = np.empty((2, 3))
+    sv = np.empty(3)
+    for k in range(mu.shape[0]):
+        A2 = semi[k, 0] ** 2
+        B2 = semi[k, 1] ** 2
+        g = A2 - B2
+        for p in range(d):
+            for q in range(d):
+                Q[k, p, q] = g * mu[k, p] * mu[k, q]
+            Q[k, p, p] += B2
+        if d == 3:
+            tangent_of(mu, k, e1, e2)
+        for u in range(dr):
+            _generator_t(mu, k, u, e1, e2, t[u], d)
+            for p in range(d):
+                for q in range(d):
+                    dQ[k, u, p, q] = g * (t[u, p] * mu[k, q] + mu[k, p] * t[u, q])
+        if second:
+            for u in range(dr):
+                for v in range(dr):
+                    # s = (E_u t_v + E_v t_u) / 2
+                    if d == 2:
+                        sv[0] = -t[v, 1]            # J t = (-t_y, t_x); both terms alike
+                        sv[1] = t[v, 0]
+                    else:
+                        eu = e1 if u == 0 else e2
+                        ev = e1 if v == 0 else e2
+                        sv[0] = 0.5 * ((eu[1] * t[v, 2] - eu[2] * t[v, 1])
+                                       + (ev[1] * t[u, 2] - ev[2] * t[u, 1]))
+                        sv[1] = 0.5 * ((eu[2] * t[v, 0] - eu[0] * t[v, 2])
+                                       + (ev[2] * t[u, 0] - ev[0] * t[u, 2]))
+                        sv[2] = 0.5 * ((eu[0] * t[v, 1] - eu[1] * t[v, 0])
+                                       + (ev[0] * t[u, 1] - ev[1] * t[u, 0]))
+                    for p in range(d):
+                        for q in range(d):
+                            d2Q[k, u, v, p, q] = g * (sv[p] * mu[k, q] + mu[k, p] * sv[q]
+                                                      + t[u, p] * t[v, q] + t[v, p] * t[u, q])
+
+
+@njit(cache=True, inline="always")
+def exp_map(mu, k, w, e1, e2, ax, out, d, delta):
+    """Rotate the unit axis mu[k] by the rotational DOF increments w (2D: angle; 3D: tangent
+    components, rotation vector w1 e1 + w2 e2).  delta False: out[k] <- exp([w]x) mu[k],
+    normalised; delta True: out[k] <- exp([w]x) mu[k] - mu[k], without cancellation
+    (cos t - 1 = -2 sin^2(t/2)).  e1, e2, ax: scratch of length 3."""
+    if d == 2:
+        if delta:
+            cm1 = -2.0 * np.sin(0.5 * w[0]) ** 2
+            s = np.sin(w[0])
+            x = mu[k, 0]
+            y = mu[k, 1]
+            out[k, 0] = cm1 * x - s * y
+            out[k, 1] = s * x + cm1 * y
+            return
+        c = np.cos(w[0])
+        s = np.sin(w[0])
+        x = mu[k, 0]
+        y = mu[k, 1]
+        out[k, 0] = c * x - s * y
+        out[k, 1] = s * x + c * y
+    else:
+        tangent_of(mu, k, e1, e2)
+        for p in range(3):
+            ax[p] = w[0] * e1[p] + w[1] * e2[p]
+        th = np.sqrt(ax[0] ** 2 + ax[1] ** 2 + ax[2] ** 2)
+        if delta:
+            sinc = np.sin(th) / th if th > 0.0 else 1.0
+            cm1 = -2.0 * np.sin(0.5 * th) ** 2
+            cx = ax[1] * mu[k, 2] - ax[2] * mu[k, 1]
+            cy = ax[2] * mu[k, 0] - ax[0] * mu[k, 2]
+            cz = ax[0] * mu[k, 1] - ax[1] * mu[k, 0]
+            out[k, 0] = cm1 * mu[k, 0] + sinc * cx
+            out[k, 1] = cm1 * mu[k, 1] + sinc * cy
+            out[k, 2] = cm1 * mu[k, 2] + sinc * cz
+            return
+        x0 = mu[k, 0]
+        x1 = mu[k, 1]
+        x2 = mu[k, 2]
+        if th > 0.0:
+            for p in range(3):
+                ax[p] /= th
+            cx = ax[1] * x2 - ax[2] * x1
+            cy = ax[2] * x0 - ax[0] * x2
+            cz = ax[0] * x1 - ax[1] * x0
+            ct = np.cos(th)
+            st = np.sin(th)
+            out[k, 0] = ct * x0 + st * cx
+            out[k, 1] = ct * x1 + st * cy
+            out[k, 2] = ct * x2 + st * cz
+        else:
+            out[k, 0] = x0
+            out[k, 1] = x1
+            out[k, 2] = x2
+    nrm = 0.0
+    for p in range(d):
+        nrm += out[k, p] ** 2
+    nrm = np.sqrt(nrm)
+    for p in range(d):
+        out[k, p] /= nrm
+
+
+@njit(cache=True)
+def _tangent_all(mu, e1, e2):
+    for k in range(mu.shape[0]):
+        tangent_of(mu, k, e1[k], e2[k])
+
+
+@njit(cache=True)
+def _rotate_all(mu, rot, out, delta):
+    d = mu.shape[1]
+    e1 = np.empty(3)
+    e2 = np.empty(3)
+    ax = np.empty(3)
+    for k in range(mu.shape[0]):
+        exp_map(mu, k, rot[k], e1, e2, ax, out, d, delta)
+
+
+@njit(cache=True)
+def _frames_all(mu, semi, Q, dQ, d2Q, second):
+    frames_into(mu, semi, Q, dQ, d2Q, mu.shape[1], second)
+
 
 def tangent_basis(mu):
     """Deterministic orthonormal basis (e1, e2) of the plane normal to each unit vector mu (N,3).
 
     e1 is the coordinate axis least aligned with mu (lowest index on ties), made orthogonal to mu;
-    e2 = mu x e1.  Returns two arrays of shape (N, 3).
-    """
-    mu = np.atleast_2d(np.asarray(mu, dtype=float))
-    k = np.argmin(np.abs(mu), axis=1)
-    ax = np.zeros_like(mu)
-    ax[np.arange(len(mu)), k] = 1.0
-    e1 = ax - np.sum(ax * mu, axis=1)[:, None] * mu
-    e1 /= np.linalg.norm(e1, axis=1)[:, None]
-    e2 = np.cross(mu, e1)
+    e2 = mu x e1.  Returns two arrays of shape (N, 3) (the kernel :func:`tangent_of`)."""
+    mu = np.ascontiguousarray(np.atleast_2d(np.asarray(mu, dtype=float)))
+    e1 = np.empty_like(mu)
+    e2 = np.empty_like(mu)
+    _tangent_all(mu, e1, e2)
     return e1, e2
 
 
@@ -90,7 +255,8 @@ def _cross_matrix(v):
 
 
 def rotation_generators(mu):
-    """Generators E_k of the rotational DOFs, shape (N, d_r, d, d) (d_r = 1 in 2D, 2 in 3D)."""
+    """Generators E_k of the rotational DOFs, shape (N, d_r, d, d) (d_r = 1 in 2D, 2 in 3D):
+    the 90-degree rotation J in 2D, [e_k]x in 3D (e_k from :func:`tangent_basis`)."""
     mu = np.atleast_2d(np.asarray(mu, dtype=float))
     n, d = mu.shape
     if d == 2:
@@ -100,19 +266,27 @@ def rotation_generators(mu):
     return np.stack([_cross_matrix(e1), _cross_matrix(e2)], axis=1)
 
 
-def shape_matrices(mu, A, B):
-    """Q_k = A^2 mu mu^T + B^2 (1 - mu mu^T), shape (N, d, d)."""
+def _unit_rows(mu):
     mu = np.atleast_2d(np.asarray(mu, dtype=float))
-    A = np.asarray(A, dtype=float).reshape(-1)
-    B = np.asarray(B, dtype=float).reshape(-1)
-    d = mu.shape[1]
-    mm = mu[:, :, None] * mu[:, None, :]
-    return (A**2 - B**2)[:, None, None] * mm + (B**2)[:, None, None] * np.eye(d)[None]
+    return np.ascontiguousarray(mu / np.linalg.norm(mu, axis=1)[:, None])
+
+
+def shape_matrices(mu, A, B):
+    """Q_k = A^2 mu mu^T + B^2 (1 - mu mu^T), shape (N, d, d) (the kernel :func:`frames_into`)."""
+    mu = np.ascontiguousarray(np.atleast_2d(np.asarray(mu, dtype=float)))
+    semi = np.ascontiguousarray(np.column_stack([np.asarray(A, dtype=float).reshape(-1),
+                                                 np.asarray(B, dtype=float).reshape(-1)]))
+    n, d = mu.shape
+    dr = 1 if d == 2 else 2
+    Q = np.empty((n, d, d))
+    _frames_all(mu, semi, Q, np.empty((n, dr, d, d)), np.empty((1, dr, dr, d, d)), False)
+    return Q
 
 
 @dataclass(frozen=True)
 class Frames:
-    """Per-particle shape matrices and their rotational derivatives (MATH.md, Rotations)."""
+    """Per-particle shape matrices and their rotational derivatives (docs/geometry.md,
+    "Rotations")."""
 
     Q: np.ndarray    # (N, d, d)
     dQ: np.ndarray   # (N, d_r, d, d)      dQ/drot_k = E_k Q - Q E_k
@@ -124,39 +298,36 @@ class Frames:
 
 
 def particle_frames(orientation, semi_axes) -> Frames:
-    mu = np.atleast_2d(np.asarray(orientation, dtype=float))
-    sa = np.atleast_2d(np.asarray(semi_axes, dtype=float))
-    mu = mu / np.linalg.norm(mu, axis=1)[:, None]
-    Q = shape_matrices(mu, sa[:, 0], sa[:, 1])
-    E = rotation_generators(mu)
-    EQ = E @ Q[:, None]
-    QE = Q[:, None] @ E
-    dQ = EQ - QE
-    n, dr, d, _ = E.shape
+    """Q, dQ and d2Q of every particle (axes normalised here; the kernel :func:`frames_into`)."""
+    mu = _unit_rows(orientation)
+    sa = np.ascontiguousarray(np.atleast_2d(np.asarray(semi_axes, dtype=float)))
+    n, d = mu.shape
+    dr = 1 if d == 2 else 2
+    Q = np.empty((n, d, d))
+    dQ = np.empty((n, dr, d, d))
     d2Q = np.empty((n, dr, dr, d, d))
-    for k in range(dr):
-        for l in range(dr):
-            Ek, El = E[:, k], E[:, l]
-            sym = 0.5 * (Ek @ El + El @ Ek)
-            d2Q[:, k, l] = sym @ Q + Q @ sym - Ek @ Q @ El - El @ Q @ Ek
-    return Frames(np.ascontiguousarray(Q), np.ascontiguousarray(dQ), np.ascontiguousarray(d2Q))
+    _frames_all(mu, sa, Q, dQ, d2Q, True)
+    return Frames(Q, dQ, d2Q)
 
 
 def rotate_orientation(mu, rot):
-    """Apply the rotational DOF increments `rot` (N, d_r) to unit axes mu (N, d): exp map."""
-    mu = np.atleast_2d(np.asarray(mu, dtype=float))
-    rot = np.asarray(rot, dtype=float).reshape(len(mu), -1)
-    if mu.shape[1] == 2:
-        c, s = np.cos(rot[:, 0]), np.sin(rot[:, 0])
-        out = np.stack([c * mu[:, 0] - s * mu[:, 1], s * mu[:, 0] + c * mu[:, 1]], axis=1)
-    else:
-        e1, e2 = tangent_basis(mu)
-        w = rot[:, :1] * e1 + rot[:, 1:2] * e2          # w is orthogonal to mu
-        th = np.linalg.norm(w, axis=1)[:, None]
-        axis = np.divide(w, th, out=np.zeros_like(w), where=th > 0)
-        # Rodrigues with the rotation axis orthogonal to mu
-        out = np.cos(th) * mu + np.sin(th) * np.cross(axis, mu)
-    return out / np.linalg.norm(out, axis=1)[:, None]
+    """Apply the rotational DOF increments `rot` (N, d_r) to unit axes mu (N, d): the exp map
+    (the kernel :func:`exp_map`, also used by FIRE)."""
+    mu = np.ascontiguousarray(np.atleast_2d(np.asarray(mu, dtype=float)))
+    rot = np.ascontiguousarray(np.asarray(rot, dtype=float).reshape(len(mu), -1))
+    out = np.empty_like(mu)
+    _rotate_all(mu, rot, out, False)
+    return out
+
+
+def rotation_delta(mu, rot):
+    """dmu = mu' - mu for the exp-map rotation `rot` (N, d_r) of unit axes mu (N, d), computed
+    without cancellation (cos t - 1 = -2 sin^2(t/2)); the kernel :func:`exp_map`."""
+    mu = np.ascontiguousarray(np.atleast_2d(np.asarray(mu, dtype=float)))
+    rot = np.ascontiguousarray(np.asarray(rot, dtype=float).reshape(len(mu), -1))
+    out = np.empty_like(mu)
+    _rotate_all(mu, rot, out, True)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -244,17 +415,11 @@ def _quad_inv(i, Q, W, V, d):
 
 
 @njit(cache=True, inline="always")
-def pair_kernel_d(i, j, Q, dQ, d2Q, lam0, model, order, cutoff, gout, krow, hess, W, V, wf,
-                  d, dr):
-    """Contact function of the pair (i, j) and its derivatives, for a literal dimension d, d_r.
-
-    The caller puts r = x_j - x_i (minimum image) in V[5].  Q (N,d,d), dQ (N,d_r,d,d),
-    d2Q (N,d_r,d_r,d,d): per-particle frames.  lam0: warm start in (0,1) (else cold start).
-    model: PW or GB.  order: 0 (s), 1 (+grad), 2 (+hess).  Derivatives are computed only when
-    s < cutoff: ds/du into gout[krow, :], d2s/du2 into hess (2 d_f, 2 d_f), u = [x_i, rot_i, x_j,
-    rot_j].  Returns (s, lam, number of Newton evaluations).
-    """
-    df = d + dr
+def lambda_star(i, j, Q, W, V, lam0, model, d):
+    """The Perram-Wertheim lambda* of the pair (i, j) (r = x_j - x_i in V[5]): safeguarded Newton
+    on F_lam = 0 inside the bracket (0, 1), warm-started from lam0 in (0, 1) (else the exact
+    sphere value); 0.5 for Gay-Berne.  Leaves G = C(lam*)^-1 in W[1], D = Qj - Qi in W[2], a = G r
+    in V[0], D a in V[1], G D a in V[2].  Returns (lam, r.a, F_lamlam, Newton evaluations)."""
     for p in range(d):
         for q in range(d):
             W[2, p, q] = Q[j, p, q] - Q[i, p, q]
@@ -315,6 +480,23 @@ def pair_kernel_d(i, j, Q, dQ, d2Q, lam0, model, order, cutoff, gout, krow, hess
             if not (new > lo and new < hi):
                 new = 0.5 * (lo + hi)  # safeguard: bisection inside the bracket
             lam = new
+
+    return lam, ra, Fll, nit
+
+
+@njit(cache=True, inline="always")
+def pair_kernel_d(i, j, Q, dQ, d2Q, lam0, model, order, cutoff, gout, krow, hess, W, V, wf,
+                  d, dr):
+    """Contact function of the pair (i, j) and its derivatives, for a literal dimension d, d_r.
+
+    The caller puts r = x_j - x_i (minimum image) in V[5].  Q (N,d,d), dQ (N,d_r,d,d),
+    d2Q (N,d_r,d_r,d,d): per-particle frames.  lam0: warm start in (0,1) (else cold start).
+    model: PW or GB.  order: 0 (s), 1 (+grad), 2 (+hess).  Derivatives are computed only when
+    s < cutoff: ds/du into gout[krow, :], d2s/du2 into hess (2 d_f, 2 d_f), u = [x_i, rot_i, x_j,
+    rot_j].  Returns (s, lam, number of Newton evaluations).
+    """
+    df = d + dr
+    lam, ra, Fll, nit = lambda_star(i, j, Q, W, V, lam0, model, d)
 
     c = lam * (1.0 - lam)
     F = c * ra
@@ -444,6 +626,33 @@ def pair_kernel(r, Q, dQ, d2Q, lam0, model, order, cutoff, grad, hess):
         V[5, p] = r[p]
     return pair_kernel_d(0, 1, Q, dQ, d2Q, lam0, model, order, cutoff, grad, 0, hess, W, V, wf,
                          3, 2)
+
+
+@njit(cache=True)
+def _solve_lambda_pairs(r, Qi, Qj, lam0, model):
+    P, d = r.shape
+    W = np.empty((5, d, d))
+    V = np.empty((6 + 2 * (d - 1), d))
+    Qp = np.empty((2, d, d))
+    out = np.empty(P)
+    for k in range(P):
+        for p in range(d):
+            V[5, p] = r[k, p]
+            for q in range(d):
+                Qp[0, p, q] = Qi[k, p, q]
+                Qp[1, p, q] = Qj[k, p, q]
+        lam, _, _, _ = lambda_star(0, 1, Qp, W, V, lam0[k], model, d)
+        out[k] = lam
+    return out
+
+
+def solve_lambda(r, Qi, Qj, lam=None, model=PW):
+    """lambda* of many pairs with separations r (P, d) and shape matrices Qi, Qj (P, d, d): the
+    kernel's own solve (:func:`lambda_star`), warm-started where lam is in (0, 1)."""
+    r = np.ascontiguousarray(r, dtype=float)
+    lam0 = np.full(len(r), -1.0) if lam is None else np.ascontiguousarray(lam, dtype=float)
+    return _solve_lambda_pairs(r, np.ascontiguousarray(Qi, dtype=float),
+                               np.ascontiguousarray(Qj, dtype=float), lam0, int(model))
 
 
 @dataclass

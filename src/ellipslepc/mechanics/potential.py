@@ -61,6 +61,18 @@ def evaluate_pairs(pos, box, Q, dQ, d2Q, pairs, lam, model, order, cutoff, s, gr
             _eval_chunk_3d(k0, k1, pos, box, Q, dQ, d2Q, pairs, lam, model, o, cutoff, s, grad)
 
 
+@njit(cache=True, inline="always")
+def pair_force(f, i, j, s, eps, grad, row, df):
+    """Add the generalised forces of one contact (s < 1) of V = eps/2 (1 - s)^2 (Eq. 1) to f:
+    f_i += eps (1 - s) ds/du_i, f_j likewise (grad[row] = ds/du of the pair).  Returns
+    (its energy, eps (1 - s)).  The one force formula: the pair loops here and FIRE's use it."""
+    w = eps * (1.0 - s)
+    for m in range(df):
+        f[i, m] += w * grad[row, m]
+        f[j, m] += w * grad[row, df + m]
+    return 0.5 * w * (1.0 - s), w
+
+
 @njit(cache=True)
 def _accumulate(pos, box, pairs, s, grad, eps, N, df, d):
     """Energy, generalised forces and virial tensor from the pair results (serial scatter)."""
@@ -71,13 +83,10 @@ def _accumulate(pos, box, pairs, s, grad, eps, N, df, d):
     for k in range(pairs.shape[0]):
         sk = s[k]
         if sk < 1.0:
-            w = eps * (1.0 - sk)
-            V += 0.5 * w * (1.0 - sk)
             i = pairs[k, 0]
             j = pairs[k, 1]
-            for m in range(df):
-                f[i, m] += w * grad[k, m]
-                f[j, m] += w * grad[k, df + m]
+            e, w = pair_force(f, i, j, sk, eps, grad, k, df)
+            V += e
             geo.load_separation(pos, box, i, j, sep, d)
             # -r_a dV/dr_b with dV/dr = dV/dx_j = -w ds/dx_j
             for a in range(d):

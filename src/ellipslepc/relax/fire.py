@@ -25,6 +25,7 @@ from numba import njit
 
 from ..core import geometry as geo
 from ..core.packing import default_inertia
+from ..mechanics.potential import pair_force
 from ..parallel import block_range
 
 CONVERGED, UNJAMMED, MAXSTEPS, REBUILD = 0, 1, 2, 3
@@ -35,59 +36,14 @@ STATUS = {CONVERGED: "converged", UNJAMMED: "energy below vstop", MAXSTEPS: "max
 N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99
 
 
-@njit(cache=True, inline="always")
-def _tangent(mu, k, e1, e2):
-    """Numba twin of geometry.tangent_basis for one 3D axis (same tie-breaking)."""
-    c = 0
-    if abs(mu[k, 1]) < abs(mu[k, c]):
-        c = 1
-    if abs(mu[k, 2]) < abs(mu[k, c]):
-        c = 2
-    for p in range(3):
-        e1[p] = -mu[k, c] * mu[k, p]
-    e1[c] += 1.0
-    nrm = np.sqrt(e1[0] ** 2 + e1[1] ** 2 + e1[2] ** 2)
-    for p in range(3):
-        e1[p] /= nrm
-    e2[0] = mu[k, 1] * e1[2] - mu[k, 2] * e1[1]
-    e2[1] = mu[k, 2] * e1[0] - mu[k, 0] * e1[2]
-    e2[2] = mu[k, 0] * e1[1] - mu[k, 1] * e1[0]
-
-
 def _make_fire(d, dr):
     df = d + dr
     n = 2 * df
 
     @njit(cache=True)
     def frames(mu, semi, Q, dQ):
-        """Q = B^2 + (A^2-B^2) mu mu^T; dQ_k = (A^2-B^2)(t mu^T + mu t^T), t = e_k x mu."""
-        e1 = np.empty(3)
-        e2 = np.empty(3)
-        t = np.empty(3)
-        for k in range(mu.shape[0]):
-            A2 = semi[k, 0] ** 2
-            B2 = semi[k, 1] ** 2
-            g = A2 - B2
-            for p in range(d):
-                for q in range(d):
-                    Q[k, p, q] = g * mu[k, p] * mu[k, q]
-                Q[k, p, p] += B2
-            if d == 2:
-                t[0] = -mu[k, 1]
-                t[1] = mu[k, 0]
-                for p in range(2):
-                    for q in range(2):
-                        dQ[k, 0, p, q] = g * (t[p] * mu[k, q] + mu[k, p] * t[q])
-            else:
-                _tangent(mu, k, e1, e2)
-                for u in range(2):
-                    e = e1 if u == 0 else e2
-                    t[0] = e[1] * mu[k, 2] - e[2] * mu[k, 1]
-                    t[1] = e[2] * mu[k, 0] - e[0] * mu[k, 2]
-                    t[2] = e[0] * mu[k, 1] - e[1] * mu[k, 0]
-                    for p in range(3):
-                        for q in range(3):
-                            dQ[k, u, p, q] = g * (t[p] * mu[k, q] + mu[k, p] * t[q])
+        """Q and dQ of every particle (geometry's kernel; d2Q is not needed for forces)."""
+        geo.frames_into(mu, semi, Q, dQ, np.empty((1, dr, dr, d, d)), d, False)
 
     @njit(cache=True)
     def forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf, k0, k1):
@@ -107,13 +63,10 @@ def _make_fire(d, dr):
                                          V, wf, d, dr)
             lam[k] = lk
             if s < 1.0:
-                w = eps * (1.0 - s)
-                E += 0.5 * w * (1.0 - s)
+                e, w = pair_force(F, i, j, s, eps, grad, 0, df)
+                E += e
                 nc += 1
                 fx = 0.0
-                for m in range(df):
-                    F[i, m] += w * grad[0, m]
-                    F[j, m] += w * grad[0, df + m]
                 for p in range(d):
                     fx += grad[0, p] ** 2
                 fsum += w * np.sqrt(fx)
@@ -121,36 +74,8 @@ def _make_fire(d, dr):
 
     @njit(cache=True)
     def rotate(mu, k, w, e1, e2, ax):
-        """mu_k <- exp([w]x) mu_k with w the rotation increment (2D angle; 3D tangent comps)."""
-        if d == 2:
-            c = np.cos(w[0])
-            s = np.sin(w[0])
-            x = mu[k, 0]
-            y = mu[k, 1]
-            mu[k, 0] = c * x - s * y
-            mu[k, 1] = s * x + c * y
-        else:
-            _tangent(mu, k, e1, e2)
-            for p in range(3):
-                ax[p] = w[0] * e1[p] + w[1] * e2[p]
-            th = np.sqrt(ax[0] ** 2 + ax[1] ** 2 + ax[2] ** 2)
-            if th > 0.0:
-                for p in range(3):
-                    ax[p] /= th
-                cx = ax[1] * mu[k, 2] - ax[2] * mu[k, 1]
-                cy = ax[2] * mu[k, 0] - ax[0] * mu[k, 2]
-                cz = ax[0] * mu[k, 1] - ax[1] * mu[k, 0]
-                ct = np.cos(th)
-                st = np.sin(th)
-                mu[k, 0] = ct * mu[k, 0] + st * cx
-                mu[k, 1] = ct * mu[k, 1] + st * cy
-                mu[k, 2] = ct * mu[k, 2] + st * cz
-        nrm = 0.0
-        for p in range(d):
-            nrm += mu[k, p] ** 2
-        nrm = np.sqrt(nrm)
-        for p in range(d):
-            mu[k, p] /= nrm
+        """mu_k <- exp([w]x) mu_k with w the rotation increment (geometry's exp map)."""
+        geo.exp_map(mu, k, w, e1, e2, ax, mu, d, False)
 
     @njit(cache=True)
     def move(pos, mu, vel, dt, e1, e2, wbuf, om, ax):
@@ -162,11 +87,11 @@ def _make_fire(d, dr):
             for u in range(dr):
                 wbuf[u] = dt * vel[k, d + u]
             if d == 3:
-                _tangent(mu, k, e1, e2)
+                geo.tangent_of(mu, k, e1, e2)
                 for p in range(3):
                     om[p] = vel[k, 3] * e1[p] + vel[k, 4] * e2[p]
                 rotate(mu, k, wbuf, e1, e2, ax)
-                _tangent(mu, k, e1, e2)
+                geo.tangent_of(mu, k, e1, e2)
                 vel[k, 3] = om[0] * e1[0] + om[1] * e1[1] + om[2] * e1[2]
                 vel[k, 4] = om[0] * e2[0] + om[1] * e2[1] + om[2] * e2[2]
             else:

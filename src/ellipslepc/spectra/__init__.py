@@ -1,4 +1,4 @@
-"""Spectra of packings: modes of M = H - S, H and S, zero modes of H, D(omega) (layer 6).
+"""Spectra of packings: modes of M = H - S, H and S, zero modes of H, D(omega) (layer 5).
 
 * :mod:`.common` -- the modes-file record, counting, D(omega) and omega_1..3, shared by both paths;
 * :mod:`.dense` -- LAPACK on the whole matrix (small packings: every eigenvalue);

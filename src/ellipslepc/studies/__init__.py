@@ -1,4 +1,4 @@
-"""Studies (layer 8): a TOML configuration (:mod:`.config`) run as resumable tasks over MPI ranks
+"""Studies (layer 7): a TOML configuration (:mod:`.config`) run as resumable tasks over MPI ranks
 (:mod:`.runner`), the scaling-law fits (:mod:`.fits`), the paper's figures (:mod:`.figures`),
 the Markdown report (:mod:`.report`), the extended-XYZ export of packings and modes
 (:mod:`.export`) and the default scene of ``./run`` (:mod:`.scene`).
