@@ -93,7 +93,6 @@ def maxrss_gb():
 # ----------------------------------------------------------------------------------------------
 
 def build_operator(N_target, dim, comm, reps=None):
-    from ellipslepc.linalg import slepc as ss
     from ellipslepc.spectra import slepc as sps
     t0 = time.perf_counter()
     pk, reps = tiled(N_target, dim, reps)
@@ -114,7 +113,6 @@ def worker_lowest(args):
     from ellipslepc.parallel import init
     PETSc = init(["spectral"] + args.petsc)
     from ellipslepc.linalg import slepc as ss
-    from ellipslepc.spectra import slepc as sps
     comm = PETSc.COMM_WORLD
     pk, op, info = build_operator(args.N, args.dim, comm, args.reps)
     kw = {}
@@ -188,7 +186,6 @@ def worker_dos(args):
     from ellipslepc.parallel import init
     PETSc = init(["spectral"] + args.petsc)
     from ellipslepc.linalg import slepc as ss
-    from ellipslepc.spectra import slepc as sps
     comm = PETSc.COMM_WORLD
     pk, op, info = build_operator(args.N, args.dim, comm)
     t0 = time.perf_counter()
@@ -219,7 +216,6 @@ def worker_analysis(args):
     from ellipslepc.parallel import init
     PETSc = init(["spectral"] + args.petsc)
     from ellipslepc.linalg import slepc as ss
-    from ellipslepc.spectra import slepc as sps
     from ellipslepc.memory import budget
     comm = PETSc.COMM_WORLD
     pk, op, info = build_operator(args.N, args.dim, comm, args.reps)

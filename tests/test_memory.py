@@ -150,7 +150,6 @@ def _cases(f, out):
     """(name, args, estimate in bytes) of every command on the small inputs."""
     pk = f["pk"]
     n = pk.N * pk.d_f
-    from ellipslepc.studies import runner as study
     from ellipslepc.studies import config as study_config
     cfg, _ = study_config.load_config(f["cfg"])
     return [
@@ -241,7 +240,6 @@ def test_mumps_analysis_estimate_refuses_before_the_factorisation(files, monkeyp
 
 @pytest.fixture(scope="module")
 def op3000():
-    from ellipslepc.linalg import slepc as slepcsolve
     from ellipslepc.spectra import slepc as sps
     from ellipslepc.core.packing import random_packing
     return sps.operator_from_packing(random_packing(3000, 2, 1.5, 0.9, seed=3), "M")
@@ -251,7 +249,6 @@ def test_mumps_analysis_predicts_the_factor_it_then_makes(op3000):
     """INFOG(20) from the analysis alone equals INFOG(29) of the real factorisation to 2% (only
     delayed pivots could add entries); the out-of-core estimate is below the in-core one."""
     from ellipslepc.linalg import slepc as slepcsolve
-    from ellipslepc.spectra import slepc as sps
     a = slepcsolve.mumps_analysis(op3000.A)
     assert a["ordering"] in (0, 2, 3, 4, 5, 6) and a["flops"] > 0
     assert 0 < a["ooc_mb_total"] < a["mb_total"] and 0 < a["mb_max"] <= a["mb_total"]

@@ -888,7 +888,6 @@ def _status_ok(sig, rc, se):
 def _same_study(a, b):
     """Differences between two study results files (datasets, and a few attributes)."""
     from ellipslepc.studies import runner as study
-    from ellipslepc.studies import config as study_config
     ra, rb = study.read_study(a), study.read_study(b)
     ga = {r.group: r for r in ra.records}
     gb = {r.group: r for r in rb.records}
@@ -920,7 +919,6 @@ def study_faults(d, plan=((signal.SIGTERM, 0), (signal.SIGKILL, 2), (signal.SIGT
     with an uninterrupted run.  Returns (rows, problems)."""
     import re
     from ellipslepc.studies import runner as study
-    from ellipslepc.studies import config as study_config
     os.makedirs(d, exist_ok=True)
     cfg = os.path.join(d, "faults.toml")
     with open(cfg, "w") as fh:

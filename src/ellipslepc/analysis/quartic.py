@@ -49,7 +49,7 @@ import os
 import re
 from decimal import Decimal as Dd
 from dataclasses import dataclass, field
-from typing import Dict, Optional, Sequence
+from typing import Dict, Optional
 
 import numpy as np
 

@@ -2,7 +2,6 @@
 ranks, resumable from OUT.parts/."""
 from __future__ import annotations
 
-import os
 import sys
 
 from .. import memory

@@ -17,7 +17,7 @@ from .. import memory
 from ..analysis import quartic as q
 from ..io.packings import read_packing, read_packings
 from ..io.results import list_results
-from .args import UsageError, check_output, finite, positive_int
+from .args import UsageError, check_output
 
 HELP = "energy response along modes, delta*, contact changes (docs/quartic.md)"
 

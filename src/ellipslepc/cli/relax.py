@@ -3,17 +3,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import sys
 import time
 
-import numpy as np
 
 from .. import memory
 from ..core.packing import CONTACT_MODELS
 from ..errors import UsageError
 from ..io.packings import read_packings, write_packings
-from ..io.results import packing_digest
+from ..io.resume import PackingCheckpoint
 from ..mechanics.potential import system_from_packing
 from ..parallel import mpi_comm
 from ..relax import MINIMIZERS
@@ -59,22 +57,6 @@ def _relax_progress(group, N, every=10.0, checkpoint=None, checkpoint_every=300.
             checkpoint(*config)
     return cb
 
-def _relax_checkpoint(path, packs):
-    """Read `path` (relax's OUT.ckpt): {group: (Packing, done)} for the groups whose input is
-    unchanged (same digest), else {}."""
-    if not os.path.exists(path):
-        return {}
-    try:
-        saved = read_packings(path)
-    except Exception:                       # atomic writes: this should not happen
-        return {}
-    out = {}
-    for g, pk in saved.items():
-        src = packs.get(g)
-        if src is not None and pk.extra_attrs.get("relax_source") == packing_digest(src) \
-                and pk.N == src.N:
-            out[g] = (pk, bool(pk.extra_attrs.get("relax_done", 0)))
-    return out
 
 def cmd_relax(a):
     check_output(a.out, a.force)
@@ -88,14 +70,14 @@ def cmd_relax(a):
     if not packs:
         raise UsageError(f"ellipslepc relax: {a.file} holds no packings")
     memory.check_relax(packs)
-    import dataclasses
     # under mpirun all ranks work on each packing in turn (forces split over them); rank 0 writes
     comm = mpi_comm()
     rank = 0 if comm is None else comm.Get_rank()
     # resumable: OUT.ckpt holds the finished packings and the live state of the current one
     # (FIRE restarts from it with zero velocity: a valid minimum, not bitwise the same run)
-    ckpt = a.out + ".ckpt"
-    saved = _relax_checkpoint(ckpt, packs)
+    cp = PackingCheckpoint(a.out)
+    ckpt = cp.path
+    saved = cp.read(packs)
     if comm is not None:
         comm.Barrier()                     # every rank has read it before rank 0 rewrites it
     if saved and rank == 0:
@@ -104,23 +86,13 @@ def cmd_relax(a):
     out, failed = {}, []
 
     def write_ckpt(g=None, pk=None, position=None, orientation=None):
-        keep = {h: dataclasses.replace(q, extra_attrs=dict(q.extra_attrs, relax_done=1,
-                                                           relax_source=packing_digest(packs[h])))
-                for h, q in out.items()}
-        if g is not None:
-            keep[g] = dataclasses.replace(
-                pk, position=np.mod(position, pk.box), orientation=np.array(orientation),
-                extra_attrs=dict(pk.extra_attrs, relax_done=0, relax_source=packing_digest(pk)))
-        write_packings(ckpt, keep, overwrite=True)
+        cp.write(out, packs, None if g is None else (g, pk, position, orientation))
 
     for g, pk in packs.items():
         start = pk
         if g in saved:
             if saved[g][1]:
-                q = saved[g][0]
-                out[g] = dataclasses.replace(q, extra_attrs={
-                    k: v for k, v in q.extra_attrs.items()
-                    if k not in ("relax_done", "relax_source")})
+                out[g] = cp.untagged(saved[g][0])
                 continue
             start = dataclasses.replace(pk, position=saved[g][0].position,
                                         orientation=saved[g][0].orientation)
@@ -155,8 +127,7 @@ def cmd_relax(a):
         return 1
     if rank == 0:
         write_packings(a.out, out, overwrite=a.force)
-        if os.path.exists(ckpt):
-            os.remove(ckpt)
+        cp.remove()
         print(f"wrote {a.out}: {len(out)} packing(s)")
     if comm is not None:
         comm.Barrier()

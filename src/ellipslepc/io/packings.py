@@ -22,7 +22,7 @@ from typing import Dict, Iterator, List, Mapping, Optional
 import h5py
 import numpy as np
 
-from ..core.packing import RESERVED_ATTRS, Packing
+from ..core.packing import Packing
 from ..errors import FormatError, InputError, OutputExistsError
 from . import atomic
 

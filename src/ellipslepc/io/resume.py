@@ -15,15 +15,18 @@ either the previous state or the new one.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
-from typing import Optional
+from typing import Dict, Mapping, Optional, Tuple
 
 import numpy as np
 
 from . import atomic
+from .packings import read_packings, write_packings
+from .results import packing_digest
 
-__all__ = ["PartsDir", "save_state", "load_state"]
+__all__ = ["PartsDir", "PackingCheckpoint", "save_state", "load_state"]
 
 
 class PartsDir:
@@ -66,6 +69,56 @@ class PartsDir:
         for name in os.listdir(self.path):
             os.remove(os.path.join(self.path, name))
         os.rmdir(self.path)
+
+
+class PackingCheckpoint:
+    """``OUT.ckpt`` of ``relax``: a packing file holding the packings finished so far and the
+    live state of the one in progress, each tagged with the digest of its input packing
+    (``relax_source``) and whether it is finished (``relax_done``)."""
+
+    _TAGS = ("relax_done", "relax_source")
+
+    def __init__(self, out: str):
+        self.path = os.fspath(out) + ".ckpt"
+
+    def read(self, inputs: Mapping[str, object]) -> Dict[str, Tuple[object, bool]]:
+        """{group: (Packing, done)} for the groups whose input is unchanged (same digest)."""
+        if not os.path.exists(self.path):
+            return {}
+        try:
+            saved = read_packings(self.path)
+        except (OSError, ValueError):      # atomic writes: only a file written by others
+            return {}
+        out = {}
+        for g, pk in saved.items():
+            src = inputs.get(g)
+            if src is not None and pk.extra_attrs.get("relax_source") == packing_digest(src) \
+                    and pk.N == src.N:
+                out[g] = (pk, bool(pk.extra_attrs.get("relax_done", 0)))
+        return out
+
+    @classmethod
+    def untagged(cls, packing):
+        """The packing without the checkpoint's tags (a finished packing as it is stored)."""
+        return dataclasses.replace(packing, extra_attrs={
+            k: v for k, v in packing.extra_attrs.items() if k not in cls._TAGS})
+
+    def write(self, done: Mapping[str, object], inputs: Mapping[str, object], current=None):
+        """Rewrite the checkpoint: the finished packings ``done`` and, when given, ``current``
+        = (group, input packing, position, orientation) of the one in progress."""
+        keep = {h: dataclasses.replace(q, extra_attrs=dict(
+            q.extra_attrs, relax_done=1, relax_source=packing_digest(inputs[h])))
+            for h, q in done.items()}
+        if current is not None:
+            g, pk, position, orientation = current
+            keep[g] = dataclasses.replace(
+                pk, position=np.mod(position, pk.box), orientation=np.array(orientation),
+                extra_attrs=dict(pk.extra_attrs, relax_done=0, relax_source=packing_digest(pk)))
+        write_packings(self.path, keep, overwrite=True)
+
+    def remove(self) -> None:
+        if os.path.exists(self.path):
+            os.remove(self.path)
 
 
 def save_state(path: str, **arrays) -> None:

@@ -135,6 +135,18 @@ def _make_fire(d, dr):
         return False
 
     @njit(cache=True)
+    def stop_rule(res, E, nc, fsum, N, ftol, ftol_rel, vstop, steps, maxsteps):
+        """The stopping rules of the module docstring: CONVERGED, UNJAMMED, MAXSTEPS or -1."""
+        fmean = fsum / nc if nc > 0 else 0.0
+        if res <= max(ftol, ftol_rel * fmean):
+            return CONVERGED
+        if E / N <= vstop:
+            return UNJAMMED
+        if steps >= maxsteps:
+            return MAXSTEPS
+        return -1
+
+    @njit(cache=True)
     def fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax):
         """One FIRE step (velocity mixing, dt/alpha update, move).  st: [dt, alpha, npos, steps];
         prm: [N_min, f_inc, f_dec, alpha0, f_alpha]."""
@@ -207,16 +219,11 @@ def _make_fire(d, dr):
                 E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h,
                                      W, V, wf, 0, pairs.shape[0])
             res = max_residual(F, semi)
-            fmean = fsum / nc if nc > 0 else 0.0
-            if res <= max(ftol, ftol_rel * fmean):
-                status = CONVERGED
-                break
-            if E / N <= vstop:
-                status = UNJAMMED
-                break
-            if st[3] >= maxsteps:
-                status = MAXSTEPS
-                st[4], st[5], st[6], st[7] = 1.0, E, nc, fsum
+            stop = stop_rule(res, E, nc, fsum, N, ftol, ftol_rel, vstop, st[3], maxsteps)
+            if stop >= 0:
+                status = stop
+                if stop == MAXSTEPS:
+                    st[4], st[5], st[6], st[7] = 1.0, E, nc, fsum
                 break
             fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
             if moved_far(pos, ref, box, half2):     # the Verlet list must be rebuilt
@@ -264,6 +271,7 @@ def _make_fire(d, dr):
         return status, E, res, nc
 
     parts = dict(frames=frames, forces=forces, fire_step=fire_step, max_residual=max_residual,
+                 stop_rule=stop_rule,
                  moved_far=moved_far, workspace=workspace)
     return run, run_md, parts
 
@@ -397,15 +405,8 @@ def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, d
         comm.Allreduce(MPI.IN_PLACE, red, op=MPI.SUM)
         E, nc, fsum = float(red[0]), int(round(red[1])), float(red[2])
         res = P_["max_residual"](F, semi)
-        fmean = fsum / nc if nc > 0 else 0.0
-        if res <= max(ftol, ftol_rel * fmean):
-            status = CONVERGED
-            break
-        if E / N <= vstop:
-            status = UNJAMMED
-            break
-        if st[3] >= maxsteps:
-            status = MAXSTEPS
+        status = P_["stop_rule"](res, E, nc, fsum, N, ftol, ftol_rel, vstop, st[3], maxsteps)
+        if status >= 0:
             break
         if progress is not None and st[3] > 0 and int(st[3]) % PROGRESS_STEPS == 0:
             progress("fire", int(st[3]), E / N, res, (pos, mu))

@@ -9,7 +9,6 @@ minimisation, polished with Newton's method on the exact Hessian to the round-of
 """
 from __future__ import annotations
 
-import math
 import os
 import time
 from dataclasses import dataclass, field
