@@ -25,13 +25,13 @@ from ..version import __version__
 from ..errors import EllipslepcError, ResourceError
 from ..parallel import world
 from ..studies.scene import default_scene
-from . import export, figures, info, matrix, modes, pack, quartic, random, relax, study
+from . import export, figures, info, matrix, modes, pack, quartic, random, relax, show, study
 from .args import Parser, UsageError, split_petsc_args
 
 #: every subcommand: a module with HELP, add_arguments(parser) and run(args, petsc_args)
 COMMANDS = {"random": random, "pack": pack, "relax": relax, "info": info, "matrix": matrix,
             "modes": modes, "quartic": quartic, "study": study, "figures": figures,
-            "export": export}
+            "export": export, "show": show}
 
 
 def build_parser():
