@@ -311,3 +311,93 @@ def test_quaternion_maps_x_onto_axis():
         ex = np.array([1.0, 0, 0])
         rot = ex + 2 * w * np.cross(v, ex) + 2 * np.cross(v, np.cross(v, ex))
         assert np.allclose(rot, m, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------- issue 14
+
+def test_quartic_modes_band_and_fit_ranges_in_the_schema():
+    cfg = study_config.parse_config(TINY + "[quartic]\nmodes = 'band'\n")
+    assert cfg.quartic.modes == study_config.WHOLE_BAND and cfg.quartic.wanted
+    assert cfg.quartic.band_modes(57) == 57
+    old = study_config.parse_config(TINY + "[quartic]\nmodes = 3\n").quartic
+    assert old.band_modes(57) == 3 and old.band_modes(2) == 2 and old.wanted
+    assert not study_config.parse_config(TINY + "[quartic]\nmodes = 0\n").quartic.wanted
+    for bad in ("'all'", "-1", "2.5", "true"):
+        with pytest.raises(study_config.StudyError, match="quartic.modes"):
+            study_config.parse_config(TINY + f"[quartic]\nmodes = {bad}\n")
+    f = study_config.parse_config(TINY + "[fits]\ndphi_min = 1e-6\n").fits
+    assert f.dphi_min == 1e-6 and f.dphi_max is None and study_config.FitsConfig().dphi_min is None
+    for bad, msg in (("dphi_min = -1e-7", "dphi_min"), ("dphi_min = 1e-3\ndphi_max = 1e-5",
+                                                        "dphi_min must be <= dphi_max"),
+                     ("alpha_min = 0.1\nalpha_max = 0.05", "alpha_min must be < alpha_max")):
+        with pytest.raises(study_config.StudyError, match=msg):
+            study_config.parse_config(TINY + f"[fits]\n{bad}\n")
+    # "band" enters the digest as written, like any other value
+    assert study_config.config_digest(cfg) == _dict_config_digest(TINY + "[quartic]\nmodes = 'band'\n")
+
+
+@pytest.mark.parametrize("name", ["paper-2d", "paper-3d"])
+def test_paper_scale_studies_analyse_the_whole_quartic_band(name):
+    """<delta*> is the paper's mean over the quartic band: the paper-scale studies analyse every
+    band mode (before: its three lowest), and the first mode(s) above it."""
+    cfg, _ = study_config.load_config(os.path.join(ROOT, "studies", f"{name}.toml"))
+    nt = np.arange(3, 3 + 400)               # non-trivial modes after 3 trivial ones
+    for nq in (1, 7, 150, 399):
+        idx = study.quartic_selection(nt, nq, cfg.quartic)
+        band = idx[np.isin(idx, nt[:nq])]
+        assert list(band) == list(nt[:nq])
+        assert list(idx[~np.isin(idx, nt[:nq])]) == list(nt[nq:nq + cfg.quartic.above_band])
+    # the reduced-size studies keep what docs/results/ were run with
+    small, _ = study_config.load_config(os.path.join(ROOT, "studies", f"{name}-n64.toml"))
+    assert len(study.quartic_selection(nt, 150, small.quartic)) == 3 + small.quartic.above_band
+
+
+BAND = """
+name = "band"
+[study]
+dims = [2]
+N = [16]
+alpha = [1.05]
+dphi = [1e-6]
+samples = 1
+quartic_dphi = [1e-6]
+[spectra]
+solver = "dense"
+[quartic]
+modes = "band"
+above_band = 1
+per_decade = 1
+delta_min = 1e-8
+delta_max = 1e-2
+"""
+
+
+@pytest.fixture(scope="module")
+def band_task():
+    cfg = study_config.parse_config(BAND)
+    task, = study_config.expand_tasks(cfg)
+    groups, _, skipped = study.run_task(task, cfg)
+    assert not skipped
+    return task, groups
+
+
+def test_task_stores_the_asked_alpha(band_task):
+    task, groups = band_task
+    for ds, at in groups.values():
+        assert at["alpha"] == task.alpha == 1.05                # the value asked, exactly
+        b = ds["semi_axes"]
+        assert np.max(np.abs(b[:, 0] / b[:, 1] - 1.05)) > 0      # A/B is 1.05 to round-off only
+
+
+def test_delta_star_is_the_mean_over_every_band_mode(band_task):
+    _, groups = band_task
+    ds, at = groups["/" + band_task[0].name + "/dphi1e-06"]
+    nq = int(at["n_quartic"])
+    assert nq >= 4
+    band = np.asarray(ds["quartic_quartic_band"], dtype=bool)
+    assert band.sum() == nq and at["n_modes_quartic"] == nq + 1      # + the first above it
+    star = np.asarray(ds["quartic_delta_star"]) / at["delta_unit"]
+    assert np.isfinite(star[band]).sum() >= nq - 1
+    assert at["delta_star_low"] == pytest.approx(np.nanmean(star[band]), rel=1e-12)
+    # and not the mean of the three lowest (what the shipped paper configurations did)
+    assert at["delta_star_low"] != pytest.approx(np.nanmean(star[band][:3]), rel=1e-6)

@@ -33,7 +33,7 @@ from ..spectra import SOLVERS, choose_solver
 
 __all__ = ["StudyError", "StudyConfig", "SpectraConfig", "QuarticConfig", "FitsConfig", "Series",
            "Variant", "Task", "parse_config", "load_config", "expand_tasks", "check_sizes",
-           "config_digest", "estimate_study"]
+           "config_digest", "estimate_study", "WHOLE_BAND"]
 
 
 class StudyError(InputError):
@@ -76,22 +76,44 @@ class SpectraConfig:
     nev: Optional[int] = None
 
 
+#: ``[quartic] modes = "band"``: every mode of the quartic band (the paper's <delta*>)
+WHOLE_BAND = "band"
+
+
 @dataclass(frozen=True)
 class QuarticConfig:
-    """``[quartic]``: analysis.quartic.analyse at quartic_dphi (delta in b_s sqrt(m))."""
-    modes: int = 3
+    """``[quartic]``: analysis.quartic.analyse at quartic_dphi (delta in b_s sqrt(m)).
+
+    modes: the lowest `modes` modes of the quartic band, or "band" (:data:`WHOLE_BAND`) for
+    every mode of it; above_band: the first modes above the band."""
+    modes: object = 3           # int >= 0 or "band"
     above_band: int = 2
     per_decade: int = 2
     delta_min: float = 1e-9
     delta_max: float = 1e-1
     free: bool = True
 
+    def band_modes(self, n_quartic):
+        """How many modes of a quartic band of n_quartic modes are analysed."""
+        n_quartic = max(int(n_quartic), 0)
+        return n_quartic if self.modes == WHOLE_BAND else min(int(self.modes), n_quartic)
+
+    @property
+    def wanted(self):
+        """Whether any band mode is analysed (modes = 0 switches the analysis off)."""
+        return self.modes == WHOLE_BAND or int(self.modes) > 0
+
 
 @dataclass(frozen=True)
 class FitsConfig:
-    """``[fits]``: the scaling fits over alpha_min < alpha - 1 <= alpha_max."""
+    """``[fits]``: the scaling fits over alpha_min < alpha - 1 <= alpha_max (aspect ratios
+    compared with a tolerance, studies.fits.ALPHA_ATOL), and the compression range
+    dphi_min <= dphi <= dphi_max of the fits in dphi (omega_1, delta*); None: the paper's
+    range of that dimension (studies.fits.PAPER_DPHI_RANGE: Figs. 9b, 10b)."""
     alpha_max: float = 0.5
     alpha_min: float = 0.0
+    dphi_min: Optional[float] = None
+    dphi_max: Optional[float] = None
 
 
 @dataclass(frozen=True)
@@ -256,7 +278,11 @@ def parse_config(text, where="config") -> StudyConfig:
     if sp.nev is not None:
         _num(f"{where}: spectra.nev", sp.nev, 1, integer=True)
     q = QuarticConfig(**tables["quartic"])
-    _num(f"{where}: quartic.modes", q.modes, 0, integer=True)
+    if q.modes != WHOLE_BAND:
+        if isinstance(q.modes, str):
+            _err(f"{where}: quartic.modes", f"must be an integer >= 0 or {WHOLE_BAND!r} (the "
+                                            f"whole quartic band), got {q.modes!r}")
+        _num(f"{where}: quartic.modes", q.modes, 0, integer=True)
     _num(f"{where}: quartic.above_band", q.above_band, 0, integer=True)
     _num(f"{where}: quartic.per_decade", q.per_decade, 1, integer=True)
     _num(f"{where}: quartic.delta_min", q.delta_min, 0, lo_open=True)
@@ -266,6 +292,15 @@ def parse_config(text, where="config") -> StudyConfig:
     f = FitsConfig(**tables["fits"])
     _num(f"{where}: fits.alpha_max", f.alpha_max, 0, lo_open=True)
     _num(f"{where}: fits.alpha_min", f.alpha_min, 0)
+    if f.alpha_min >= f.alpha_max:
+        _err(f"{where}: fits", f"alpha_min must be < alpha_max, got {f.alpha_min!r} >= "
+                               f"{f.alpha_max!r}")
+    for key in ("dphi_min", "dphi_max"):
+        if getattr(f, key) is not None:
+            _num(f"{where}: fits.{key}", getattr(f, key), 0, lo_open=True)
+    if f.dphi_min is not None and f.dphi_max is not None and f.dphi_min > f.dphi_max:
+        _err(f"{where}: fits", f"dphi_min must be <= dphi_max, got {f.dphi_min!r} > "
+                               f"{f.dphi_max!r}")
     if "study" not in raw:
         _err(where, "a [study] table is needed (dims, N, alpha, dphi, samples, ...)")
     base = dict(_SERIES_KEYS)
@@ -373,6 +408,8 @@ def estimate_study(cfg: StudyConfig) -> float:
                 m = memory.estimate_modes(N, dim, solver, sp.nev, "all", vectors=s.quartic)
                 need = max(memory.estimate_pack(N, dim, len(s.dphi)), m)
                 if s.quartic:
-                    need = max(need, m + memory.estimate_quartic(N, dim, cfg.quartic.modes))
+                    # "band": at most every rotational mode, N (d_f - d)
+                    nb = cfg.quartic.band_modes(N * (dof_per_particle(dim) - dim))
+                    need = max(need, m + memory.estimate_quartic(N, dim, nb))
                 worst = max(worst, need)
     return worst

@@ -65,10 +65,14 @@ def quartic_deltas(packing_delta_unit, q: QuarticConfig):
     return np.logspace(lo, hi, n) * packing_delta_unit
 
 
-def variant_info(v: Variant, series, task):
-    """The attributes of a packing group that say which series, task and variant made it."""
-    return dict(series=series, task=task, minimizer=v.minimizer, vtol=v.vtol, ktol=v.ktol,
+def variant_info(v: Variant, series, task, alpha=None):
+    """The attributes of a packing group that say which series, task and variant made it, and
+    the aspect ratio the task asked for (`alpha`, stored as given; None: the packing's own)."""
+    info = dict(series=series, task=task, minimizer=v.minimizer, vtol=v.vtol, ktol=v.ktol,
                 variant=v.label)
+    if alpha is not None:
+        info["alpha"] = float(alpha)
+    return info
 
 
 def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
@@ -80,7 +84,11 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
     ds = {k: np.asarray(m.datasets[k]) for k in DATASETS if k in m.datasets}
     at = dict(info)
     ea = pk.extra_attrs
-    at.update(dim=pk.dim, N=pk.N, alpha=float(f"{float(pk.alpha):.10g}"), dphi=float(pk.dphi), phi=float(pk.phi),
+    # alpha: the value the task asked for (A/B of the semi-axes is it only to round-off, e.g.
+    # 1.0499999999999998 for 1.05); without one, A/B to 10 digits
+    alpha = float(info["alpha"]) if info.get("alpha") is not None \
+        else float(f"{float(pk.alpha):.10g}")
+    at.update(dim=pk.dim, N=pk.N, alpha=alpha, dphi=float(pk.dphi), phi=float(pk.phi),
               phi_J=float(pk.phi_J), seed=int(pk.seed), contact=model,
               energy_per_n=float(pk.energy / pk.N), residual=float(ea.get("residual", math.nan)))
     for k in ("z", "z_iso", "n_contacts", "n_iso", "n_rattlers", "n_quartic", "nz_rule",
@@ -89,7 +97,7 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
         at[k] = v if v is not None else math.nan
     at["delta_star_low"] = math.nan
     at["n_modes_quartic"] = 0
-    if do_quartic and cfg.quartic.modes > 0:
+    if do_quartic and cfg.quartic.wanted:
         qd = _quartic(pk, m, cfg, progress)
         if qd is not None:
             qds, qat = qd
@@ -104,18 +112,27 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
     return ds, at
 
 
+def quartic_selection(nontrivial, n_quartic, q: QuarticConfig):
+    """Indices (into eigenvalues) of the modes the study analyses: the lowest
+    ``q.band_modes(n_quartic)`` non-trivial modes (every band mode for modes = "band"), then
+    the `above_band` modes just above the band; without a band, the lowest non-trivial mode."""
+    nt = np.asarray(nontrivial, dtype=np.int64)
+    nq = int(n_quartic)
+    if len(nt) == 0:
+        return np.zeros(0, dtype=np.int64)
+    low = list(nt[: q.band_modes(nq)]) if nq > 0 else [nt[0]]
+    above = list(nt[nq: nq + q.above_band]) if nq > 0 else []
+    return np.array(sorted(set(int(k) for k in low + above)), dtype=np.int64)
+
+
 def _quartic(pk, m, cfg: StudyConfig, progress=None):
-    """Quartic response of the lowest `modes` modes of the quartic band and `above_band`
-    modes just above it (quartic.analyse, fixed and free networks)."""
+    """Quartic response of the modes of :func:`quartic_selection` (quartic.analyse, fixed and
+    free networks)."""
     q = cfg.quartic
     modes = quartic.modes_from_group(m.datasets, m.attrs, pk)
-    nt = modes.nontrivial
-    if len(nt) == 0:
+    idx = quartic_selection(modes.nontrivial, modes.n_quartic, q)
+    if len(idx) == 0:
         return None
-    nq = int(modes.n_quartic)
-    low = list(nt[: min(q.modes, nq)]) if nq > 0 else [nt[0]]
-    above = list(nt[nq: nq + q.above_band]) if nq > 0 else []
-    idx = np.array(sorted(set(int(k) for k in low + above)), dtype=np.int64)
     ref = quartic.Reference(pk, reach=1e-300, model=pk.contact_model)
     deltas = quartic_deltas(ref.delta_unit, q)
     r = quartic.analyse(pk, modes=modes, select=idx, deltas=deltas,
@@ -131,7 +148,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
     res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v.contact,
               vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress)
     out = {}
-    info = variant_info(v, task.series, task.name)
+    info = variant_info(v, task.series, task.name, alpha=task.alpha)
     skipped = []
     for dphi, pk in sorted(res.packings.items()):
         if dphi > 0 and not pk.extra_attrs.get("converged", 1):
