@@ -21,6 +21,8 @@ import re
 import signal
 import sys
 
+import numba
+
 from ..version import __version__
 from ..errors import EllipslepcError, ResourceError
 from ..parallel import world
@@ -104,9 +106,19 @@ def main(argv=None):
                 pass
 
 
+def _one_thread_by_default():
+    """Numba's pair loops on one thread unless NUMBA_NUM_THREADS says otherwise: with Numba's
+    default (a thread per core) a one-rank relax of 25,600 particles took 99 s against 63 s on
+    one thread (the threads' start-up on every short parallel loop); under mpirun every rank has
+    a core of its own anyway."""
+    if "NUMBA_NUM_THREADS" not in os.environ:
+        numba.set_num_threads(1)
+
+
 def _main(argv):
     ours, petsc_args = split_petsc_args(argv)
     debug = bool(os.environ.get("ELLIPSLEPC_DEBUG")) or "--debug" in ours
+    _one_thread_by_default()
     try:
         a = build_parser().parse_args(ours)
         if a.command is None:
