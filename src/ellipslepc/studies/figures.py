@@ -14,7 +14,9 @@ from typing import Dict
 import numpy as np
 
 from ..io import atomic
-from .fits import (main, omegas, pooled_dos, values_of, nearest, pick_many, sel, mean_sem, low_mid_T, quartic_rows, dphis_with)
+from .fits import (dos_bins, dphis_with, ensemble_dos, ensemble_frequencies, ensemble_table,
+                   low_mid_T, main, mean_sem, nearest, omegas, pick_many, pooled_dos,
+                   quartic_rows, sel, set_delta_star, values_of)
 
 FIGURES = [f"fig{k:02d}" for k in range(5, 21)] + ["extra_phij_nz"]
 
@@ -82,12 +84,14 @@ def _dos_panels(res, dim, targets, scale_disk, name, title, outdir):
     d0 = dps[0]
     recs = sel(recs, dphi=d0)
     alphas = pick_many(values_of(recs, "alpha"), targets)
+    bins = dos_bins(res)
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.2))
     for k, a in enumerate(alphas):
         rr = sel(recs, alpha=a)
-        w, D = pooled_dos(rr)
-        if w is None:
+        edges, D = ensemble_dos(rr, bins)     # the D(omega) omega_1..3 are read off
+        if edges is None:
             continue
+        w = np.sqrt(edges[1:] * edges[:-1])
         if a == 1.0:
             D = D * scale_disk
         for ax in axes:
@@ -102,9 +106,8 @@ def _dos_panels(res, dim, targets, scale_disk, name, title, outdir):
         ax.set_ylabel("D(omega)")
         ax.set_title(f"({lab})")
     if inset_a is not None:
-        rr = sel(recs, alpha=inset_a)
-        for key, ls in (("omega_1", ":"), ("omega_2", "--"), ("omega_3", "-.")):
-            m, _, _ = mean_sem([r.attrs[key] for r in rr])
+        wk = ensemble_frequencies(sel(recs, alpha=inset_a), bins)
+        for key, m, ls in zip(("omega_1", "omega_2", "omega_3"), wk, (":", "--", "-.")):
             if np.isfinite(m):
                 axes[1].axvline(m, color="0.5", ls=ls, lw=0.8,
                                 label=f"{key} (alpha={inset_a:g})")
@@ -184,30 +187,29 @@ def _freq_panels(res, dim, name, outdir):
         raise Skip(f"no {dim}D ellipse packings above onset")
     d0 = dphis_with(recs)[0]
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.2))
-    r0 = sel(recs, dphi=d0)
-    alphas = values_of(r0, "alpha")
-    x = np.array(alphas) - 1
+    # one point per (alpha, dphi) set: omega_1..3 of the set's ensemble D(omega) (Sec. III A)
+    sets = ensemble_table(recs, dos_bins(res))
+    s0 = sorted([s for s in sets if s["dphi"] == d0], key=lambda s: s["alpha"])
+    x = np.array([s["alpha"] - 1 for s in s0])
     for key, mk in (("omega_1", "o"), ("omega_2", "s"), ("omega_3", "D")):
-        m = np.array([mean_sem([r.attrs[key] for r in sel(r0, alpha=a)])[0] for a in alphas])
-        e = np.array([mean_sem([r.attrs[key] for r in sel(r0, alpha=a)])[1] for a in alphas])
-        axes[0].errorbar(x, m, yerr=np.where(np.isfinite(e), e, 0), fmt=mk, ms=4, mfc="none",
-                         label=key)
+        y = np.array([s[key] for s in s0])
+        if key != "omega_1":   # tracked only where omega_2 < omega_3 (Sec. III A)
+            y = np.where([s["omega_2"] < s["omega_3"] for s in s0], y, np.nan)
+        axes[0].plot(x, y, mk, ms=4, mfc="none", label=key)
     fin = np.isfinite(x) & (x > 0)
     if fin.any():
         xr = np.array([x[fin].min(), x[fin].max()])
-        w3 = [mean_sem([r.attrs["omega_3"] for r in sel(r0, alpha=a)])[0] for a in alphas]
+        w3 = [s["omega_3"] for s in s0]
         y0 = np.nanmax(w3) if np.isfinite(np.nanmax(w3 + [np.nan])) else 1e-1
         _slope_line(axes[0], xr, y0 * (xr[0] / xr[1]) ** 0.5, 0.5, "k-", "slope 1/2", xr)
         _slope_line(axes[0], xr, y0 * 0.3 * xr[0] / xr[1], 1.0, "k--", "slope 1", xr)
     axes[0].set_title(f"(a) dphi = {d0:g}")
     for k, d in enumerate(dphis_with(recs)):
-        rr = sel(recs, dphi=d)
-        al = values_of(rr, "alpha")
-        m = [mean_sem([r.attrs["omega_1"] / math.sqrt(d) for r in sel(rr, alpha=a)])[0]
-             for a in al]
-        axes[1].plot(np.array(al) - 1, m, MARKERS[k % 8], mfc="none", ms=4, label=f"dphi={d:g}")
+        ss = sorted([s for s in sets if s["dphi"] == d], key=lambda s: s["alpha"])
+        axes[1].plot([s["alpha"] - 1 for s in ss], [s["omega_1"] / math.sqrt(d) for s in ss],
+                     MARKERS[k % 8], mfc="none", ms=4, label=f"dphi={d:g}")
     if fin.any():
-        m1 = [r.attrs["omega_1"] / math.sqrt(r.attrs["dphi"]) for r in recs]
+        m1 = [s["omega_1"] / math.sqrt(s["dphi"]) for s in sets]
         y0 = np.nanmedian(m1) if np.isfinite(np.nanmedian(m1)) else 1.0
         _slope_line(axes[1], xr, y0 * (xr[0] / xr[1]) ** 0.25, 0.5, "k-", "slope 1/2", xr)
     axes[1].set_title("(b)")
@@ -218,7 +220,8 @@ def _freq_panels(res, dim, name, outdir):
         ax.set_yscale("log")
         ax.set_xlabel("alpha - 1")
         ax.legend(fontsize=6)
-    return _save(fig, outdir, name), f"{dim}D, {len(recs)} packings"
+    return _save(fig, outdir, name), f"{dim}D, {len(recs)} packings in {len(sets)} " \
+                                     "(alpha, dphi) sets; omega_k of each set's ensemble D(omega)"
 
 
 def fig09(res, outdir):
@@ -423,8 +426,8 @@ def fig15(res, outdir):
         for k, d in enumerate(sorted(set(x.attrs["dphi"] for x in qr))):
             rr = [x for x in qr if x.attrs["dphi"] == d]
             al = values_of(rr, "alpha")
-            m = [mean_sem([x.attrs["delta_star_low"] / math.sqrt(d) for x in sel(rr, alpha=b)])[0]
-                 for b in al]
+            # <delta*>: the mean over every analysed quartic-band mode of the set
+            m = [set_delta_star(sel(rr, alpha=b))[0] / math.sqrt(d) for b in al]
             ins.plot(np.array(al) - 1, m, MARKERS[k % 8], ms=3, mfc="none", label=f"{d:g}")
         allx = np.array([x.attrs["alpha"] - 1 for x in qr])
         ally = np.array([x.attrs["delta_star_low"] / math.sqrt(x.attrs["dphi"]) for x in qr])
@@ -635,12 +638,14 @@ def extra_phij_nz(res, outdir):
 
 CAPTIONS = {
     "fig05": "Fig. 5: z vs alpha at jamming onset, (a) 2D, (b) 3D; dashed: z_iso.",
-    "fig06": "Fig. 6: D(omega) of 2D ellipse packings for several alpha, (a) log omega, "
-             "(b) log-log; vertical lines: omega_1, omega_2, omega_3 at alpha near 1.001.",
+    "fig06": "Fig. 6: ensemble D(omega) (all seeds pooled) of 2D ellipse packings for several "
+             "alpha, (a) log omega, (b) log-log; vertical lines: omega_1, omega_2, omega_3 read "
+             "off that D(omega) at alpha near 1.001.",
     "fig07": "Fig. 7: D(omega) of 3D prolate ellipsoids for several alpha.",
     "fig08": "Fig. 8: D(omega) of 2D packings vs compression, (a) alpha near 1.05, (b) near 2.",
-    "fig09": "Fig. 9: (a) omega_1, omega_2, omega_3 vs alpha - 1 (2D); lines slope 1/2, 1. "
-             "(b) omega_1 / dphi^1/2 for each dphi; line slope 1/2.",
+    "fig09": "Fig. 9: (a) omega_1, omega_2, omega_3 of the ensemble D(omega) of each "
+             "(alpha, dphi) set vs alpha - 1 (2D; omega_2, omega_3 where omega_2 < omega_3); "
+             "lines slope 1/2, 1. (b) omega_1 / dphi^1/2 for each dphi; line slope 1/2.",
     "fig10": "Fig. 10: the same as Fig. 9 in 3D.",
     "fig11": "Fig. 11: D(omega_h) of the stiffness matrix H vs dphi (2D, alpha near 1.05); "
              "vertical line: omega_tol, the lowest frequency of M at the smallest dphi.",
@@ -650,8 +655,9 @@ CAPTIONS = {
     "fig14": "Fig. 14: Delta V/N vs delta along the lowest non-trivial mode, disks vs ellipses "
              "(alpha near 1.1), (a) 2D, (b) 3D; lines slope 2 and 4.",
     "fig15": "Fig. 15: Delta V/N along quartic (solid) and other (dashed) modes, alpha near 1.1; "
-             "vertical line: delta* averaged over the quartic modes; insets: delta*/dphi^1/2 vs "
-             "alpha - 1 for each dphi (line slope -1/4).",
+             "vertical line: delta* averaged over the quartic modes; insets: <delta*>/dphi^1/2 "
+             "(the mean over every analysed quartic-band mode of each set) vs alpha - 1 for "
+             "each dphi (line slope -1/4).",
     "fig16": "Fig. 16: translational content T vs omega (2D), (a) larger, (b) small alpha; inset: "
              "<T> of the low (squares) and intermediate (circles) bands vs alpha - 1, slope 1.5.",
     "fig17": "Fig. 17: the same as Fig. 16 in 3D; inset slope 1.25.",

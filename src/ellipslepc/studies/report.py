@@ -9,7 +9,9 @@ import numpy as np
 
 from ..io import atomic
 from .config import expand_tasks
-from .fits import compute_fits, main, mean_sem, values_of
+from .fits import (ALPHA_ATOL, PAPER_DPHI_RANGE, PAPER_N, VERDICT_RTOL, alpha_range,
+                   compute_fits, dos_bins, dphi_range, ensemble_table, main, mean_sem,
+                   values_of)
 
 
 def _f(x, fmt=".3g"):
@@ -25,19 +27,28 @@ def _pm(m, e, fmt=".3g"):
 
 
 def summary_rows(res):
-    """One row per (series, dim, N, alpha, variant, dphi): means over samples."""
+    """One row per (series, dim, N, alpha, variant, dphi): means over samples; omega_1..3 of
+    the row's ensemble D(omega) (fits.ensemble_table), the band medians (mean ± s.e.m. over
+    packings) and <delta*> (mean over every analysed quartic-band mode, ± s.e.m. over
+    packings)."""
     keys = {}
     for r in res.records:
         a = r.attrs
         k = (a["series"], int(a["dim"]), int(a["N"]), float(a["alpha"]), a.get("variant", ""),
              float(a["dphi"]))
         keys.setdefault(k, []).append(r)
+    bins = dos_bins(res)
     rows = []
     for k in sorted(keys):
         rr = keys[k]
         row = dict(series=k[0], dim=k[1], N=k[2], alpha=k[3], variant=k[4], dphi=k[5], n=len(rr))
-        for q in ("phi_J", "z", "omega_1", "omega_2", "omega_3", "delta_star_low"):
+        for q in ("phi_J", "z"):
             row[q] = mean_sem([float(r.attrs.get(q, math.nan)) for r in rr])[:2]
+        ens, = ensemble_table(rr, bins)
+        for q in ("omega_1", "omega_2", "omega_3"):
+            row[q] = (ens[q], math.nan)
+        row["w_low"], row["w_mid"] = ens["w_low"], ens["w_mid"]
+        row["delta_star_low"] = ens["delta_star"][:2]
         row["z_iso"] = int(rr[0].attrs["z_iso"])
         row["nz_rule"] = sum(bool(r.attrs["nz_rule"]) for r in rr)
         row["n_quartic"] = mean_sem([r.attrs["n_quartic"] for r in rr])[0]
@@ -67,6 +78,40 @@ def missing_packings(res):
         if lack:
             out.append(f"{t.name} (dphi {', '.join(f'{d:g}' for d in lack)})")
     return out
+
+
+def _fits_method(res, lo, hi):
+    """The paragraph above the scaling table: estimators, fit ranges and the verdict rule."""
+    d2, d3 = dphi_range(res, 2), dphi_range(res, 3)
+    return (
+        "Each row fits one exponent of a law of the paper (Eqs. 17-19, Figs. 9, 10, 12, 15-17) "
+        "by least squares in log-log; 'ours' is the exponent ± its standard error from the "
+        "residuals, n the number of points fitted (sets or packings, as the estimator says), "
+        "N the system sizes and seeds the number of seeds behind them "
+        f"(the paper: N = {PAPER_N[2]} in 2D, {PAPER_N[3]} in 3D).\n\n"
+        "* **omega_1, omega_2, omega_3** (main rows) are read off the ensemble D(omega) of each "
+        "(alpha, dphi) set of packings, pooled over seeds, by the rule of Sec. III A (omega_1 "
+        "the low-band peak, omega_2 the intermediate peak, omega_3 the largest omega < 1 with "
+        "D < 0.15); one point per set.  The **band median** rows are the second estimator: "
+        "per packing, the median frequency of the quartic band (the lowest N_z modes) and of "
+        "the rest of the rotational band.\n"
+        f"* **Fit ranges**: {lo:g} < alpha - 1 <= {hi:g} (aspect ratios compared to "
+        f"{ALPHA_ATOL:g}).  Exponents of dphi (omega_1, delta*) are fitted over the paper's "
+        f"compression range of Figs. 9b / 10b, {d2[0]:g} <= dphi <= {d2[1]:g} in 2D and "
+        f"{d3[0]:g} <= dphi <= {d3[1]:g} in 3D ([fits] dphi_min, dphi_max; the paper's: "
+        f"{PAPER_DPHI_RANGE[2][0]:g}..{PAPER_DPHI_RANGE[2][1]:g}, "
+        f"{PAPER_DPHI_RANGE[3][0]:g}..{PAPER_DPHI_RANGE[3][1]:g}), because an onset packing at "
+        "V/N ~ 1e-16 already carries a compression of order 1e-8 that bends a plain fit at "
+        "small dphi.  The **offset fit** rows fit instead y = A (dphi + dphi_0)^a "
+        "(alpha-1)^b over every dphi > 0, with a and dphi_0 free (dphi_0 in the range "
+        "column).  omega_2 and omega_3 are fitted at the smallest dphi (Figs. 9a, 10a) over "
+        "the aspect ratios where omega_2 < omega_3 (Sec. III A); <T> at the smallest dphi.\n"
+        "* **delta\\*** is <delta*>, the mean of delta* over every analysed mode of the quartic "
+        "band of every packing of a set (Sec. III C; modes with c4 <= 0 have none).\n"
+        "* **Verdict**: reproduced when |ours - paper| <= max(2 s.e., "
+        f"{VERDICT_RTOL:.0%} of the paper's value); inconclusive when the s.e. exceeds a "
+        "quarter of the paper's value or cannot be computed; not tested without enough "
+        "points.  A fit over fewer decades than the paper's is said so.\n")
 
 
 def write_report(res, drawn, path, figdir):
@@ -124,33 +169,48 @@ def write_report(res, drawn, path, figdir):
     # ---------------------------------------------------------------- fits
     fits = compute_fits(res)
     L.append("## Scaling laws: ours vs the paper\n")
+    lo_a, hi_a = alpha_range(res)
     if getattr(res, "fit_range", None) is not None:
         L.append(f"Fit range set on the command line: {res.fit_range[0]:g} < alpha - 1 <= "
                  f"{res.fit_range[1]:g}.\n")
     if fits:
-        L.append("Least squares in log-log (per packing), standard errors from the residuals; "
-                 "'–' where the study has too few points.\n")
-        L.append("| quantity | law | exponent | paper | ours | n | range |")
-        L.append("|---|---|---|---|---|---|---|")
+        L.append(_fits_method(res, lo_a, hi_a))
+        L.append("| quantity | law | exponent | paper | ours | n | N | seeds | range | verdict |")
+        L.append("|---|---|---|---|---|---|---|---|---|---|")
         for f in fits:
             ours = "–" if not math.isfinite(f["ours"]) else (
                 f"{f['ours']:.3f}" + (f" ± {f['se']:.3f}" if math.isfinite(f["se"]) else ""))
+            Ns = ", ".join(str(n) for n in f["N"]) or "–"
             L.append(f"| {f['quantity']} | {f['law']} | {f['variable']} | {f['paper']:g} | "
-                     f"{ours} | {f['n']} | {f['note']} |")
+                     f"{ours} | {f['n']} | {Ns} | {f['seeds'] or '–'} | {f['note']} | "
+                     f"{f['verdict']} |")
+        L.append("")
+        est = {}
+        for f in fits:
+            q = f["quantity"].replace(" (2D", " (").replace(" (3D", " (").replace(" ()", "")
+            q = q.replace(" (, ", " (")
+            est.setdefault((q, f["estimator"]), None)
+        L.append("Estimators: " + "; ".join(f"`{q}`: {e}" for q, e in est) + ".\n")
     else:
         L.append("No ellipse packings in the fit range: no fits.")
     L.append("")
     # ---------------------------------------------------------------- table
     L.append("## Per (series, N, alpha, variant, dphi): means ± s.e.m.\n")
+    L.append("omega_1, omega_2, omega_3: read off the ensemble D(omega) of the row's packings "
+             "(one value per row); median low / mid: per-packing medians of the quartic band and "
+             "of the rest of the rotational band; delta*: mean over every analysed quartic-band "
+             "mode (± s.e.m. over packings).\n")
     L.append("| series | dim | N | alpha | variant | dphi | n | phi_J | z | z_iso | N_z rule | "
-             "N_z | N_iso-N_c | omega_1 | omega_2 | omega_3 | delta* |")
-    L.append("|" + "---|" * 17)
+             "N_z | N_iso-N_c | omega_1 | omega_2 | omega_3 | median low | median mid | "
+             "delta* |")
+    L.append("|" + "---|" * 19)
     for r in summary_rows(res):
         L.append(f"| {r['series']} | {r['dim']} | {r['N']} | {r['alpha']:g} | {r['variant']} | "
                  f"{r['dphi']:g} | {r['n']} | {_pm(*r['phi_J'], '.6f')} | {_pm(*r['z'], '.3f')} "
                  f"| {r['z_iso']} | {'n/a' if r['alpha'] == 1 else str(r['nz_rule']) + '/' + str(r['n'])} | {r['n_quartic']:.1f} | "
                  f"{r['n_iso_minus_nc']:.1f} | {_pm(*r['omega_1'])} | {_pm(*r['omega_2'])} | "
-                 f"{_pm(*r['omega_3'])} | {_pm(*r['delta_star_low'])} |")
+                 f"{_pm(*r['omega_3'])} | {_pm(*r['w_low'])} | {_pm(*r['w_mid'])} | "
+                 f"{_pm(*r['delta_star_low'])} |")
     L.append("")
     # ---------------------------------------------------------------- figures
     L.append("## Figures\n")

@@ -1,0 +1,286 @@
+"""Analysis definitions of the study report (issue 14): fit ranges, omega_1..3 of the ensemble
+D(omega), compression fits with an onset offset, <delta*> over the whole quartic band, and the
+report's scaling table.  Synthetic records only (no packings): every test runs in well under a
+second, and each one fails on the definition it replaced."""
+import math
+import re
+
+import numpy as np
+import pytest
+
+from ellipslepc.studies import fits
+from ellipslepc.studies.report import write_report
+from ellipslepc.studies.runner import Record, Results
+
+TOML = """name = "synthetic"
+[study]
+dims = [2]
+N = [60]
+alpha = [1.002, 1.005, 1.01, 1.02, 1.05]
+dphi = [1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2]
+samples = 2
+[spectra]
+bins = 50
+[fits]
+alpha_max = 0.05
+"""
+
+
+def synth(alpha, dphi, seed, N=30, w1=1e-3, w2=3e-2, edge=0.3, top=2.3, delta_star=None):
+    """A 2D record with a known spectrum: n_quartic = N/3 modes log-normal about w1 (the
+    quartic band), the other N - N/3 rotational modes about w2, and 2N - 2 translational modes
+    uniform on [edge, top] (a plateau D = (2N - 2) / (3N (top - edge)) ~ 0.33 that starts at
+    `edge`: omega_3 = edge).  delta_star: per-mode delta* of the band (quartic datasets)."""
+    key = (seed * 7919 + int(round(-math.log10(dphi) * 100)) + int(round(alpha * 1e6))) % 2**32
+    rng = np.random.default_rng(key)
+    nq = N // 3
+    om = np.sort(np.concatenate([w1 * np.exp(0.15 * rng.normal(size=nq)),
+                                 w2 * np.exp(0.3 * rng.normal(size=N - nq)),
+                                 rng.uniform(edge, top, size=2 * N - 2)]))
+    triv = np.zeros(3 * N, bool)
+    triv[:2] = True
+    nan2 = [np.nan, np.nan]
+    data = dict(eigenvalues=np.concatenate([[0.0, 0.0], om ** 2]), trivial=triv,
+                translational=np.concatenate([nan2, np.where(om >= edge, 0.9, 0.01)]),
+                h_projection=np.concatenate([nan2, om ** 2]),
+                s_projection=np.concatenate([nan2, np.zeros_like(om)]))
+    attrs = dict(series="main", task=f"main/d2_N{N}_a{alpha:.6g}_v0_s{seed}", dim=2, N=N,
+                 alpha=alpha, dphi=dphi, seed=seed, variant="v", n_quartic=nq, n_rattlers=0,
+                 omega_unit=1.0, nz_rule=1, z=4.5, z_iso=6, n_iso=3 * N - 2,
+                 n_contacts=3 * N - 2 - nq, phi_J=0.84, delta_star_low=math.nan)
+    if delta_star is not None:
+        ds = np.concatenate([np.asarray(delta_star, float), [np.nan]])
+        data.update(quartic_delta_star=ds * 2.0,                   # delta_unit = 2
+                    quartic_quartic_band=np.arange(len(ds)) < len(ds) - 1,
+                    quartic_mode_index=2 + np.arange(len(ds)))
+        attrs.update(delta_unit=2.0, delta_star_low=float(np.nanmean(delta_star)))
+    return Record(f"/{attrs['task']}/dphi{dphi:.3g}", attrs, data)
+
+
+AM1 = [2e-3, 5e-3, 1e-2, 2e-2, 5e-2]         # alpha - 1 of the issue's small study
+DPHI = [1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2]
+DPHI0 = 1e-8                                 # the onset's own compression
+
+
+def scaling_study():
+    """omega_1 = 0.3 (dphi + dphi_0)^1/2 (alpha - 1)^1/2, omega_2 = 3 (alpha - 1) and
+    <delta*> = 0.1 (dphi + dphi_0)^1/2 (alpha - 1)^-1/4 (at dphi 1e-8, 1e-6, 1e-4), two seeds;
+    alpha = 1 + 0.05 is in it (1.05 - 1 = 0.05000000000000004 > alpha_max = 0.05)."""
+    recs = []
+    rng = np.random.default_rng(5)
+    for a in AM1:
+        for d in DPHI:
+            for s in (1, 2):
+                ds = None
+                if d in (1e-8, 1e-6, 1e-4):
+                    ds = 0.1 * math.sqrt(d + DPHI0) * a ** -0.25 * np.exp(
+                        0.05 * rng.normal(size=5 + s))
+                recs.append(synth(1 + a, d, s, N=60, w1=0.3 * math.sqrt((d + DPHI0) * a),
+                                  w2=3 * a, delta_star=ds))
+    return Results("synthetic.h5", dict(config=TOML, n_done=10, n_tasks=10, partial=0), recs)
+
+
+def rows_of(rows, quantity):
+    return {r["variable"]: r for r in rows if r["quantity"] == quantity}
+
+
+# ------------------------------------------------------------------------------- 1. fit ranges
+
+def test_alpha_range_compares_aspect_ratios_with_a_tolerance():
+    assert 1.05 - 1 > 0.05                     # the defect: a plain comparison drops it
+    assert fits.alpha_in_range(1.05, 0.0, 0.05)
+    assert fits.alpha_in_range(1 + 0.05, 0.0, 0.05)
+    assert fits.alpha_in_range(1.0499999999999998, 0.0, 0.05)   # A/B of a packing asked at 1.05
+    assert not fits.alpha_in_range(1.0500001, 0.0, 0.05)
+    assert not fits.alpha_in_range(1.0, 0.0, 0.05)             # disks: alpha - 1 = 0 > 0 is false
+    assert not fits.alpha_in_range(1.001, 0.001, 0.05)         # the lower end stays exclusive
+    assert fits.alpha_in_range(1.002, 0.001, 0.05)
+    assert fits.dphi_in_range(1e-7 * (1 - 1e-12), 1e-7, 1e-2)
+    assert not fits.dphi_in_range(1e-8, 1e-7, 1e-2)
+
+
+def test_fits_keep_alpha_1_05_at_alpha_max_0_05():
+    res = scaling_study()
+    rows = fits.compute_fits(res)
+    w1 = rows_of(rows, "omega_1 (2D)")
+    # 5 aspect ratios x the 6 dphi of Fig. 9b (1e-7 ... 1e-2): the alpha = 1.05 sets are in
+    assert w1["a (dphi)"]["n"] == 5 * 6 and w1["b (alpha-1)"]["n"] == 30
+    assert w1["b (alpha-1)"]["span"] == pytest.approx(math.log10(5e-2 / 2e-3))
+    assert "0 < alpha-1 <= 0.05" in w1["a (dphi)"]["note"]
+    assert "1e-07 <= dphi <= 0.01" in w1["a (dphi)"]["note"]
+    # the command line's range (figures --fit-alpha-max) still overrides the study's
+    res.fit_range = (0.0, 0.02)
+    assert rows_of(fits.compute_fits(res), "omega_1 (2D)")["a (dphi)"]["n"] == 4 * 6
+
+
+def test_dphi_range_defaults_to_the_papers_and_follows_fits_config():
+    res = scaling_study()
+    assert fits.dphi_range(res, 2) == (1e-7, 1e-2) and fits.dphi_range(res, 3) == (1e-6, 1e-4)
+    res.root["config"] = TOML + "dphi_min = 1e-6\n"
+    assert fits.dphi_range(res, 2) == (1e-6, 1e-2)
+    assert rows_of(fits.compute_fits(res), "omega_1 (2D)")["a (dphi)"]["n"] == 5 * 5
+
+
+# ------------------------------------------------------------------------------- 3. omega_1..3
+
+def test_ensemble_omega_3_finds_the_plateau_edge_where_single_packings_fail():
+    """At N = 30 a plateau bin holds a handful of modes: a random dip below D = 0.15 decides a
+    single packing's omega_3.  The ensemble D(omega) of the set finds the edge."""
+    recs = [synth(1.01, 1e-6, s, N=30, w1=1e-3, w2=3e-2, edge=0.3) for s in range(10)]
+    w1, w2, w3 = fits.ensemble_frequencies(recs, 50)
+    bin_ratio = (2.3 / 6e-4) ** (1 / 50)       # one log bin
+    assert abs(math.log(w3 / 0.3)) < math.log(bin_ratio) * 1.5
+    assert abs(math.log(w1 / 1e-3)) < math.log(bin_ratio) * 1.5
+    assert abs(math.log(w2 / 3e-2)) < math.log(bin_ratio) * 2.5
+    single = np.array([fits.ensemble_frequencies([r], 50)[2] for r in recs])
+    assert np.sum(np.abs(np.log(single / 0.3)) > math.log(1.5)) >= 5, single
+    # the ensemble estimator of one packing is the per-packing rule of spectra
+    from ellipslepc.spectra import characteristic_frequencies, dos_edges, dos_from_counts
+    r = recs[0]
+    om = fits.omegas(r)
+    edges = dos_edges(om.min(), om.max(), 50)
+    D = dos_from_counts(edges, np.searchsorted(np.sort(om), edges), len(om))
+    w_one = fits.ensemble_frequencies([r], 50)
+    assert w_one[2] == characteristic_frequencies(edges, D, fits.pooled_band_top([r]))[2]
+
+
+def test_band_medians_are_the_second_estimator():
+    r = synth(1.01, 1e-6, 1, N=30, w1=1e-3, w2=3e-2)
+    om = np.sort(fits.omegas(r))
+    low, mid = fits.band_medians(r)
+    assert low == pytest.approx(np.median(om[:10])) and mid == pytest.approx(np.median(om[10:30]))
+    r.attrs["alpha"] = 1.0
+    assert all(math.isnan(x) for x in fits.band_medians(r))    # disks have no rotational band
+    rows = fits.compute_fits(scaling_study())
+    bm = rows_of(rows, "omega_1 band median (2D)")
+    assert bm["a (dphi)"]["n"] == 60                           # per packing: 30 sets x 2 seeds
+    assert abs(bm["b (alpha-1)"]["ours"] - 0.5) < 0.03
+    assert abs(rows_of(rows, "omega_2 band median (2D)")["b (alpha-1)"]["ours"] - 1.0) < 0.1
+
+
+def test_partial_spectra_pool_their_own_dos():
+    """A SLEPc record holds only its lowest eigenvalues; its D(omega) (inertia counts) enters
+    the ensemble through its cumulative counts, so omega_3 is still the plateau edge."""
+    full = [synth(1.01, 1e-6, s, N=30) for s in range(10)]
+    part = []
+    for r in full:
+        om = np.sort(fits.omegas(r))
+        edges = np.logspace(math.log10(om.min()) - 1e-3, math.log10(om.max()) + 1e-3, 51)
+        D = np.histogram(om, edges)[0] / (len(om) * np.diff(edges))
+        data = dict(r.data, eigenvalues=r.data["eigenvalues"][:25], trivial=r.data["trivial"][:25],
+                    dos_edges=edges, dos=D)
+        part.append(Record(r.group, dict(r.attrs), data))
+    assert not fits.full_spectrum(part[0]) and fits.full_spectrum(full[0])
+    w_full, w_part = fits.ensemble_frequencies(full), fits.ensemble_frequencies(part)
+    assert abs(math.log(w_part[2] / w_full[2])) < math.log(1.3)
+    assert w_part[0] == pytest.approx(w_full[0], rel=0.3)
+
+
+# ------------------------------------------------------------------------------- 4. compression
+
+def test_offset_fit_recovers_the_exponent_the_naive_fit_misses():
+    """omega_1 = A (dphi + dphi_0)^1/2 on the quartic ladder 1e-8 ... 1e-4, dphi_0 = 2e-8."""
+    rng = np.random.default_rng(2)
+    ladder, d0 = DPHI[:5], 2e-8
+    dp = np.repeat(ladder, len(AM1))
+    am1 = np.tile(AM1, len(ladder))
+    y = 0.3 * (dp + d0) ** 0.5 * am1 ** 0.5 * np.exp(0.01 * rng.normal(size=len(dp)))
+    a_naive, se_naive, _, _ = fits.fit_loglog(y, dp, am1)
+    assert a_naive[0] < 0.46                   # bent below 1/2 by the points at dphi <= 1e-7
+    assert abs(a_naive[0] - 0.5) > 5 * se_naive[0]
+    f = fits.fit_loglog_offset(y, dp, am1)
+    assert abs(f["coef"][0] - 0.5) < 3 * f["se"][0] + 0.005 and f["se"][0] < 0.01
+    assert abs(f["coef"][1] - 0.5) < 3 * f["se"][1] + 0.005
+    assert f["dphi_0"] == pytest.approx(d0, rel=0.3) and f["n"] == len(y)
+    assert f["dphi_0_se"] < f["dphi_0"]
+    # no offset in the data: dphi_0 ~ 0 and the plain exponent
+    y0 = 0.3 * dp ** 0.5 * am1 ** 0.5
+    f0 = fits.fit_loglog_offset(y0, dp, am1)
+    assert a_naive[0] != pytest.approx(fits.fit_loglog(y0, dp, am1)[0][0], abs=0.02)
+    assert abs(f0["coef"][0] - 0.5) < 1e-6 and f0["dphi_0"] < 1e-12
+    # too few dphi for an offset: no fit
+    assert math.isnan(fits.fit_loglog_offset(y[:10], dp[:10], am1[:10])["coef"][0])
+
+
+def test_compute_fits_omega_1_and_delta_star_exponents_are_the_papers():
+    rows = fits.compute_fits(scaling_study())
+    w1 = rows_of(rows, "omega_1 (2D)")
+    assert abs(w1["a (dphi)"]["ours"] - 0.5) < 0.02 and abs(w1["b (alpha-1)"]["ours"] - 0.5) < 0.05
+    off = rows_of(rows, "omega_1 offset fit (2D)")
+    assert off["a (dphi)"]["n"] == 35 and abs(off["a (dphi)"]["ours"] - 0.5) < 0.02
+    assert "dphi_0 = " in off["a (dphi)"]["note"]
+    ds = rows_of(rows, "delta* (2D)")
+    # in the paper's dphi range only 1e-6 and 1e-4 carry quartic data: 5 alphas x 2 dphi sets
+    assert ds["a (dphi)"]["n"] == 10
+    assert abs(ds["a (dphi)"]["ours"] - 0.5) < 0.03
+    assert abs(ds["b (alpha-1)"]["ours"] + 0.25) < 0.05
+    dso = rows_of(rows, "delta* offset fit (2D)")
+    assert dso["a (dphi)"]["n"] == 15 and abs(dso["a (dphi)"]["ours"] - 0.5) < 0.05
+    for r in list(w1.values()) + list(ds.values()):
+        assert r["verdict"].startswith("reproduced"), r
+        assert r["N"] == [60] and r["seeds"] == 2
+
+
+# ------------------------------------------------------------------------------- 5. <delta*>
+
+def test_set_delta_star_averages_every_analysed_band_mode():
+    """<delta*> of a set is the mean over every band mode of every packing: not the mean of the
+    packings' means, without the modes above the band, without modes with no delta*."""
+    a = synth(1.05, 1e-6, 1, delta_star=[1.0, 1.0, 1.0, np.nan])
+    b = synth(1.05, 1e-6, 2, delta_star=[3.0])
+    mean, sem, n_modes, n_pk = fits.set_delta_star([a, b])
+    assert n_modes == 4 and n_pk == 2
+    assert mean == pytest.approx(1.5)          # (1 + 1 + 1 + 3) / 4; packing means give 2
+    assert sem == pytest.approx(1.0)           # s.e.m. of the packings' means (1, 3)
+    # the above-band mode (stored last, delta* = NaN * 2 here) is not in it either way
+    b.data["quartic_delta_star"][-1] = 200.0
+    assert fits.set_delta_star([a, b])[0] == pytest.approx(1.5)
+    # a record without per-mode data (an older results file) contributes its delta_star_low
+    old = synth(1.05, 1e-6, 3)
+    old.attrs["delta_star_low"] = 5.0
+    assert fits.set_delta_star([old]) == (5.0, math.nan, 1, 1)
+
+
+# ------------------------------------------------------------------------------- report
+
+def test_verdicts():
+    base = dict(quantity="q", law="l", variable="a (dphi)", paper=0.5, n=20, span=5.0)
+    assert fits.verdict(dict(base, ours=0.52, se=0.02)).startswith("reproduced (within 2 s.e.)")
+    assert fits.verdict(dict(base, ours=0.46, se=0.005)).startswith("reproduced (within 10%")
+    v = fits.verdict(dict(base, ours=0.21, se=0.02, span=1.3))
+    assert v.startswith("not reproduced") and "off by -0.29" in v and "1.3 decades" in v
+    assert fits.verdict(dict(base, ours=0.5, se=0.3)).startswith("inconclusive")
+    assert fits.verdict(dict(base, ours=math.nan, se=math.nan, n=1)).startswith("not tested")
+
+
+def test_report_scaling_table(tmp_path):
+    res = scaling_study()
+    path = write_report(res, {}, str(tmp_path / "report.md"), str(tmp_path / "figures"))
+    text = open(path).read()
+    header = [line for line in text.splitlines() if line.startswith("| quantity |")]
+    assert len(header) == 1
+    cols = [c.strip() for c in header[0].strip("|").split("|")]
+    assert cols[:5] == ["quantity", "law", "exponent", "paper", "ours"]
+    assert {"N", "seeds", "range", "verdict"} <= set(cols[5:])
+    rows = {}
+    for line in text.splitlines():
+        m = re.match(r"^\| (.+?) \| .+? \| (a \(dphi\)|b \(alpha-1\)) \| ", line)
+        if m:
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows[m.group(1), m.group(2)] = dict(zip(cols, cells))
+    for name, var in (("omega_1 (2D)", "a (dphi)"), ("omega_1 (2D)", "b (alpha-1)"),
+                      ("omega_2 (2D)", "b (alpha-1)"), ("omega_3 (2D)", "b (alpha-1)"),
+                      ("delta* (2D)", "a (dphi)"), ("delta* (2D)", "b (alpha-1)"),
+                      ("omega_1 band median (2D)", "a (dphi)"),
+                      ("omega_1 offset fit (2D)", "a (dphi)")):
+        assert (name, var) in rows, name
+    w1 = rows["omega_1 (2D)", "a (dphi)"]
+    assert re.fullmatch(r"0\.\d{3} ± 0\.\d{3}", w1["ours"]) and w1["paper"] == "0.5"
+    assert w1["N"] == "60" and w1["seeds"] == "2" and w1["verdict"].startswith("reproduced")
+    assert "1e-07 <= dphi <= 0.01" in w1["range"]
+    assert "offset fit" in text and "dphi_0" in text      # the report says how dphi is fitted
+    # the per-set table shows the ensemble omega_1 of the set, not a mean of packings' values
+    ens = fits.ensemble_frequencies([r for r in res.records
+                                     if r.attrs["alpha"] == 1.05 and r.attrs["dphi"] == 1e-6])
+    line = [x for x in text.splitlines() if x.startswith("| main | 2 | 60 | 1.05 | v | 1e-06 |")]
+    assert len(line) == 1 and f"| {ens[0]:.3g} |" in line[0]
