@@ -8,6 +8,7 @@ import re
 import numpy as np
 import pytest
 
+from ellipslepc.spectra import characteristic_frequencies, dos_edges, dos_from_counts
 from ellipslepc.studies import fits
 from ellipslepc.studies.report import write_report
 from ellipslepc.studies.runner import Record, Results
@@ -135,7 +136,6 @@ def test_ensemble_omega_3_finds_the_plateau_edge_where_single_packings_fail():
     single = np.array([fits.ensemble_frequencies([r], 50)[2] for r in recs])
     assert np.sum(np.abs(np.log(single / 0.3)) > math.log(1.5)) >= 5, single
     # the ensemble estimator of one packing is the per-packing rule of spectra
-    from ellipslepc.spectra import characteristic_frequencies, dos_edges, dos_from_counts
     r = recs[0]
     om = fits.omegas(r)
     edges = dos_edges(om.min(), om.max(), 50)
