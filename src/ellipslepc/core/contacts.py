@@ -16,7 +16,7 @@ import numpy as np
 
 from .geometry import dof_per_particle
 
-__all__ = ["ContactStats", "rattlers", "contact_stats"]
+__all__ = ["ContactStats", "rattlers", "contact_stats", "sphere_like", "trivial_dofs"]
 
 
 @dataclass
@@ -64,3 +64,27 @@ def contact_stats(pairs, N, dim, semi_axes=None) -> ContactStats:
         sphere = sa[:, 0] == sa[:, 1]
         n_rot = int(np.sum(sphere & ~ratt)) * (d_f - dim)
     return ContactStats(n_c, int(ratt.sum()), z, 2 * d_f, n_iso, ratt, len(pairs), alive, n_rot)
+
+
+def sphere_like(semi_axes):
+    """(N,) bool: particles with A == B exactly (disks, spheres), decided by shape alone."""
+    sa = np.asarray(semi_axes, dtype=float)
+    return sa[:, 0] == sa[:, 1]
+
+
+def trivial_dofs(pairs, N, dim, semi_axes):
+    """(N d_f,) bool mask of the trivial degrees of freedom, decided by structure, not by values.
+
+    * the rotational DOFs of sphere-like particles (A == B exactly): their shape matrix is
+      B^2 1 in every orientation, so no contact can turn them (in exact arithmetic their rows of
+      H, S and M are zero; in floating point the 3D rows carry round-off, which must not be
+      taken for modes);
+    * every DOF of a particle without any contact in `pairs` (its rows are exactly zero).
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    d_f = dof_per_particle(dim)
+    triv = np.zeros((N, d_f), dtype=bool)
+    triv[sphere_like(semi_axes), dim:] = True
+    free = np.bincount(pairs.reshape(-1), minlength=N) == 0
+    triv[free, :] = True
+    return triv.reshape(-1)

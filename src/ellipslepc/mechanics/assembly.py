@@ -25,7 +25,7 @@ from ..core import geometry as geo
 from ..core.neighbours import adjacency
 from ..errors import InputError
 from ..parallel import block_range
-from .potential import system_from_packing
+from .potential import evaluate_pairs, system_from_packing
 
 
 def mass_metric(mass, inertia, dim):
@@ -236,3 +236,58 @@ def assemble_petsc(system, which=("M",), mass=None, inertia=None, mass_weighted=
         mat.assemble()
         mats[name] = mat
     return mats
+
+
+def contact_order(pairs):
+    """The canonical order of a contact list: each pair as (p, q) with p < q, sorted by (p, q).
+
+    Returns (canonical pairs (N_c, 2), permutation into `pairs`).  Row c of the contact
+    Jacobian is the c-th contact in this order whatever the number of MPI ranks: the contacts
+    owned by a block of particles (owner p, the lower index) are then a contiguous block of rows.
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    canon = np.sort(pairs, axis=1)
+    perm = np.lexsort((canon[:, 1], canon[:, 0]))
+    return np.ascontiguousarray(canon[perm]), perm
+
+
+def contact_jacobian(system, contacts=None, mass=None, inertia=None, mass_weighted=False):
+    """The contact Jacobian B (scipy CSR, N_c x N d_f): row c = sqrt(eps) ds_c/du, so that
+    H = B^T B exactly in exact arithmetic (Eq. 15 with V'' = eps).
+
+    contacts: (pairs, lam) as in :func:`assemble`, rows in that order (default: all pairs with
+    s < 1 now).  Each pair is evaluated in the canonical order (lower index first), as in
+    :func:`assemble`, so its gradient is the one H is built from.  mass_weighted: B Gm^-1/2
+    (then B^T B is the mass-weighted H).  Every row has 2 d_f entries (sorted columns), also
+    where a derivative happens to be zero.  Rows are independent of each other: a rank may
+    build any subset of contacts (e.g. those of its own particles) by passing that subset.
+    """
+    N, dim, df = system.N, system.dim, system.d_f
+    if contacts is None:
+        cpairs, _, clam = system.contacts()
+    else:
+        cpairs, clam = contacts
+    cpairs = np.asarray(cpairs, dtype=np.int64).reshape(-1, 2)
+    p = np.minimum(cpairs[:, 0], cpairs[:, 1])
+    q = np.maximum(cpairs[:, 0], cpairs[:, 1])
+    canon = np.ascontiguousarray(np.stack([p, q], axis=1))
+    lam = np.array(clam, dtype=float)          # a copy: evaluate_pairs updates it
+    nc = len(canon)
+    s = np.empty(nc)
+    grad = np.empty((nc, 2 * df))
+    if nc:
+        fr = system.frames
+        evaluate_pairs(system.position, system.box, fr.Q, fr.dQ, fr.d2Q, canon, lam,
+                       system.model, 1, np.inf, s, grad)
+    cols = np.concatenate([p[:, None] * df + np.arange(df), q[:, None] * df + np.arange(df)],
+                          axis=1)
+    data = grad * np.sqrt(system.eps)
+    if mass_weighted:
+        if mass is None or inertia is None:
+            raise InputError("mass_weighted: mass and inertia are required")
+        gis = 1.0 / np.sqrt(mass_metric(mass, inertia, dim))
+        data = data * gis[cols]
+    indptr = np.arange(nc + 1, dtype=np.int64) * (2 * df)
+    B = sp.csr_matrix((data.reshape(-1), cols.reshape(-1), indptr), shape=(nc, N * df))
+    B.has_sorted_indices = True                # p < q: the columns of a row are ascending
+    return B

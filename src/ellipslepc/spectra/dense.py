@@ -1,8 +1,10 @@
 """The dense path of :func:`ellipslepc.spectra.analyse`: LAPACK on the whole matrix.
 
-Contract: every eigenvalue of the mass-weighted M (translations deflated exactly, contact-free
-rows dropped), of H and S, the zero modes of H on the non-rattlers, and D(omega); memory is
-checked (:func:`.common.check_dense_memory`) before anything is allocated.
+Contract: every eigenvalue of the mass-weighted M (translations deflated exactly, the trivial
+DOFs dropped: sphere rotations by shape and contact-free particles,
+:func:`ellipslepc.core.contacts.trivial_dofs`), of H and S, the zero modes of H (counted through
+the contact Jacobian, :mod:`.nullspace`, as on the SLEPc path), and D(omega); memory is checked
+(:func:`.common.check_dense_memory`) before anything is allocated.
 """
 from __future__ import annotations
 
@@ -11,12 +13,14 @@ import time
 
 import numpy as np
 
+from ..core.contacts import trivial_dofs
 from ..core.geometry import dof_per_particle
 from ..mechanics.assembly import assemble
 from ..mechanics.potential import system_from_packing
 from .common import (NEGATIVE_REL, ModesResult, add_dos, common_attrs, packing_matrices,
                      check_dense_memory, counting, mode_projections, translation_vectors,
-                     zero_count, zero_rows)
+                     zero_count)
+from .nullspace import h_zero_modes
 
 def _deflated_eigh(A, T, vectors=True):
     """Eigenpairs of dense symmetric A on the complement of the orthonormal columns T.
@@ -32,26 +36,38 @@ def _deflated_eigh(A, T, vectors=True):
     w = np.linalg.eigvalsh(B)
     return w[: len(w) - d], None
 
-def _h_zero_modes_dense(packing, system, cnt):
-    """(n_quartic, gap, threshold) from H restricted to non-rattlers, built from their contacts."""
+def h_zero_modes_eigvalsh(packing, model=None):
+    """The former dense rule, kept as an independent reference: (n_zero_h, n_quartic, gap) from
+    LAPACK eigvalsh of the whole mass-weighted H and of H restricted to the non-rattlers (built
+    from their contacts), each counted by :func:`.common.zero_count` (the largest ratio gap).
+    O(n^3): small packings only (tests compare it with :func:`quartic_count`)."""
+    system = system_from_packing(packing, model=model)
+    pairs, _, lam = system.contacts()
+    cnt = counting(packing, contacts=(pairs, lam))
     df = dof_per_particle(packing.dim)
+    H = assemble(system, which=("H",), mass=packing.mass, inertia=packing.inertia,
+                 mass_weighted=True, contacts=(pairs, lam))["H"]
+    nzh = zero_count(np.linalg.eigvalsh(H.toarray()))[0]
     Hn = assemble(system, which=("H",), mass=packing.mass, inertia=packing.inertia,
                   mass_weighted=True, contacts=(cnt["pairs"][cnt["alive"]],
                                                 cnt["lam"][cnt["alive"]]))["H"]
     keep = np.repeat(~cnt["rattler"], df)
     if not keep.any():
-        return 0, math.nan, 0.0
-    w = np.linalg.eigvalsh(Hn[keep][:, keep].toarray())
-    nz, gap, thr = zero_count(w)
-    return nz - packing.dim - cnt["n_trivial_rotations"], gap, thr
+        return int(nzh), 0, math.nan
+    nz, gap, _ = zero_count(np.linalg.eigvalsh(Hn[keep][:, keep].toarray()))
+    return int(nzh), int(nz - packing.dim - cnt["n_trivial_rotations"]), gap
 
-def quartic_count(packing, model=None):
-    """(n_quartic, gap, threshold): the non-trivial zero modes of H on the non-rattlers, dense
-    (the modes file's `n_quartic`, `h_gap`, `h_zero_threshold`)."""
+
+def quartic_count(packing, model=None, method="auto"):
+    """(n_quartic, gap, threshold): the non-trivial zero modes of H on the non-rattlers (the
+    modes file's `n_quartic`, `h_gap`, `h_zero_threshold`), on this process: through the Gram
+    matrix of the contact Jacobian (:func:`.nullspace.h_zero_modes`; LAPACK up to
+    nullspace.DENSE_MAX contacts, scipy shift-and-invert above)."""
     system = system_from_packing(packing, model=model)
     pairs, _, lam = system.contacts()
     cnt = counting(packing, contacts=(pairs, lam))
-    return _h_zero_modes_dense(packing, system, cnt)
+    z = h_zero_modes(packing, system, cnt, method=method)
+    return z["n_quartic"], z["h_gap"], z["h_zero_threshold"]
 
 def analyse_dense(packing, nev, vectors, want_dos, quantities, model, bins):
     t0 = time.perf_counter()
@@ -61,7 +77,7 @@ def analyse_dense(packing, nev, vectors, want_dos, quantities, model, bins):
     system, contacts, mats = packing_matrices(packing, model, which=which)
     cnt = counting(packing, contacts=contacts)
     M = mats["M"]
-    drop = zero_rows(M)
+    drop = trivial_dofs(contacts[0], packing.N, dim, packing.semi_axes)
     keep = ~drop
     T = translation_vectors(packing.mass, dim, keep)
     Md = M[keep][:, keep].toarray()
@@ -89,10 +105,10 @@ def analyse_dense(packing, nev, vectors, want_dos, quantities, model, bins):
         wh = np.linalg.eigvalsh(H.toarray())
         ds["h_eigenvalues"] = wh
         ds["s_eigenvalues"] = np.linalg.eigvalsh(S.toarray())
-        nzh, _, _ = zero_count(wh)
-        nq, gap, thr = _h_zero_modes_dense(packing, system, cnt)
-        attrs.update(n_zero_h=int(nzh), n_quartic=int(nq), h_gap=gap, h_zero_threshold=thr,
-                     nz_rule=bool(nq == cnt["n_iso"] - cnt["n_contacts"]))
+        z = h_zero_modes(packing, system, cnt, method="auto")
+        nq = z["n_quartic"]
+        attrs.update({k: z[k] for k in ("n_zero_h", "n_quartic", "h_gap", "h_zero_threshold",
+                                        "nz_rule")})
         if want_dos:
             add_dos(ds, attrs, w, packing, bins, nq)
     if vectors:

@@ -1,16 +1,17 @@
 """The SLEPc path of :func:`ellipslepc.spectra.analyse`: large packings, any number of ranks.
 
 Lowest non-trivial modes of the mass-weighted M by Krylov-Schur + shift-and-invert (MUMPS), with
-the translations deflated and the contact-free DOFs dropped (:mod:`ellipslepc.linalg.slepc`);
-D(omega) and the zero modes of H from inertia counts (Sylvester's law: #{lambda < t} = negative
-pivots of LDL^T(A - t I)), with no eigenvectors.  Collective: call on every rank.  The result
-is complete on rank 0 (eigenvectors, projections); other ranks get the scalars.
+the translations deflated and the trivial DOFs dropped (sphere rotations by shape, contact-free
+particles: :func:`ellipslepc.core.contacts.trivial_dofs`; :mod:`ellipslepc.linalg.slepc`);
+D(omega) from inertia counts (Sylvester's law: #{lambda < t} = negative pivots of
+LDL^T(A - t I)), with no eigenvectors; the zero modes of H from the null space of the Gram
+matrix B B^T of the contact Jacobian (:mod:`.nullspace`, the same rule as the dense path).
+Collective: call on every rank.  The result is complete on rank 0 (eigenvectors, projections);
+other ranks get the scalars.
 
 What differs from the dense path (docs/format.md): `eigenvalues` holds the trivial zeros and the
 computed modes only; `h_eigenvalues` / `s_eigenvalues` are not computed (the null space of H is
-~10% of n, so its lowest eigenpairs are all zeros); the zero count of H comes from inertia at two
-thresholds a factor 1e4 apart inside the gap (`h_gap` is then the lower bound 1e4 when the two
-counts agree, NaN when they do not).
+~10% of n, so its lowest eigenpairs are all zeros).
 """
 from __future__ import annotations
 
@@ -21,16 +22,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.contacts import trivial_dofs
 from ..linalg import slepc as ss
 from ..mechanics.assembly import assemble
 from ..mechanics.potential import system_from_packing
 from ..parallel import block_range, init
 from .common import (NEGATIVE_REL, ModesResult, add_dos, common_attrs, counting, dos_edges,
                      mode_projections, omega_unit, translation_vectors)
-
-# zero threshold of H relative to max|diag H|: round-off zeros sit near 1e-16, the smallest
-# non-zero eigenvalues of H at the paper's compressions near 1e-6 .. 1e-3 of the diagonal
-H_ZERO_LO, H_ZERO_HI = 1e-12, 1e-8
+from .nullspace import h_zero_modes
 
 
 def translation_vecs(mass, dim, keep, A):
@@ -66,21 +65,30 @@ class Operator:
 
 def operator_from_packing(packing, which="M", comm=None, contacts=None, drop_zero=True,
                           system=None):
-    """Assemble the mass-weighted ``which`` ("M" or "H") of `packing` on `comm`, drop zero DOFs.
+    """Assemble the mass-weighted ``which`` ("M" or "H") of `packing` on `comm`, drop the
+    trivial DOFs.
 
     Each rank assembles its own particles' rows (parallel.block_range) and builds the reduced
     AIJ from them (:func:`drop_zero_dofs`).  contacts: optional (pairs, lam) as in
-    ``assembly.assemble`` (e.g. the rattler-free contacts for H).  Returns an :class:`Operator`.
+    ``assembly.assemble`` (e.g. the rattler-free contacts for H).  drop_zero: drop the trivial
+    DOFs, decided by structure (:func:`ellipslepc.core.contacts.trivial_dofs`: the rotations of
+    sphere-like particles, A == B, and the DOFs of particles without a contact), not by the
+    values of the rows (a 3D sphere's rotation rows carry round-off).  Returns an
+    :class:`Operator`.
     """
     comm = init().COMM_WORLD if comm is None else comm
     system = system_from_packing(packing) if system is None else system
     N, df = packing.N, packing.d_f
+    if contacts is None:
+        pairs, _, lam = system.contacts()
+        contacts = (pairs, lam)
     lo, hi = block_range(N, comm.getSize(), comm.getRank())
     loc = assemble(system, which=(which,), mass=packing.mass, inertia=packing.inertia,
                    mass_weighted=True, rows=(lo, hi), contacts=contacts)[which]
     n = N * df
     if drop_zero:
-        A, keep = ss.drop_zero_dofs(loc, lo * df, n, comm=comm)
+        keep = ~trivial_dofs(contacts[0], N, packing.dim, packing.semi_axes)
+        A, keep = ss.drop_zero_dofs(loc, lo * df, n, comm=comm, keep=keep)
     else:
         A, keep = ss.drop_zero_dofs(loc, lo * df, n, comm=comm, keep=np.ones(n, dtype=bool))
     defl = translation_vecs(packing.mass, packing.dim, keep, A)
@@ -158,17 +166,13 @@ def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm
             mats = assemble(system, which=("H", "S"), mass=pk.mass, inertia=pk.inertia,
                             mass_weighted=True, contacts=(pairs, lam))
             ds.update(mode_projections(mats["H"], mats["S"], Vf, dim, n_triv))
-        # zero modes of H: all of them (full H), and on the non-rattlers (their contacts)
+        # zero modes of H: all of them (full H), and on the non-rattlers (their contacts),
+        # from the null space of the Gram matrix of the contact Jacobian
         t1 = time.perf_counter()
-        nzh = _h_zero_count(pk, system, (pairs, lam), comm)
-        alive = cnt["alive"]
-        nzq = _h_zero_count(pk, system, (cnt["pairs"][alive], cnt["lam"][alive]), comm,
-                            rattler=cnt["rattler"])
-        nq = nzq[0] - dim - cnt["n_trivial_rotations"]
-        attrs.update(n_zero_h=int(nzh[0]), n_quartic=int(nq),
-                     h_gap=1e4 if (nzh[1] and nzq[1]) else math.nan,
-                     h_zero_threshold=nzq[2],
-                     nz_rule=bool(nq == cnt["n_iso"] - cnt["n_contacts"]))
+        z = h_zero_modes(pk, system, cnt, method="slepc", comm=comm)
+        nq = z["n_quartic"]
+        attrs.update({k: z[k] for k in ("n_zero_h", "n_quartic", "h_gap", "h_zero_threshold",
+                                        "nz_rule")})
         timings["h_zero_modes"] = time.perf_counter() - t1
         if want_dos:
             t1 = time.perf_counter()
@@ -192,22 +196,6 @@ def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm
     op.A.destroy()
     timings["total"] = time.perf_counter() - t0
     return ModesResult(ds, attrs, timings)
-
-
-def _h_zero_count(pk, system, contacts, comm, rattler=None):
-    """(zeros of the mass-weighted H incl. dropped zero rows, counts agree?, threshold).
-
-    Zero rows (no contact) are dropped and counted as zeros; the rest by inertia at two
-    thresholds H_ZERO_LO and H_ZERO_HI times max|diag H|."""
-    op = operator_from_packing(pk, "H", comm=comm, contacts=contacts, system=system)
-    scale = ss.diag_scale(op.A)
-    ts = np.array([H_ZERO_LO, H_ZERO_HI]) * scale
-    c = ss.inertia_counts(op.A, ts, comm=comm)
-    n_drop = int((~op.keep).sum())
-    if rattler is not None:      # only the non-rattler DOFs count: rattler rows are all dropped
-        n_drop -= int(rattler.sum()) * pk.d_f
-    op.A.destroy()
-    return int(c[0]) + n_drop, bool(c[0] == c[1]), float(ts[0])
 
 
 def _with_model(packing, model):
