@@ -21,6 +21,7 @@ from typing import Any, Dict, Optional
 import numpy as np
 
 from ..errors import InputError
+from .geometry import dof_per_particle
 
 __all__ = ["Packing", "packing_fraction", "default_inertia", "tile_packing", "random_packing",
            "CONTACT_MODELS",
@@ -233,7 +234,7 @@ class Packing:
     @property
     def d_f(self) -> int:
         """Degrees of freedom per particle: 3 in 2D, 5 in 3D (prolate: no spin about the axis)."""
-        return 3 if self.dim == 2 else 5
+        return dof_per_particle(self.dim)
 
     @property
     def alpha(self) -> float:

@@ -26,6 +26,7 @@ from typing import List
 
 import numpy as np
 
+from ..core.geometry import dof_per_particle
 from ..spectra import characteristic_frequencies, dos_edges, dos_from_counts
 from .config import FitsConfig
 
@@ -164,7 +165,7 @@ def low_mid_T(r):
     tr = np.asarray(r["translational"], dtype=float)[~np.asarray(r["trivial"], dtype=bool)]
     nq = int(r.attrs.get("n_quartic", 0))
     dim = int(r.attrs["dim"])
-    df = 3 if dim == 2 else 5
+    df = dof_per_particle(dim)
     n_rot = (int(r.attrs["N"]) - int(r.attrs.get("n_rattlers", 0))) * (df - dim)
     lo = float(np.mean(tr[:nq])) if nq > 0 else math.nan
     mid = float(np.mean(tr[nq:n_rot])) if n_rot > nq else math.nan
@@ -222,10 +223,6 @@ def fit_loglog(y, *xs):
 
 # ------------------------------------------------------------------------------- bands
 
-def _df(dim):
-    return 3 if int(dim) == 2 else 5
-
-
 def _sorted_omegas(r):
     return np.sort(omegas(r))
 
@@ -233,12 +230,14 @@ def _sorted_omegas(r):
 def _n_rot(r):
     """N' (d_f - d): the rotational modes of the non-rattlers."""
     dim = int(r.attrs["dim"])
-    return (int(r.attrs["N"]) - int(r.attrs.get("n_rattlers", 0))) * (_df(dim) - dim)
+    n_prime = int(r.attrs["N"]) - int(r.attrs.get("n_rattlers", 0))
+    return n_prime * (dof_per_particle(int(dim)) - int(dim))
 
 
 def full_spectrum(r):
     """Whether the record holds every eigenvalue (the dense path; SLEPc with nev: the lowest)."""
-    return len(np.asarray(r["eigenvalues"])) >= int(r.attrs["N"]) * _df(r.attrs["dim"])
+    n = int(r.attrs["N"]) * dof_per_particle(int(r.attrs["dim"]))
+    return len(np.asarray(r["eigenvalues"])) >= n
 
 
 def band_medians(r):
@@ -281,7 +280,8 @@ def _cumulative(r, edges):
         return np.searchsorted(om, edges, side="left").astype(float), len(om)
     e = np.asarray(r["dos_edges"], dtype=float)
     D = np.asarray(r["dos"], dtype=float)
-    n = int(r.attrs["N"]) * _df(r.attrs["dim"]) - int(np.sum(np.asarray(r["trivial"], bool)))
+    n = (int(r.attrs["N"]) * dof_per_particle(int(r.attrs["dim"]))
+         - int(np.sum(np.asarray(r["trivial"], bool))))
     C = np.concatenate([[0.0], np.cumsum(D * np.diff(e)) * n])
     return np.interp(edges, e, C, left=0.0, right=C[-1]), n
 
