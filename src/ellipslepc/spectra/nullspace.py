@@ -42,7 +42,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..core.contacts import trivial_dofs
-from ..errors import SolveError
+from ..errors import InputError, SolveError
 from ..linalg import slepc as ss
 from ..mechanics.assembly import contact_jacobian, contact_order
 from ..parallel import block_range, init
@@ -204,11 +204,14 @@ def _mpi_max():
     return MPI.MAX
 
 
-def _count_slepc(packing, system, pairs, lam, keep, comm, what):
+def _count_slepc(packing, system, pairs, lam, keep, comm, what, stats):
     nc = len(pairs)
     if nc <= SLEPC_DENSE_MAX:      # every rank alike, no communication
         return _count_serial(gram_rows(packing, system, pairs, lam, keep, 0, nc), "dense", what)
+    t0 = time.perf_counter()
     G, scale = gram_petsc(packing, system, pairs, lam, keep, comm)
+    stats["t_gram"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     try:
         m = N_LOWEST
         while True:
@@ -222,6 +225,13 @@ def _count_slepc(packing, system, pairs, lam, keep, comm, what):
             w = np.asarray(res.eigenvalues)
             got = gap_count(w, scale, nc, what)
             if got is not None:
+                st = res.stats
+                stats.update(n_lowest=mm,
+                             **{k: st[k] for k in ("t_factor", "n_solves", "t_solve",
+                                                   "infog29_factor_entries",
+                                                   "infog21_mem_mb_max", "infog22_mem_mb_total")
+                                if k in st})
+                stats["t_total_solve"] = time.perf_counter() - t0
                 return (*got, w, scale)
             if mm >= nc - 1:
                 raise SolveError(f"zero modes of H: the lowest {mm} eigenvalues of {what} are "
@@ -237,21 +247,27 @@ def null_count(packing, system, pairs, lam, keep, method="auto", comm=None, what
     method: dense (LAPACK on G), scipy (shift-and-invert on one process), slepc (Krylov-Schur +
     MUMPS on `comm`, collective), auto (dense up to DENSE_MAX contacts, else scipy)."""
     if method not in METHODS:
-        raise ValueError(f"method: one of {METHODS}, got {method!r}")
+        raise InputError(f"method: one of {', '.join(METHODS)}, got {method!r}")
     t0 = time.perf_counter()
     cpairs, perm = contact_order(pairs)
     clam = np.asarray(lam, dtype=float)[perm]
     keep = np.asarray(keep, dtype=bool)
+    stats = {}
     if method == "slepc":
         comm = init().COMM_WORLD if comm is None else comm
-        nss, gap, thr, w, scale = _count_slepc(packing, system, cpairs, clam, keep, comm, what)
+        nss, gap, thr, w, scale = _count_slepc(packing, system, cpairs, clam, keep, comm, what,
+                                               stats)
         used = "slepc" if len(cpairs) > SLEPC_DENSE_MAX else "dense"
     else:
+        t1 = time.perf_counter()
         G = gram_rows(packing, system, cpairs, clam, keep, 0, len(cpairs))
+        stats["t_gram"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
         nss, gap, thr, w, scale = _count_serial(G, method, what)
+        stats["t_total_solve"] = time.perf_counter() - t1
         used = method if method != "auto" else ("dense" if len(cpairs) <= DENSE_MAX else "scipy")
     return NullCount(len(cpairs), int(keep.sum()), int(nss), gap, thr, np.sort(w), scale, used,
-                     dict(total=time.perf_counter() - t0))
+                     dict(stats, total=time.perf_counter() - t0))
 
 
 def h_zero_modes(packing, system, cnt, method="auto", comm=None):
