@@ -105,6 +105,8 @@ def test_h_zero_modes_equal_n_minus_rank(jammed, key):
     # all zero modes of the full H (rattlers included) from its own SVD
     Hf = assemble_packing(pk, ("H",), mass_weighted=True)["H"].toarray()
     assert r.attrs["n_zero_h"] == Hf.shape[0] - np.linalg.matrix_rank(Hf)
+    # the Gram count (docs/modes.md) keeps the former dense rule's numbers
+    assert (r.attrs["n_zero_h"], r.attrs["n_quartic"]) == spectra.h_zero_modes_eigvalsh(pk)[:2]
 
 
 def test_disks_drop_rotations_and_have_no_quartic_modes(jammed):
@@ -255,6 +257,7 @@ def test_slepc_path_equals_dense(jammed, key):
     for k in ("n_trivial", "n_dropped", "n_zero_h", "n_quartic", "nz_rule", "n_contacts",
               "n_rattlers"):
         assert d.attrs[k] == s.attrs[k], k
+    assert min(d.attrs["h_gap"], s.attrs["h_gap"]) >= spectra.nullspace.GAP_MIN
     i, j = s["vector_index"], d["vector_index"][:40]
     for k in ("h_projection", "s_projection"):
         assert np.abs(s[k][i] - d[k][j]).max() < 1e-8 * wd.max(), k
