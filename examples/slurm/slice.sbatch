@@ -21,7 +21,12 @@ OUT="$SLURM_SUBMIT_DIR/out/$NAME/results.h5"
 ROOT="${ELLIPSLEPC_ROOT:-$SLURM_SUBMIT_DIR}"
 PY="${ELLIPSLEPC_PYTHON:-$ROOT/.venv/bin/python}"
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 NUMBA_NUM_THREADS=1
-export NUMBA_CACHE_DIR="${TMPDIR:-/tmp}/ellipslepc-numba-${SLURM_JOB_ID}"
+# Numba's cache, srun's PMI flavour: as in study.sbatch
+if [ -z "${NUMBA_CACHE_DIR:-}" ]; then
+  export NUMBA_CACHE_DIR="${TMPDIR:-/tmp}/ellipslepc-numba-${SLURM_JOB_ID}"
+  trap 'rm -rf "$NUMBA_CACHE_DIR"' EXIT
+fi
+export SLURM_MPI_TYPE="${SLURM_MPI_TYPE:-pmix}"
 mkdir -p "$(dirname "$OUT")"
 srun "$PY" -m ellipslepc study "$CONFIG" --out "$OUT" --no-figures \
   --slice "$SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT"
