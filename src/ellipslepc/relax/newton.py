@@ -55,15 +55,8 @@ def newton_solve(A, b):
             if obj is not None:
                 obj.destroy()
 
-#: Newton's stall rule: stop when the residual has not halved over this many accepted
-#: iterations.  Linear convergence along quartic directions (ratio 2/3 per step for an x^4
-#: valley) halves it in two steps; creeping along the round-off floor does not: a 2D N = 1e5
-#: polish reached 1.8e-10 in 20 iterations and then crept on for 40 more (13 min).
-STALL_ITS = 5
-
-
 def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, vstop=-1.0,
-                  progress=None, stall_its=STALL_ITS):
+                  progress=None):
     """Newton with the exact Hessian M and a backtracking line search, re-anchored each step.
 
     Each iteration solves (M + mu I) du = F at the current configuration (so the 3D exp-map
@@ -73,8 +66,7 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     energy satisfies Armijo's condition while the predicted decrease is above the round-off of V,
     and when ||F|| falls below that (near onset, energy decreases approach round-off).  Near onset the quartic directions are soft and
     Newton converges only linearly along them: the line search keeps it safe.
-    Stops at residual <= ftol, when no step is accepted (the round-off floor), when the residual
-    has not halved over `stall_its` accepted iterations (stalled at the floor), when
+    Stops at residual <= ftol, when no step is accepted (the round-off floor), when
     V/N <= vstop (vstop >= 0: the protocol's "unjammed"), or after maxit.
     progress: called as progress("newton", iteration, V/N, residual, (position, orientation))
     after each accepted iteration.
@@ -82,7 +74,6 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     """
     res, fr = residual(system)
     it = 0
-    history = [res]
     for it in range(1, maxit + 1):
         F = fr.force.reshape(-1)
         gnorm = float(np.linalg.norm(F))
@@ -121,11 +112,8 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
                 break
         if not accepted:
             break
-        history.append(res)
         if progress is not None:
             progress("newton", it, fr.energy / system.N, res,
                      (system.position, system.orientation))
-        if stall_its and len(history) > stall_its and res > 0.5 * history[-1 - stall_its]:
-            break
     res, fr = residual(system)
     return res, it
