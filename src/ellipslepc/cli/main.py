@@ -75,6 +75,20 @@ def _fail(msg, status):
     return status
 
 
+def _unraisable(info, _default=sys.unraisablehook):
+    """A signal that lands while C code runs a Python callback (Numba writing its cache through
+    llvmlite, for one) raises Terminated inside the callback, where Python can only print it as
+    an "Exception ignored" traceback and carry on.  End the process instead, with the one line
+    the command line gives for SIGTERM: temporaries are left to the next writer's clean-up
+    (io.atomic removes those of dead processes)."""
+    if isinstance(info.exc_value, (Terminated, KeyboardInterrupt)):
+        status = 143 if isinstance(info.exc_value, Terminated) else 130
+        _fail(f"ellipslepc: terminated ({info.exc_value}); finished results are kept, rerun to "
+              "resume" if status == 143 else "ellipslepc: interrupted", status)
+        os._exit(status)
+    _default(info)
+
+
 def _install_signals():
     """SIGXFSZ (file size limit, `ulimit -f`) ignored: writes then fail with EFBIG (OSError),
     reported as one line with the temporary file removed.  SIGTERM/SIGHUP raise Terminated so
@@ -83,6 +97,7 @@ def _install_signals():
 
     def term(signum, frame):
         raise Terminated(signal.Signals(signum).name)
+    sys.unraisablehook = _unraisable
     try:
         for sig, handler in ((getattr(signal, "SIGXFSZ", None), signal.SIG_IGN),
                              (signal.SIGTERM, term), (getattr(signal, "SIGHUP", None), term)):
