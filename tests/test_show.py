@@ -150,3 +150,28 @@ def test_show_cli(packs, tmp_path):
     assert not os.path.exists(tmp_path / "q.png")
     p = _show(f, "--out", str(tmp_path / "q.svg"))
     assert p.returncode == 2
+
+
+def test_study_figure_of_the_packings(packs, tmp_path):
+    """draw_all's extra_packings: one panel per aspect ratio of the main series, the most
+    compressed packing of the first seed, with its lowest non-trivial mode; skipped without
+    packings (the report then says why)."""
+    from ellipslepc.studies.figures import draw_all
+    from ellipslepc.studies.runner import Record, Results
+    recs = []
+    for dim, ladder in packs.items():
+        for dphi, pk in ladder.items():
+            at = dict(series="main", dim=dim, N=pk.N, alpha=1.3, dphi=dphi, seed=3,
+                      phi_J=pk.phi_J, contact="pw")
+            data = dict(position=pk.position, orientation=pk.orientation,
+                        semi_axes=pk.semi_axes, box=pk.box, mass=pk.mass, inertia=pk.inertia)
+            recs.append(Record(f"/main/d{dim}/{dphi}", at, data))
+    drawn = draw_all(Results(str(tmp_path / "r.h5"), {}, recs), str(tmp_path),
+                     only=["extra_packings"])
+    d = drawn["extra_packings"]
+    assert [os.path.basename(f) for f in d["files"]] == ["extra_packings.png",
+                                                         "extra_packings.pdf"]
+    assert d["note"].startswith("2 packing(s)")
+    empty = draw_all(Results(str(tmp_path / "r.h5"), {}, []), str(tmp_path / "e"),
+                     only=["extra_packings"])
+    assert empty["extra_packings"]["files"] == [] and "skipped" in empty["extra_packings"]["note"]

@@ -13,13 +13,13 @@ import numpy as np
 
 from .. import spectra
 from ..core.geometry import rotate_orientation, tangent_basis
-from ..core.packing import Packing
 from ..errors import InputError
 from ..io.packings import read_packings
 from ..io.xyz import comment as _comment
 from ..io.xyz import frame as _frame
 from ..io.xyz import write_frames
 from ..mechanics.assembly import mass_metric
+from .pictures import record_packing
 from .runner import read_study
 
 
@@ -98,10 +98,6 @@ def packings_from_file(path):
         res = read_study(path)
         out = {}
         for r in res.records:
-            d = r.data
-            out[r.group] = Packing.from_arrays(
-                d["position"], d["orientation"], d["semi_axes"], d["box"], mass=d["mass"],
-                inertia=d["inertia"], phi_J=float(r.attrs["phi_J"]), dphi=float(r.attrs["dphi"]),
-                seed=int(r.attrs["seed"]), contact_model=str(r.attrs["contact"]))
+            out[r.group] = record_packing(r)
         return out
     return read_packings(path)

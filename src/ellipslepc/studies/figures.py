@@ -13,12 +13,17 @@ from typing import Dict
 
 import numpy as np
 
+from .. import spectra
 from ..io import atomic
+from .pictures import draw_packing, mode_vector, record_packing
 from .fits import (dos_bins, dphis_with, ensemble_dos, ensemble_frequencies, ensemble_table,
                    low_mid_T, main, mean_sem, nearest, omegas, pick_many, pooled_dos,
                    quartic_rows, sel, set_delta_star, values_of)
 
-FIGURES = [f"fig{k:02d}" for k in range(5, 21)] + ["extra_phij_nz"]
+FIGURES = [f"fig{k:02d}" for k in range(5, 21)] + ["extra_phij_nz", "extra_packings"]
+
+#: the picture of the packings: dense modes up to this many degrees of freedom
+PICTURE_DENSE_MAX = 3000
 
 
 class Skip(Exception):
@@ -636,6 +641,40 @@ def extra_phij_nz(res, outdir):
     return _save(fig, outdir, "extra_phij_nz"), "phi_J at onset and the zero-mode count rule"
 
 
+def extra_packings(res, outdir):
+    """One panel per aspect ratio of the main series: the most compressed packing of the first
+    seed, drawn to scale (studies.pictures), with its lowest non-trivial mode (the lowest of the
+    quartic band where there is one) as arrows."""
+    plt = _plt()
+    panels = []
+    for dim in (2, 3):
+        rr = main(res, dim)
+        for a in values_of(rr, "alpha"):
+            recs = sel(rr, alpha=a)
+            r = min(recs, key=lambda r: (-float(r.attrs["dphi"]), int(r.attrs["seed"])))
+            panels.append((dim, a, r))
+    if not panels:
+        raise Skip("no packings in the main series")
+    ncol = min(3, len(panels))
+    nrow = -(-len(panels) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 3.4 * nrow), squeeze=False)
+    for ax in axes.reshape(-1)[len(panels):]:
+        ax.set_visible(False)
+    for ax, (dim, a, r) in zip(axes.reshape(-1), panels):
+        pk = record_packing(r)
+        vec, title = None, f"{dim}D alpha = {a:g}, dphi = {float(r.attrs['dphi']):.0e}"
+        if pk.N * pk.d_f <= PICTURE_DENSE_MAX:
+            m = spectra.analyse(pk, solver="dense", vectors=True, dos=False, quantities="m")
+            got = mode_vector(m, 1)
+            if got is not None:
+                vec = got[0]
+                title += f"\nmode 1, omega = {got[1]:.2g}"
+        draw_packing(ax, pk, vector=vec, title=title)
+        ax.title.set_fontsize(7)
+    return (_save(fig, outdir, "extra_packings"),
+            f"{len(panels)} packing(s): the most compressed of the first seed per alpha")
+
+
 CAPTIONS = {
     "fig05": "Fig. 5: z vs alpha at jamming onset, (a) 2D, (b) 3D; dashed: z_iso.",
     "fig06": "Fig. 6: ensemble D(omega) (all seeds pooled) of 2D ellipse packings for several "
@@ -668,6 +707,10 @@ CAPTIONS = {
              "(c) number of changed contacts; vertical lines: first new contact.",
     "extra_phij_nz": "Extra: (a) phi_J vs alpha; (b) fraction of packings with "
                      "N_z = N_iso - N_c vs alpha.",
+    "extra_packings": "Extra: the packings, to scale (3D: the section by the mid-plane), with "
+                      "the contact network (line width: contact force), rattlers (grey, "
+                      "crossed) and the lowest non-trivial mode (red: translations, blue: "
+                      "rotations as the displacement of the axis tip).",
 }
 
 

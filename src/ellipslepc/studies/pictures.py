@@ -31,11 +31,13 @@ import numpy as np
 
 from ..core.contacts import contact_stats
 from ..core.geometry import tangent_basis
+from ..core.packing import Packing
 from ..io import atomic
 from ..mechanics.assembly import mass_metric
 from ..mechanics.potential import system_from_packing
 
-__all__ = ["Drawn", "draw_packing", "picture", "ellipse_outline_2x2"]
+__all__ = ["Drawn", "draw_packing", "picture", "ellipse_outline_2x2", "mode_vector",
+           "largest_dphi_group", "record_packing"]
 
 SMALL, LARGE, RATTLER = "#6baed6", "#fd8d3c", "#bdbdbd"
 
@@ -206,6 +208,15 @@ def mode_vector(modes_result, K):
     lam = float(np.asarray(ds["eigenvalues"])[vidx[c]])
     unit = float(modes_result.attrs.get("omega_unit", 1.0))
     return np.asarray(ds["eigenvectors"])[:, c], math.sqrt(max(lam, 0.0)) * unit
+
+
+def record_packing(record) -> Packing:
+    """The packing a study results record holds (its arrays and attributes)."""
+    d, at = record.data, record.attrs
+    return Packing.from_arrays(d["position"], d["orientation"], d["semi_axes"], d["box"],
+                               mass=d["mass"], inertia=d["inertia"], phi_J=float(at["phi_J"]),
+                               dphi=float(at["dphi"]), seed=int(at["seed"]),
+                               contact_model=str(at["contact"]))
 
 
 def largest_dphi_group(packings) -> Optional[str]:
