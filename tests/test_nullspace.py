@@ -229,8 +229,8 @@ def test_spheres_no_spurious_modes(packs):
     w = d.nontrivial()
     assert len(w) == pk.N * 5 - d.attrs["n_trivial"]
     assert w.min() > 1e-8 * w.max()              # no round-off rotation modes near zero
-    # decided by shape: the same DOFs as the exactly-zero rows of today's kernels (whose
-    # dQ = (A^2 - B^2)(...) is exactly zero for A == B; the former E Q - Q E carried round-off)
+    # decided by shape: the same DOFs as the exactly-zero rows of today's kernels (whose dQ and
+    # d2Q carry the factor A^2 - B^2 = 0; the former matrix-product d2Q carried round-off)
     M = assemble_packing(pk, ("M",), mass_weighted=True)["M"]
     assert np.array_equal(np.nonzero(spectra.zero_rows(M))[0], d["dropped_dofs"])
     s = spectra.analyse(pk, solver="slepc", nev=20)
