@@ -1,9 +1,12 @@
-"""Robustness counts (issue 7): `./run bench robustness [--flips K] [--no-write]`.
+"""Robustness counts (issues 7 and 16): `./run bench robustness [--flips K] [--no-write]`
+(ELLIPSLEPC_GEN_EXAMPLES: hypothesis examples per generator, default 200).
 
 Runs the tables of tests/test_robustness.py -- every bad input x every subcommand, full disk,
 SIGTERM/SIGKILL during writes, one MPI rank failing -- plus byte-flip fuzzing of a packing file
-(each batch in a subprocess with a timeout: libhdf5 can hang on a corrupt file), and writes the
-counts into docs/robustness.md between the `<!-- counts -->` markers.
+(each batch in a subprocess with a timeout: libhdf5 can hang on a corrupt file), and the
+generators of issue 16 by class (outputs, resume state, locks, sizes and special files, bad
+values, write failures; hypothesis argument vectors and damaged HDF5 structures), and writes
+the counts into docs/robustness.md between the `<!-- counts -->` markers.
 """
 from __future__ import annotations
 
@@ -19,7 +22,10 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
+# hypothesis examples per generator of issue 16 (the tests run 40)
+os.environ.setdefault("ELLIPSLEPC_GEN_EXAMPLES", "200")
 import test_robustness as T  # noqa: E402
+import test_outputs as O  # noqa: E402
 
 FUZZ_WORKER = r"""
 import sys, numpy as np
@@ -75,6 +81,127 @@ def fuzz(src, n, d, stall=20.0):
     return counts
 
 
+def _call(fn, *args):
+    """(ok, why) of a test function run as a probe."""
+    try:
+        fn(*args)
+        return True, ""
+    except BaseException as e:  # noqa: BLE001 - a failed probe, whatever it raised
+        if type(e).__name__ == "Skipped":
+            return None, str(e)
+        return False, " ".join(str(e).split())[:300]
+
+
+def issue16(fx, d):
+    """{class: (description, tried, handled, problems)} of issue 16's generators."""
+    import pathlib
+    out = {}
+
+    def tmp(name):
+        p = pathlib.Path(d) / name
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+    files = O.build_files(os.path.join(d, "o_files"))
+    # class 1: outputs
+    rows = []
+    for cmd in sorted(O.WRITERS):
+        for kind in ("fifo", "symlink", "directory"):
+            rows.append((f"{cmd} --force onto a {kind}", *_call(
+                O.test_force_never_replaces_what_is_not_a_regular_file, files,
+                tmp(f"c1_{cmd}_{kind}"), cmd, kind)))
+    for cmd in ("relax", "modes", "matrix", "export", "quartic"):
+        for how in ("same path", "./ path", "hard link", "symbolic link"):
+            rows.append((f"{cmd}: output = input ({how})", *_call(
+                O.test_an_output_is_never_an_input, files, tmp(f"c1_{cmd}_{how}"), cmd, how)))
+    for name, fn, extra in [
+            ("study onto a packing file", O.test_study_does_not_replace_a_packing_file, ()),
+            ("study --out = its study file", O.test_study_config_is_never_its_output, ()),
+            ("figures --report = the results", O.test_figures_report_is_never_the_results_file,
+             ()),
+            ("study beside a report.md", O.test_study_side_outputs_need_force, ()),
+            ("study rerun of a finished study", O.test_study_rerun_of_a_finished_study_needs_force,
+             ()),
+            ("matrix beside a .info", O.test_matrix_petsc_info_is_a_side_output, ())] + [
+            (f"figures beside {e}", O.test_figures_side_outputs_need_force, (e,))
+            for e in ("report.md", "figures/fig05.png", "figures/fig05.pdf")]:
+        rows.append((name, *_call(fn, files, tmp("c1_" + name.replace(" ", "_")), *extra)))
+    out[1] = ("outputs: no replacement without --force, --force only on regular files, an "
+              "output never an input, side outputs checked", rows)
+    # class 2: resume state
+    man = T.pack_manifest_bytes(str(tmp("c2_manifest")))
+    rows = [(n, ok, why) for n, ok, why in T.run_parts_cases(fx, str(tmp("c2_parts")), man)]
+    for name, fn, args in [
+            ("empty OUT.parts, an interrupted merge",
+             T.test_pack_empty_parts_starts_afresh_and_a_finished_merge_is_completed, (man,)),
+            ("study OUT.parts of another kind", T.test_study_parts_refused_unless_its_own, ())]:
+        a_ = (fx, tmp("c2_" + name[:10].replace(" ", "_")), *args) if args else \
+            (tmp("c2_" + name[:10].replace(" ", "_")),)
+        rows.append((name, *_call(fn, *a_)))
+    out[2] = ("resume only from a matching manifest; anything else in OUT.parts refused", rows)
+    # class 3: locks (each a fault: a second run, a held lock, a kill -9)
+    rows = [(name, *_call(fn, *args)) for name, fn, args in [
+        ("two pack runs on one OUT", T.test_two_runs_on_one_out_the_second_refuses_at_once,
+         (tmp("c3_two"),)),
+        ("every writer against a held lock", T.test_a_held_lock_blocks_every_writer,
+         (fx, tmp("c3_held"))),
+        ("kill -9, then the rerun", T.test_lock_is_released_by_kill_9_and_the_rerun_resumes,
+         (tmp("c3_kill"),)),
+        ("study slices side by side, the same slice twice, a merge meanwhile",
+         T.test_study_slices_share_out_each_locks_its_own, (tmp("c3_slices"),))]]
+    out[3] = ("one run per OUT (flock), slices share it", rows)
+    # class 4: sizes and special files
+    rows = [(pr.name, ok, why) for pr, ok, why in
+            T.run_probes(T.size_probes(fx, str(tmp("c4_sizes"))), str(tmp("c4_sizes")))]
+    rows += [(pr.name, ok, why) for pr, ok, why in
+             T.run_probes(T.special_input_probes(fx, str(tmp("c4_fifo"))), str(tmp("c4_fifo")),
+                          timeout=30)]
+    rows.append(("groups linking to each other", *_call(T.test_a_walk_visits_each_object_once,
+                                                          tmp("c4_loop"))))
+    out[4] = ("sizes bounded before allocating, each object walked once, special files refused",
+              rows)
+    # class 5: bad values
+    rows = [(pr.name, ok, why) for pr, ok, why in
+            T.run_probes(T.bad_value_probes(fx, str(tmp("c5"))), str(tmp("c5")))]
+    rows.append(("study file with a byte-order mark", *_call(
+        T.test_a_study_file_with_a_byte_order_mark_is_read, tmp("c5_bom"))))
+    out[5] = ("bad values refused up front in one line", rows)
+    # class 6: write failures (a full tmpfs)
+    rows = []
+    for cmd in ("matrix-petsc", "matrix-npz", "export", "random", "modes"):
+        rows.append((f"{cmd} on a full disk", *_full(O.test_full_disk_is_one_line_with_the_path,
+                                                     files, tmp(f"c6_{cmd}"), cmd)))
+    rows.append(("figures + report on a full disk", *_full(
+        O.test_figures_on_a_full_disk_leave_nothing, files, tmp("c6_figs"))))
+    rows.append(("figures into a file / read-only directory", *_call(
+        O.test_figures_output_directory_is_a_file_or_read_only, files, tmp("c6_ro"))))
+    out[6] = ("write failures: one line with the path, status 1, nothing left", rows)
+    # generators
+    T.GENERATED.clear()
+    T.DAMAGED.clear()
+    ok1, why1 = _call(T._check_generated_vector, (fx, os.path.join(d, "gen")))
+    ok2, why2 = _call(T._check_damaged, (fx, os.path.join(d, "dmg")))
+    out["gen"] = [("argument vectors (hypothesis)", T.GENERATED, why1),
+                  ("damaged HDF5 structures x info, export, quartic (hypothesis)", T.DAMAGED,
+                   why2)]
+    return out
+
+
+def _full(fn, files, tmp, *args):
+    d = O._small_tmpfs(tmp / "full") if _can_mount() else None
+    if d is None:
+        return None, "cannot mount a tmpfs"
+    try:
+        if args:
+            return _call(fn, files, d, *args)
+        return _call(fn, files, d)
+    finally:
+        subprocess.run(["umount", d], capture_output=True)
+
+
+def _can_mount():
+    return os.geteuid() == 0
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--flips", type=int, default=300)
@@ -114,6 +241,7 @@ def main():
                          text=True, timeout=300)
     mpi_ok = mpi.returncode != 0 and "[rank 1] ellipslepc:" in mpi.stderr
     fz = fuzz(fx.good, a.flips, d)
+    i16 = issue16(fx, os.path.join(d, "i16"))
     lost = sum(1 for rs in sig.values() for r in rs if r[2] not in ("old", "new"))
     LOSS = ("lost", "corrupt", "differs", "unreadable", "not complete", "redone")
     f_lines, f_injected, f_problems, f_lost = [], 0, [], 0
@@ -160,7 +288,41 @@ def main():
               + ".", "", f"Totals: {tot[0]} bad inputs tried, {n_sig + f_injected} faults injected "
               f"({n_sig} during writes, {f_injected} kill and resume), "
               f"{len(bad) + len(f_problems)} problems.", "",
-              "Results lost: 0." if lost == 0 else f"Results lost: {lost}.", "",
+              "Results lost: 0." if lost == 0 else f"Results lost: {lost}.", ""]
+    # issue 16, by class
+    lines += ["Issue 16 (second round), by class (tests/test_robustness.py, tests/test_outputs.py):",
+              "", "| class | guarantee | inputs / faults tried | handled | problems |",
+              "|---|---|---|---|---|"]
+    t16 = h16 = faults16 = 0
+    p16 = []
+    for k in (1, 2, 3, 4, 5, 6):
+        desc, rows16 = i16[k]
+        tried = sum(1 for r in rows16 if r[1] is not None)
+        handled = sum(1 for r in rows16 if r[1])
+        if k in (3, 6):          # concurrent runs and kills, full disks: faults, not inputs
+            faults16 += tried
+        else:
+            t16 += tried
+            h16 += handled
+        p16 += [f"class {k}: {r[0]}: {r[2]}" for r in rows16 if r[1] is False]
+        lines.append(f"| {k} | {desc} | {tried} | {handled} | {tried - handled} |")
+    for name, runs, why in i16["gen"]:
+        nbad = sum(1 for r in runs if r[2])
+        t16 += len(runs)
+        h16 += len(runs) - nbad
+        if why:
+            p16.append(f"{name}: {why}")
+        status = collections.Counter(r[1].rc for r in runs)
+        lines.append(f"| gen | {name}: exit statuses " + ", ".join(
+            f"{k_}: {v}" for k_, v in sorted(status.items(), key=lambda kv: str(kv[0])))
+            + f" | {len(runs)} | {len(runs) - nbad} | {nbad} |")
+    lines.append(f"| **all** | | **{t16} inputs, {faults16} faults** | | **{len(p16)}** |")
+    if p16:
+        lines += ["", "Problems: " + "; ".join(p16)]
+    lines += ["", f"Totals with issue 16: {tot[0] + t16} inputs tried, {tot[1] + h16} handled; "
+              f"{n_sig + f_injected + faults16} faults injected ({n_sig + f_injected} above, "
+              f"{faults16} of classes 3 and 6: concurrent runs, kills and full disks); "
+              f"results lost: {lost}.", "",
               "<!-- /counts -->"]
     text = "\n".join(lines)
     print(text)
