@@ -106,3 +106,39 @@ def test_choices_are_the_named_constants():
     assert {("pack", "contact"), ("relax", "contact"), ("modes", "solver"),
             ("pack", "minimizer"), ("relax", "minimizer")} <= seen
     assert "lbfgs" in MINIMIZERS and "lbfgs" not in PROTOCOL_MINIMIZERS
+
+
+def test_every_command_that_writes_has_force():
+    """Issue 16: every command with an output (--out, --report, --figures) has --force, and
+    --force is documented nowhere without an output to apply to."""
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    for name, p in sub.choices.items():
+        dests = {a.dest for a in p._actions}
+        if dests & {"out", "report", "figures"}:
+            assert "force" in dests, name
+        else:
+            assert "force" not in dests, name
+    assert {"study", "figures"} <= {n for n, p in sub.choices.items()
+                                    if "force" in {a.dest for a in p._actions}}
+
+
+def test_check_output_refuses_special_files_and_inputs(tmp_path):
+    from ellipslepc.cli.args import UsageError, check_output, check_outputs
+    f = tmp_path / "f.h5"
+    f.write_bytes(b"x")
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    link = tmp_path / "link"
+    os.symlink(f, link)
+    check_output(str(tmp_path / "new.h5"), False)
+    check_output(str(f), True)
+    for path, force, inputs, needle in [
+            (f, False, (), "exists"), (fifo, True, (), "FIFO"), (link, True, (), "symbolic"),
+            (tmp_path, True, (), "directory"), (f, True, (str(f),), "input"),
+            (link, True, (str(f),), "input"), (tmp_path / "no" / "x.h5", True, (), "exist"),
+            ("", True, (), "empty")]:
+        with pytest.raises(UsageError, match=needle):
+            check_output(str(path), force, inputs=inputs)
+    with pytest.raises(UsageError, match="also the output"):
+        check_outputs([("--out", str(tmp_path / "a")), ("--report", str(tmp_path / "a"))], True)
+    assert fifo.exists() and link.is_symlink() and f.read_bytes() == b"x"
