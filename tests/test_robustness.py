@@ -490,7 +490,8 @@ def bad_input_cases(fx) -> List[Case]:
     for cmd, mk in outs.items():
         bad_outs = [("--out directory missing", os.path.join(nodir, "x.h5"), 2, "does not exist"),
                     ("--out parent is a file", os.path.join(fx.good, "x.h5"), 2, None),
-                    ("--out exists, no --force", fx.modes if cmd != "matrix" else o("exists.h5"),
+                    ("--out exists, no --force", {"matrix": o("exists.h5"),
+                                                  "quartic": fx.modes_other}.get(cmd, fx.modes),
                      2, "exists"),
                     ("--out is a directory", o("adir.h5"), 2, None)]
         if ro:
@@ -1354,3 +1355,863 @@ def test_numba_cache_and_threads_change_nothing(fx, tmp_path):
     wa = spectra.read_modes(outs[0][1])["/random"]["eigenvalues"]
     wb = spectra.read_modes(outs[1][1])["/random"]["eigenvalues"]
     assert np.allclose(wa, wb, rtol=0, atol=1e-10 * np.abs(wa).max())
+
+
+# ------------------------------------------------------------------------------ issue 16: resume state and locks
+#
+# Class 2: a resume happens only when OUT.parts holds the manifest of an interrupted run of the
+# same command with the same parameters; anything else there is refused in one line that says
+# what to remove, and nothing (OUT, OUT.parts) is touched.  Class 3: one run per OUT at a time
+# (an flock on OUT.lock, released by the kernel when the process dies).
+
+PACK16 = ["pack", "--n", "16", "--quiet"]
+
+
+def _tree(d):
+    """{relative path: bytes or 'dir'} of everything under d (what a refused run must keep)."""
+    out = {}
+    for root, dirs, files in os.walk(d):
+        for x in dirs:
+            out[os.path.relpath(os.path.join(root, x), d)] = "dir"
+        for x in files:
+            p = os.path.join(root, x)
+            out[os.path.relpath(p, d)] = "fifo" if not os.path.isfile(p) else open(p, "rb").read()
+    return out
+
+
+def _refused(r, rc=2, *needles):
+    lines = [ln for ln in r.err.strip().splitlines() if ln.strip()]
+    assert r.rc == rc and len(lines) == 1, (r.rc, r.err)
+    assert "Traceback" not in r.err and "internal error" not in r.err, r.err
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    return lines[0]
+
+
+def _parts_maker(manifest=None, **named):
+    """A maker(OUT) of OUT.parts holding ``manifest`` (bytes) and files {name: bytes, "FIFO"
+    or "DIR"} (``__`` in a name stands for ``.``)."""
+    def make(out):
+        os.makedirs(out + ".parts", exist_ok=True)
+        if manifest is not None:
+            named["params__json"] = manifest
+        for name, data in named.items():
+            path = os.path.join(out + ".parts", name.replace("__", "."))
+            if data == "FIFO":
+                os.mkfifo(path)
+            elif data == "DIR":
+                os.mkdir(path)
+            else:
+                with open(path, "wb") as fh:
+                    fh.write(data)
+    return make
+
+
+def parts_cases(fx, manifest):
+    """(name, maker(OUT), needle): OUT.parts that is no resumable run of `pack --n 16`
+    (``manifest``: the one that run writes)."""
+    shard = open(fx.good, "rb").read()
+    m = _parts_maker
+    return [
+        ("shards, no manifest (a merge killed half-way, before)", m(seed1__h5=shard),
+         "no manifest"),
+        ("a checkpoint, no manifest", m(seed1__onset__ckpt=b"x"), "no manifest"),
+        ("a stray file, no manifest", m(notes__txt=b"mine"), "no manifest"),
+        ("manifest is not JSON", m(b"{not json"), "manifest"),
+        ("manifest is a list", m(b"[1, 2]"), "manifest"),
+        ("manifest is a FIFO", m("FIFO"), "regular"),
+        ("manifest is a directory", m("DIR"), "regular"),
+        ("manifest of another command", m(b'{"command": "study", "config_digest": "x"}'),
+         "study"),
+        ("manifest with other parameters", m(b'{"command": "pack", "n": 99}'),
+         "other parameters"),
+        ("matching manifest + a stray file", m(manifest, notes__txt=b"mine"), "notes.txt"),
+        ("matching manifest + a FIFO shard", m(manifest, seed1__h5="FIFO"), "seed1.h5"),
+        ("matching manifest + a directory shard", m(manifest, seed1__h5="DIR"), "seed1.h5"),
+        ("OUT.parts is a file", lambda out: open(out + ".parts", "wb").write(b"x"),
+         "not a directory"),
+    ]
+
+
+@pytest.fixture(scope="module")
+def pack_manifest(tmp_path_factory):
+    return pack_manifest_bytes(str(tmp_path_factory.mktemp("manifest")))
+
+
+def pack_manifest_bytes(d):
+    """The manifest `pack --n 16` writes (from a run killed once it wrote it)."""
+    out = os.path.join(d, "p.h5")
+    p = _start(PACK16 + ["--out", out])
+    _kill_when(p, lambda: os.path.exists(os.path.join(out + ".parts", "params.json")),
+               signal.SIGKILL)
+    with open(os.path.join(out + ".parts", "params.json"), "rb") as fh:
+        return fh.read()
+
+
+def run_parts_cases(fx, d, manifest):
+    """[(name, ok, why)] of every OUT.parts that is no resumable run: refused in one line
+    that says what to remove, with OUT and OUT.parts untouched."""
+    rows = []
+    for k, (name, make, needle) in enumerate(parts_cases(fx, manifest)):
+        c = os.path.join(d, f"c{k}")
+        os.makedirs(c)
+        out = os.path.join(c, "p.h5")
+        shutil.copy(fx.good, out)                       # an OUT that must survive
+        make(out)
+        before = _tree(c)
+        r = run_subprocess(PACK16 + ["--out", out, "--force"], timeout=60)
+        try:
+            line = _refused(r, 2, needle)
+            why = ("message does not say what to remove" if "remove" not in line else
+                   "OUT or OUT.parts changed" if _tree(c) != before else "")
+        except AssertionError as e:
+            why = " ".join(str(e).split())[:300]
+        rows.append((name, not why, why))
+    return rows
+
+
+def test_pack_resumes_only_its_own_manifest(fx, tmp_path, pack_manifest):
+    """`pack` treated any OUT.parts/ without its manifest as a resume and overwrote OUT."""
+    rows = run_parts_cases(fx, str(tmp_path), pack_manifest)
+    bad = [(n, why) for n, ok, why in rows if not ok]
+    assert not bad, bad
+
+
+def test_pack_empty_parts_starts_afresh_and_a_finished_merge_is_completed(fx, tmp_path,
+                                                                          pack_manifest):
+    """An empty OUT.parts (killed before the manifest) starts afresh; OUT.parts whose every
+    seed is done next to the OUT its merge wrote (killed before the removal) is completed by
+    a rerun without --force; a renamed parts directory of a killed removal is cleaned up."""
+    out = str(tmp_path / "p.h5")
+    os.makedirs(out + ".parts")
+    r = run_subprocess(PACK16 + ["--out", out], timeout=120)
+    assert r.rc == 0, r.err
+    assert not os.path.exists(out + ".parts")
+    from ellipslepc.io import read_packings
+    ref = read_packings(out)
+    # the state a kill between the merge and the removal leaves: OUT and the whole OUT.parts
+    q = str(tmp_path / "q.h5")
+    _parts_maker(pack_manifest, seed1__h5=open(out, "rb").read())(q)
+    shutil.copy(out, q)
+    os.makedirs(q + ".parts.tmp-999999999")            # a killed removal's renamed directory
+    r = run_subprocess(PACK16 + ["--out", q], timeout=120)
+    assert r.rc == 0, r.err
+    assert "resuming" in r.err
+    assert sorted(os.listdir(str(tmp_path))) == ["p.h5", "q.h5"], os.listdir(str(tmp_path))
+    got = read_packings(q)
+    assert list(got) == list(ref)
+    # but a resume whose seeds are not all done does not replace an OUT it did not write
+    p = _start(PACK16 + ["--out", q, "--seeds", "1-3", "--force"])
+    _kill_when(p, lambda: os.path.exists(q + ".parts/params.json"), signal.SIGKILL)
+    before = open(q, "rb").read()
+    r = run_subprocess(PACK16 + ["--out", q, "--seeds", "1-3"], timeout=60)
+    _refused(r, 2, "exists", "--force")
+    assert open(q, "rb").read() == before
+
+
+def test_study_parts_refused_unless_its_own(tmp_path):
+    cfg = str(tmp_path / "s.toml")
+    with open(cfg, "w") as fh:
+        fh.write(FAULT_STUDY)
+    out = str(tmp_path / "r.h5")
+    for name, content, needle in [
+        ("no manifest", {"task00000.h5": b"x"}, "no manifest"),
+        ("another configuration", {"params.json": b'{"command": "study", "config_digest": "0"}'},
+         "another configuration"),
+        ("a pack run", {"params.json": b'{"command": "pack", "n": 16}'}, "pack"),
+    ]:
+        os.makedirs(out + ".parts")
+        for x, data in content.items():
+            with open(os.path.join(out + ".parts", x), "wb") as fh:
+                fh.write(data)
+        before = _tree(str(tmp_path))
+        r = run_subprocess(["study", cfg, "--out", out, "--quiet", "--no-figures"], timeout=60)
+        line = _refused(r, 2, needle)
+        assert "remove" in line, line
+        assert _tree(str(tmp_path)) == before, name
+        shutil.rmtree(out + ".parts")
+    # --partial only reads: on a study never started it makes nothing
+    r = run_subprocess(["study", cfg, "--out", out, "--quiet", "--partial", "--no-figures"],
+                       timeout=60)
+    assert r.rc == 0, r.err
+    assert sorted(os.listdir(str(tmp_path))) == ["s.toml"]
+
+
+def test_two_runs_on_one_out_the_second_refuses_at_once(tmp_path):
+    """No lock: the second run silently "resumed", redid the work and then failed."""
+    out = str(tmp_path / "p.h5")
+    args = PACK16 + ["--seeds", "1-3", "--dphi", "1e-4", "--out", out]
+    first = _start(args)
+    assert _wait_for(lambda: os.path.exists(out + ".parts/params.json"), 60)
+    t0 = time.time()
+    r = run_subprocess(args, timeout=60)
+    _refused(r, 1, "in use", str(first.pid))
+    assert time.time() - t0 < 20
+    so, se = first.communicate(timeout=300)
+    assert first.returncode == 0, se
+    assert "done already" not in se
+    assert sorted(os.listdir(str(tmp_path))) == ["p.h5"]         # the lock file is gone
+    # and every other writing command takes the same lock
+    os.remove(out)
+    with open(out + ".lock", "wb") as fh:      # a dead run's lock file (kill -9): reused
+        fh.write(b"ellipslepc run lock\npid 999999999\n")
+    r = run_subprocess(["random", "--n", "16", "--out", out], timeout=60)
+    assert r.rc == 0, r.err
+    assert sorted(os.listdir(str(tmp_path))) == ["p.h5"]
+
+
+def test_a_held_lock_blocks_every_writer(fx, tmp_path):
+    import fcntl
+    out = str(tmp_path / "o.h5")
+    with open(out + ".lock", "wb") as fh:
+        fh.write(b"ellipslepc run lock\npid 12345\n")
+        fh.flush()
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        for args in (["random", "--n", "16", "--out", out],
+                     ["relax", fx.good, "--out", out],
+                     ["modes", fx.good, "--out", out, "--quiet"],
+                     ["quartic", fx.good, "--modes-file", fx.modes, "--out", out, "--quiet"],
+                     PACK16 + ["--out", out]):
+            r = run_subprocess(args, timeout=60)
+            _refused(r, 1, "in use", "12345")
+            assert sorted(os.listdir(str(tmp_path))) == ["o.h5.lock"], args
+    # a file of that name that is not our lock is never taken over (nor removed)
+    os.remove(out + ".lock")
+    with open(out + ".lock", "w") as fh:
+        fh.write("my notes\n")
+    r = run_subprocess(["random", "--n", "16", "--out", out], timeout=60)
+    _refused(r, 2, "not a lock file")
+    assert open(out + ".lock").read() == "my notes\n"
+
+
+def test_lock_is_released_by_kill_9_and_the_rerun_resumes(tmp_path):
+    out = str(tmp_path / "p.h5")
+    args = PACK16 + ["--seeds", "1-3", "--out", out]
+    p = _start(args)
+    rc, se, sent = _kill_when(p, lambda: len(_done_shards(out + ".parts", "seed")) >= 1,
+                              signal.SIGKILL)
+    assert sent and os.path.exists(out + ".lock")
+    r = run_subprocess(args, timeout=300)
+    assert r.rc == 0, r.err
+    assert "resuming" in r.err
+    assert sorted(os.listdir(str(tmp_path))) == ["p.h5"]
+
+
+def test_study_slices_share_out_each_locks_its_own(tmp_path):
+    """`--slice K/M` runs of one study run side by side; the same slice twice, or a merging
+    run while a slice runs, refuses at once."""
+    cfg = str(tmp_path / "s.toml")
+    with open(cfg, "w") as fh:
+        fh.write(FAULT_STUDY)
+    out = str(tmp_path / "r.h5")
+    base = ["study", cfg, "--out", out, "--no-figures"]
+    a = _start(base + ["--slice", "0/2"])
+    assert _wait_for(lambda: os.path.exists(out + ".parts/slice0of2.lock"), 60)
+    b = _start(base + ["--slice", "1/2"])
+    r = run_subprocess(base + ["--slice", "0/2"], timeout=60)
+    _refused(r, 1, "in use", "slice 0/2")
+    r = run_subprocess(base, timeout=60)
+    _refused(r, 1, "in use")
+    for p in (a, b):
+        so, se = p.communicate(timeout=300)
+        assert p.returncode == 0, se
+    r = run_subprocess(base + ["--quiet"], timeout=300)          # the merge
+    assert r.rc == 0, r.err
+    assert sorted(os.listdir(str(tmp_path))) == ["r.h5", "s.toml"]
+
+
+# ------------------------------------------------------------------------------ issue 16: sizes, special files, bad values
+#
+# Class 4: every size a user controls is bounded by the memory models before anything is
+# allocated; walks over a file's objects visit each once; input that is not a regular file is
+# refused.  Class 5: bad values are never an "internal error": a UTF-8 byte-order mark is read,
+# integers beyond 64 bits, nev beyond the degrees of freedom and bad PETSc options are refused
+# up front, each in one line.
+
+def _quick(args, rc, needle=None, timeout=60, cwd=None, env_extra=None):
+    """Run the CLI in a subprocess: refused promptly, one line, nothing left in cwd."""
+    e = env()
+    e.update(env_extra or {})
+    t0 = time.time()
+    p = subprocess.run([PY, "-m", "ellipslepc", *map(str, args)], capture_output=True,
+                       text=True, timeout=timeout, env=e, cwd=cwd)
+    r = Result(p.returncode, p.stdout, p.stderr, None, time.time() - t0)
+    line = _refused(r, rc, *([needle] if needle else []))
+    return r, line
+
+
+def _toml(d, text, name="s.toml"):
+    path = os.path.join(d, name)
+    with open(path, "w") as fh:
+        fh.write(text)
+    return path
+
+
+BASE_STUDY = ('name = "t"\n[study]\ndims = [2]\nN = [12]\nalpha = [1.5]\ndphi = [1e-4]\n'
+              'samples = 1\nquartic = false\n')
+
+
+@dataclass
+class Probe:
+    """One refused input of issue 16: the command line, the status, words the one line must
+    hold, extra environment, and what may stay in the directory afterwards (its inputs)."""
+    cls: int
+    name: str
+    args: List[str]
+    rc: int
+    needles: List[str] = field(default_factory=list)
+    env: Optional[dict] = None
+    keep: List[str] = field(default_factory=list)
+
+
+def _declared_huge(path, kind="packing"):
+    """A small file whose datasets declare 1e10 rows (chunked, never written)."""
+    with h5py.File(path, "w") as f:
+        if kind == "packing":
+            g = f.create_group("g")
+            g.attrs["format"] = "ellipslepc-packing"
+            for name, cols in (("position", 2), ("orientation", 2), ("semi_axes", 2)):
+                g.create_dataset(name, shape=(10 ** 10, cols), dtype="f8", chunks=(1024, cols))
+            g["box"] = np.ones(2)
+        else:
+            f.attrs["format"] = "ellipslepc-study"
+            f.attrs["format_version"] = 1
+            g = f.create_group("t/onset")
+            g.attrs["task"] = "t"
+            g.create_dataset("eigenvalues", shape=(10 ** 11,), dtype="f8", chunks=(4096,))
+    assert os.path.getsize(path) < 1 << 20
+
+
+def size_probes(fx, d):
+    """Class 4: sizes a user controls (`pack --seeds 0-100000000000` built the range: the OOM
+    killer ended it at 24 GB, SIGTERM ignored meanwhile; bins, delta grids, frames, study
+    samples and N likewise; datasets whose declared size was read before any check)."""
+    out = os.path.join(d, "o")
+    huge_n = _toml(d, BASE_STUDY.replace("N = [12]", "N = [10000000000]"), "n.toml")
+    many = _toml(d, BASE_STUDY.replace("samples = 1", "samples = 1000000000000"), "m.toml")
+    pk = os.path.join(d, "huge.h5")
+    _declared_huge(pk)
+    res = os.path.join(d, "huge_res.h5")
+    _declared_huge(res, "results")
+    keep = ["n.toml", "m.toml", "huge.h5", "huge_res.h5"]
+    oom = ["out of memory"]
+    P = lambda name, args, *needles: Probe(4, name, args, 1, oom + list(needles), keep=keep)  # noqa
+    return [
+        P("pack --seeds 0-1e11", ["pack", "--n", "16", "--seeds", "0-100000000000", "--out",
+                                  out + ".h5"], "seeds"),
+        P("pack --seeds 1,0-1e13", ["pack", "--n", "16", "--seeds", "1,0-9999999999999",
+                                    "--out", out + ".h5"], "seeds"),
+        P("random --n 1e10", ["random", "--n", "10000000000", "--out", out + ".h5"], "random"),
+        P("modes --bins 1e12", ["modes", fx.good, "--out", out + ".h5", "--dos", "--bins",
+                                "1000000000000"], "bins"),
+        P("quartic --deltas with 1e10 points", ["quartic", fx.good, "--modes-file", fx.modes,
+                                                "--out", out + ".h5", "--deltas",
+                                                "1e-9:1e-1:10000000000"], "deltas"),
+        P("export --frames 1e9", ["export", fx.good, "--out", out + ".xyz", "--animate", "1",
+                                  "--frames", "1000000000"], "frame"),
+        P("study N = [1e10] (was built before any check)",
+          ["study", huge_n, "--out", out + ".h5", "--no-figures"], "N = 1"),
+        P("study samples = 1e12", ["study", many, "--out", out + ".h5", "--no-figures"],
+          "results"),
+        P("study --partial, samples = 1e12", ["study", many, "--out", out + ".h5",
+                                              "--partial"], "results"),
+        Probe(4, "quartic --modes 0-1e11", ["quartic", fx.good, "--modes-file", fx.modes,
+                                            "--out", out + ".h5", "--modes", "0-100000000000"],
+              2, ["--modes"], keep=keep),
+    ] + [P(f"{args[0]} of a file declaring 1e10 rows", args, "declared") for args in (
+        ["info", pk], ["relax", pk, "--out", out + ".h5"], ["modes", pk, "--out", out + ".h5"],
+        ["matrix", pk, "--out", out + ".npz"], ["export", pk, "--out", out + ".xyz"],
+        ["figures", res, "--out", out], ["export", res, "--out", out + ".xyz"])]
+
+
+def special_input_probes(fx, d):
+    """Class 4: input that is not a regular file (a FIFO as input hung every reader)."""
+    fifo = os.path.join(d, "in.h5")
+    if not os.path.exists(fifo):
+        os.mkfifo(fifo)
+    o = os.path.join(d, "o")
+    return [Probe(4, f"{' '.join(a[:1])} with a FIFO as {what}", a, 2, ["FIFO"], keep=["in.h5"])
+            for what, a in (
+                ("input", ["info", fifo]), ("input", ["relax", fifo, "--out", o + ".h5"]),
+                ("input", ["modes", fifo, "--out", o + ".h5"]),
+                ("input", ["matrix", fifo, "--out", o + ".npz"]),
+                ("packing file", ["quartic", fifo, "--modes-file", fx.modes, "--out", o + ".h5"]),
+                ("modes file", ["quartic", fx.good, "--modes-file", fifo, "--out", o + ".h5"]),
+                ("input", ["export", fifo, "--out", o + ".xyz"]),
+                ("results file", ["figures", fifo, "--out", o]),
+                ("study file", ["study", fifo, "--out", o + ".h5"]))]
+
+
+def bad_value_probes(fx, d):
+    """Class 5: seeds beyond 64 bits (refused after the work, leaving OUT.parts), nev against
+    the degrees of freedom, PETSc options (13 lines for -options_file /missing), MPI's session
+    directory (51 lines for a read-only TMPDIR)."""
+    o = os.path.join(d, "o")
+    big = str(2 ** 64)
+    seed_study = _toml(d, BASE_STUDY.replace("samples = 1", f"samples = 3\nseed0 = {2 ** 63 - 2}"),
+                       "seed.toml")
+    keep = ["seed.toml"]
+    slepc = ["modes", fx.good, "--out", o + ".h5", "--solver", "slepc", "--nev", "3"]
+    P = lambda name, args, needle, env=None: Probe(5, name, args, 2, [needle], env, keep)  # noqa
+    return [
+        P("pack --seed 2**64", ["pack", "--n", "16", "--seed", big, "--out", o + ".h5"], "2**63"),
+        P("pack --seeds 1,2**64", ["pack", "--n", "16", "--seeds", f"1,{big}", "--out",
+                                   o + ".h5"], "2**63"),
+        P("pack --seeds across 2**63", ["pack", "--n", "16", "--seeds",
+                                        f"{2 ** 63 - 2}-{2 ** 63 + 5}", "--out", o + ".h5"],
+          "2**63"),
+        P("study seed0 + samples beyond 2**63", ["study", seed_study, "--out", o + ".h5",
+                                                 "--no-figures"], "64 bits"),
+        P("modes --solver slepc, default nev > DOFs", ["modes", fx.good, "--out", o + ".h5",
+                                                       "--solver", "slepc"], "--nev"),
+        P("-options_file /nonexistent", slepc + ["-options_file", "/nonexistent/options"],
+          "options file"),
+        P("-eps_nev abc", slepc + ["-eps_nev", "abc"], "abc"),
+        P("-st_type bogus", slepc + ["-st_type", "bogus"], "bogus"),
+        P("-ksp_type bogus (matrix)", ["matrix", fx.good, "--out", o + ".petsc", "-ksp_type",
+                                       "bogus"], "bogus"),
+        P("-tao_type bogus", slepc + ["-tao_type", "bogus"], "bogus"),
+        P("TMPDIR not writable (modes)", slepc, "TMPDIR", {"TMPDIR": "/proc/sys"}),
+        P("TMPDIR missing (pack)", ["pack", "--n", "16", "--out", o + ".h5"], "TMPDIR",
+          {"TMPDIR": os.path.join(d, "none")}),
+    ]
+
+
+def run_probes(probes, d, timeout=60):
+    """[(probe, ok, why)]: each refused promptly in one line, nothing left but its inputs."""
+    rows = []
+    for pr in probes:
+        try:
+            r, line = _quick(pr.args, pr.rc, None, timeout=timeout, env_extra=pr.env)
+            missing = [n for n in pr.needles if n not in line]
+            left = sorted(set(os.listdir(d)) - set(pr.keep))
+            why = (f"message does not name {missing}: {line}" if missing else
+                   f"took {r.seconds:.0f} s" if r.seconds > 30 else
+                   f"left {left}" if left else "")
+        except AssertionError as e:
+            why = " ".join(str(e).split())[:300]
+        except subprocess.TimeoutExpired:
+            why = f"still running after {timeout} s"
+        rows.append((pr, not why, why))
+        for x in set(os.listdir(d)) - set(pr.keep):      # keep the next probe's listing clean
+            p = os.path.join(d, x)
+            shutil.rmtree(p, ignore_errors=True) if os.path.isdir(p) else os.remove(p)
+    return rows
+
+
+def test_every_user_size_is_bounded_before_allocating(fx, tmp_path):
+    rows = run_probes(size_probes(fx, str(tmp_path)), str(tmp_path))
+    bad = [(pr.name, why) for pr, ok, why in rows if not ok]
+    assert not bad, bad
+
+
+def test_input_that_is_not_a_regular_file_is_refused(fx, tmp_path):
+    rows = run_probes(special_input_probes(fx, str(tmp_path)), str(tmp_path), timeout=30)
+    bad = [(pr.name, why) for pr, ok, why in rows if not ok]
+    assert not bad, bad
+
+
+def test_bad_values_are_refused_up_front_in_one_line(fx, tmp_path):
+    rows = run_probes(bad_value_probes(fx, str(tmp_path)), str(tmp_path))
+    bad = [(pr.name, why) for pr, ok, why in rows if not ok]
+    assert not bad, bad
+
+
+def _linked(path, packing=True):
+    """A file whose groups link to each other (hard links: a cycle), plus a soft link to the
+    root, an external link to a FIFO and, when ``packing``, one real packing group."""
+    from ellipslepc.io import write_packings
+    if packing:
+        write_packings(path, {"/data/g": _good_arrays(2)}, overwrite=True)
+    with h5py.File(path, "a") as f:
+        a = f.require_group("a")
+        b = a.create_group("b")
+        b["up"] = a                 # a -> b -> a ...
+        a["self"] = a
+        b["root"] = f["/"]
+        f["soft"] = h5py.SoftLink("/a")
+        fifo = path + ".fifo"
+        if not os.path.exists(fifo):
+            os.mkfifo(fifo)
+        f["ext"] = h5py.ExternalLink(fifo, "/")
+
+
+def test_a_walk_visits_each_object_once(tmp_path):
+    """A file whose groups link to each other was walked forever."""
+    p = str(tmp_path / "loop.h5")
+    _linked(p)
+    r = run_subprocess(["info", p], timeout=60)
+    assert r.rc == 0, r.err
+    assert r.out.count("/data/g") == 1
+    from ellipslepc.io import list_packings
+    assert list_packings(p) == ["/data/g"]
+    q = str(tmp_path / "loop_only.h5")
+    _linked(q, packing=False)
+    _quick(["info", q], 2, "no packings", timeout=60)
+    _quick(["figures", q, "--out", str(tmp_path / "f")], 2, None, timeout=60)
+
+
+def test_a_study_file_with_a_byte_order_mark_is_read(tmp_path):
+    cfg = str(tmp_path / "bom.toml")
+    with open(cfg, "wb") as fh:
+        fh.write(b"\xef\xbb\xbf" + FAULT_STUDY.encode())
+    plain = str(tmp_path / "plain.toml")
+    with open(plain, "w") as fh:
+        fh.write(FAULT_STUDY)
+    r = run_subprocess(["study", cfg, "--out", str(tmp_path / "r.h5"), "--partial",
+                        "--no-figures", "--quiet"], timeout=60)
+    assert r.rc == 0, r.err
+    from ellipslepc.cli.study import read_config
+    (a, ta, _), (b, tb, _) = read_config(cfg), read_config(plain)
+    from ellipslepc.studies import config_digest
+    assert config_digest(a) == config_digest(b) and ta == tb
+
+
+# ------------------------------------------------------------------------------ issue 16: generators
+#
+# Property-based (hypothesis): argument vectors for every command, with values drawn from
+# numbers that do and do not fit, non-numbers and outputs of every kind (new, existing with and
+# without --force, FIFO, directory, symbolic link, an input, a missing or file parent); and
+# damaged HDF5 structures (groups that link to each other, soft and external links, datasets of
+# any shape, dtype and declared size, attributes that lie).  The property is the contract: exit
+# status 0, 1 or 2; otherwise one line, no traceback, no "internal error"; no temporaries or
+# locks left; no FIFO, directory or link replaced; no input changed; no existing file replaced
+# without --force.  Runs in-process under ELLIPSLEPC_MEMORY_LIMIT=256M (any size that is
+# accepted then runs briefly) with a timeout per example.
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+GEN_EXAMPLES = int(os.environ.get("ELLIPSLEPC_GEN_EXAMPLES", "40"))
+GEN_LIMIT = "256M"
+
+NUMBERS = st.one_of(
+    st.sampled_from(["0", "1", "2", "3", "-1", "16", "0.5", "1.5", "1e-4", "1e-12", "nan", "inf",
+                     "-inf", "1e308", "-0", "", "abc", "1,2", "1-3", "3-1", "0-99999999999",
+                     "1e-9:1e-1:3", "1e-9:1e-1:9999999999", str(2 ** 63), str(2 ** 64),
+                     str(10 ** 30), "0x10", " 5", "1_0", "low", "all", "M", "pw", "gb", "auto",
+                     "fire", "dense", "slepc", "m", "both", "fixed", "bs", "/g", "/nope"]),
+    st.integers(min_value=-10 ** 20, max_value=10 ** 20).map(str),
+    st.floats(allow_nan=True, allow_infinity=True, width=64).map(repr),
+    st.text(alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"),
+            max_size=6),
+)
+
+#: per command: (its options that take a value, its fixed arguments(fx, d) -> (args, inputs),
+#: the output's suffix; None: no output)
+GEN_COMMANDS = {
+    "random": (["--dim", "--n", "--alpha", "--phi", "--ratio", "--large-fraction", "--seed"],
+               lambda fx, d: ([], []), ".h5"),
+    "info": (["--contact"], lambda fx, d: ([d["good"]], [d["good"]]), None),
+    "relax": (["--minimizer", "--ftol", "--contact", "--checkpoint-every"],
+              lambda fx, d: ([d["good"], "--quiet"], [d["good"]]), ".h5"),
+    "matrix": (["--which", "--group", "--contact"],
+               lambda fx, d: ([d["good"]], [d["good"]]), ".npz"),
+    "modes": (["--solver", "--nev", "--bins", "--quantities", "--group", "--contact"],
+              lambda fx, d: ([d["good"], "--quiet", "--dos"], [d["good"]]), ".h5"),
+    "quartic": (["--modes", "--deltas", "--delta-unit", "--network", "--group"],
+                lambda fx, d: ([d["good"], "--modes-file", d["modes"], "--quiet"],
+                               [d["good"], d["modes"]]), ".h5"),
+    "export": (["--group", "--modes", "--animate", "--frames", "--amplitude"],
+               lambda fx, d: ([d["good"]], [d["good"]]), ".xyz"),
+    "pack": (["--dim", "--alpha", "--dphi", "--seed", "--seeds", "--contact", "--vtol", "--ratio",
+              "--large-fraction"],
+             lambda fx, d: (["--n", "16", "--quiet", "--minimizer", "auto"], []), ".h5"),
+}
+OUTPUT_KINDS = ["new", "existing", "existing+force", "fifo+force", "dir+force",
+                "symlink+force", "input+force", "missing-dir", "parent-is-file"]
+
+
+#: values a careful user gives (so that generated runs get past the parser and reach the
+#: checks and the work); any other value comes from NUMBERS
+VALID = {"--dim": ["2", "3"], "--n": ["16", "24", "2", "3"], "--alpha": ["1", "1.5", "2", "10"],
+         "--phi": ["0.3", "0.8", "1.5"], "--ratio": ["1", "1.4", "3"],
+         "--large-fraction": ["0", "0.3", "1"], "--seed": ["0", "1", str(2 ** 63 - 1)],
+         "--contact": ["pw", "gb"], "--minimizer": ["auto", "fire"], "--ftol": ["1e-6", "1e-30"],
+         "--checkpoint-every": ["0.001", "300"], "--which": ["M", "H", "S"],
+         "--group": ["/g", "/nope"], "--solver": ["dense", "slepc", "auto"],
+         "--nev": ["1", "3", "46", "47", "100"], "--bins": ["3", "50", "100000"],
+         "--quantities": ["all", "m"], "--modes": ["low", "all", "3", "3,5", "0-5", "0", "1"],
+         "--deltas": ["1e-4", "1e-6:1e-2:3", "1e300"], "--delta-unit": ["bs", "abs"],
+         "--network": ["fixed", "both"], "--animate": ["1", "3", "1000"],
+         "--frames": ["1", "3", "100000"], "--amplitude": ["0.1", "1e6"],
+         "--dphi": ["1e-4", "1e-6"], "--seeds": ["1-2", "1,3", str(2 ** 63 - 2) + "-" +
+                                                 str(2 ** 63 - 1)],
+         "--vtol": ["1e-16", "1e-3"]}
+
+
+def option_values(o):
+    valid = st.sampled_from(VALID.get(o, ["1"]))
+    return st.one_of(valid, valid, valid, NUMBERS)
+
+
+@st.composite
+def argument_vectors(draw):
+    cmd = draw(st.sampled_from(sorted(GEN_COMMANDS)))
+    opts, _, suffix = GEN_COMMANDS[cmd]
+    chosen = draw(st.lists(st.sampled_from(opts), max_size=3, unique=True))
+    values = [(o, draw(option_values(o))) for o in chosen]
+    kind = draw(st.sampled_from(OUTPUT_KINDS)) if suffix else None
+    extra = draw(st.sampled_from([[], [], [], [], [], ["--bogus"], ["--force"]]))
+    return cmd, values, kind, extra
+
+
+def _gen_case(fx, d, cmd, values, kind, extra):
+    """(args, inputs, output, what the output was before)."""
+    good = os.path.join(d, "good.h5")
+    shutil.copy(fx.good, good)
+    modes = os.path.join(d, "modes.h5")
+    shutil.copy(fx.modes, modes)
+    opts, fixed, suffix = GEN_COMMANDS[cmd]
+    args, inputs = fixed(fx, dict(good=good, modes=modes))
+    out = None
+    if suffix:
+        out = os.path.join(d, "out" + suffix)
+        base = kind.split("+")[0]
+        if base == "existing":
+            with open(out, "wb") as fh:
+                fh.write(b"existing")
+        elif base == "fifo":
+            os.mkfifo(out)
+        elif base == "dir":
+            os.mkdir(out)
+        elif base == "symlink":
+            os.symlink(good, out)
+        elif base == "input":
+            out = inputs[0] if inputs else out
+        elif base == "missing-dir":
+            out = os.path.join(d, "no", "such", "out" + suffix)
+        elif base == "parent-is-file":
+            out = os.path.join(good, "out" + suffix)
+        args = args + ["--out", out] + (["--force"] if kind.endswith("+force") else [])
+    for o, v in values:
+        args.append(f"{o}={v}")
+    return [cmd] + args + list(extra), inputs, out
+
+
+def _snapshot(d):
+    snap = {}
+    for root, dirs, files in os.walk(d):
+        for x in dirs + files:
+            p = os.path.join(root, x)
+            st_ = os.lstat(p)
+            if os.path.islink(p):
+                snap[p] = ("link", os.readlink(p))
+            elif os.path.isdir(p):
+                snap[p] = ("dir",)
+            elif not os.path.isfile(p):
+                snap[p] = ("special", st_.st_mode)
+            else:
+                with open(p, "rb") as fh:
+                    snap[p] = ("file", fh.read())
+    return snap
+
+
+def _inproc(args, timeout=60):
+    from ellipslepc.cli import main
+    so, se = io.StringIO(), io.StringIO()
+
+    def alarm(*_):
+        raise _Timeout()
+    old = signal.signal(signal.SIGALRM, alarm)
+    signal.setitimer(signal.ITIMER_REAL, timeout)
+    rc, exc = None, None
+    try:
+        with contextlib.redirect_stdout(so), contextlib.redirect_stderr(se):
+            rc = main(list(args))
+    except _Timeout:
+        exc = f"still running after {timeout} s"
+    except SystemExit as e:
+        rc = e.code if isinstance(e.code, int) else 1
+    except BaseException as e:  # noqa: BLE001
+        exc = f"{type(e).__name__}: {e}"
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    return Result(rc, so.getvalue(), se.getvalue(), exc)
+
+
+def judge_generated(args, inputs, out, before, after, r):
+    """Problems with one generated run (an empty list: the contract holds)."""
+    bad = []
+    if r.exc:
+        return [f"exception escaped: {r.exc}"]
+    if r.rc not in (0, 1, 2):
+        bad.append(f"exit status {r.rc}")
+    lines = [ln for ln in r.err.strip().splitlines() if ln.strip()]
+    if r.rc != 0 and len(lines) != 1:
+        bad.append(f"{len(lines)} lines on stderr")
+    if "Traceback" in r.err or "internal error" in r.err:
+        bad.append("traceback or internal error: " + r.err.strip()[-200:])
+    left = [p for p in after if ".tmp-" in os.path.basename(p) or p.endswith(".lock")]
+    if left:
+        bad.append(f"left {left}")
+    for p, was in before.items():
+        now = after.get(p)
+        if p in inputs and now != was:
+            bad.append(f"input {p} changed")
+        elif was[0] in ("link", "dir", "special") and (now is None or now[0] != was[0]):
+            bad.append(f"{was[0]} {p} replaced")
+        elif p == out and was[0] == "file" and now != was and \
+                not (r.rc == 0 and "--force" in args):
+            bad.append(f"existing {p} replaced without --force")
+    if r.rc != 0 and out is not None and out not in before and os.path.lexists(out):
+        bad.append(f"refused, but wrote {out}")
+    return bad
+
+
+def run_generated(fx, d, case):
+    cmd, values, kind, extra = case
+    shutil.rmtree(d, ignore_errors=True)
+    os.makedirs(d)
+    args, inputs, out = _gen_case(fx, d, cmd, values, kind, extra)
+    before = _snapshot(d)
+    old = os.environ.get("ELLIPSLEPC_MEMORY_LIMIT")
+    os.environ["ELLIPSLEPC_MEMORY_LIMIT"] = GEN_LIMIT
+    try:
+        r = _inproc(args)
+    finally:
+        if old is None:
+            os.environ.pop("ELLIPSLEPC_MEMORY_LIMIT", None)
+        else:
+            os.environ["ELLIPSLEPC_MEMORY_LIMIT"] = old
+    return args, r, judge_generated(args, inputs, out, before, _snapshot(d), r)
+
+
+GENERATED = []      # (args, result, problems) of every generated run (the bench counts them)
+
+
+@settings(max_examples=GEN_EXAMPLES, deadline=None, derandomize=True, database=None,
+          suppress_health_check=list(HealthCheck))
+@given(case=argument_vectors())
+def _check_generated_vector(fx_dir, case):
+    fx, d = fx_dir
+    args, r, bad = run_generated(fx, d, case)
+    GENERATED.append((args, r, bad))
+    assert not bad, (args, bad, r.err[-300:])
+
+
+def test_generated_argument_vectors(fx, tmp_path):
+    """Hypothesis: argument vectors of every writing command and outputs of every kind."""
+    _check_generated_vector((fx, str(tmp_path / "gen")))
+
+
+# damaged HDF5 structures -----------------------------------------------------------
+
+NAMES = st.sampled_from(["g", "a", "b", "position", "orientation", "semi_axes", "box", "mass",
+                         "inertia", "eigenvalues", "x"])
+SHAPES = st.sampled_from([(), (0,), (3,), (24,), (24, 2), (24, 3), (23, 2), (2,), (24, 1),
+                          "huge"])
+DTYPES = st.sampled_from(["f8", "f4", "i4", "u1", "S3", "?", "c16", "compound"])
+
+
+@st.composite
+def damaged_files(draw):
+    """A description of an HDF5 file: nodes (groups and datasets) and links between groups."""
+    n_groups = draw(st.integers(1, 5))
+    groups = ["/"] + [f"/{draw(NAMES)}{k}" if draw(st.booleans()) else f"/{draw(NAMES)}"
+                      for k in range(n_groups)]
+    datasets = draw(st.lists(st.tuples(st.integers(0, n_groups), NAMES, SHAPES, DTYPES,
+                                       st.sampled_from([None, 0.5, np.nan, np.inf, -1.0, 0.0])),
+                             max_size=8))
+    attrs = draw(st.lists(st.tuples(st.integers(0, n_groups),
+                                    st.sampled_from(["format", "format_version", "N", "dim",
+                                                     "alpha", "seed", "contact_model"]),
+                                    st.sampled_from(["ellipslepc-packing", b"ellipslepc-packing",
+                                                     "ellipslepc-modes", 1, 2, -1, 24, 10 ** 12,
+                                                     1.5, "pw", "x", np.nan])),
+                          max_size=6))
+    links = draw(st.lists(st.tuples(st.integers(0, n_groups), st.integers(0, n_groups),
+                                    st.sampled_from(["hard", "soft", "dangling", "external",
+                                                     "external-fifo"])), max_size=4))
+    real = draw(st.one_of(st.none(), st.integers(0, n_groups)))   # where a real packing goes
+    return groups, datasets, attrs, links, real
+
+
+def make_damaged(path, desc, good_arrays):
+    groups, datasets, attrs, links, real = desc
+    with h5py.File(path, "w") as f:
+        made = []
+        for g in groups:
+            made.append(f.require_group(g) if g != "/" else f)
+        if real is not None:        # a real packing, which the damage below may hit
+            r = made[real]
+            for k, v in good_arrays.items():
+                if k not in r:
+                    r[k] = v
+            r.attrs["format"] = "ellipslepc-packing"
+        for k, (gi, name, shape, dtype, value) in enumerate(datasets):
+            g = made[gi]
+            if name in g:
+                continue
+            if shape == "huge":
+                g.create_dataset(name, shape=(10 ** 10, 2), dtype="f8", chunks=(256, 2))
+                continue
+            if dtype == "compound":
+                data = np.zeros(shape, dtype=[("x", "f8"), ("y", "f8")])
+            elif dtype == "S3":
+                data = np.full(shape, b"abc", dtype="S3")
+            else:
+                with np.errstate(invalid="ignore"):
+                    data = np.full(shape, 0.5 if value is None else value).astype(dtype)
+            g[name] = data
+        for gi, key, value in attrs:
+            made[gi].attrs[key] = value
+        for k, (src, dst, kind) in enumerate(links):
+            g, name = made[src], f"link{k}"
+            if name in g:
+                continue
+            if kind == "hard":
+                g[name] = made[dst]
+            elif kind == "soft":
+                g[name] = h5py.SoftLink(made[dst].name)
+            elif kind == "dangling":
+                g[name] = h5py.SoftLink("/nowhere")
+            elif kind == "external":
+                g[name] = h5py.ExternalLink(os.path.join(os.path.dirname(path), "missing.h5"), "/")
+            else:
+                fifo = os.path.join(os.path.dirname(path), "fifo")
+                if not os.path.exists(fifo):
+                    os.mkfifo(fifo)
+                g[name] = h5py.ExternalLink(fifo, "/")
+
+
+DAMAGED = []
+
+
+@settings(max_examples=GEN_EXAMPLES * 2, deadline=None, derandomize=True, database=None,
+          suppress_health_check=list(HealthCheck))
+@given(desc=damaged_files())
+def _check_damaged(fx_dir, desc):
+    fx, d = fx_dir
+    shutil.rmtree(d, ignore_errors=True)
+    os.makedirs(d)
+    path = os.path.join(d, "damaged.h5")
+    make_damaged(path, desc, fx.arrays)
+    problems = []
+    for args in (["info", path], ["export", path, "--out", os.path.join(d, "o.xyz")],
+                 ["quartic", fx.good, "--modes-file", path, "--out", os.path.join(d, "q.h5"),
+                  "--quiet"]):
+        before = _snapshot(d)
+        old = os.environ.get("ELLIPSLEPC_MEMORY_LIMIT")
+        os.environ["ELLIPSLEPC_MEMORY_LIMIT"] = GEN_LIMIT
+        try:
+            r = _inproc(args, timeout=30)
+        finally:
+            if old is None:
+                os.environ.pop("ELLIPSLEPC_MEMORY_LIMIT", None)
+            else:
+                os.environ["ELLIPSLEPC_MEMORY_LIMIT"] = old
+        bad = judge_generated(args, [path], None, before, _snapshot(d), r)
+        DAMAGED.append((args, r, bad))
+        problems += [(args[0], b) for b in bad]
+        for p in (os.path.join(d, "o.xyz"), os.path.join(d, "q.h5")):
+            if os.path.exists(p):
+                os.remove(p)
+    assert not problems, (desc, problems)
+
+
+def test_generated_damaged_hdf5(fx, tmp_path):
+    """Hypothesis: damaged HDF5 structures into the readers (info, export, quartic's modes
+    file): refused in one line or read, never walked forever, never an internal error."""
+    _check_damaged((fx, str(tmp_path / "dmg")))

@@ -34,7 +34,9 @@ from .errors import InputError, ResourceError
 __all__ = ["budget", "parse_size", "check", "check_relax", "estimate_pack", "estimate_relax",
            "estimate_modes_dense", "estimate_modes_slepc", "estimate_matrix",
            "estimate_quartic", "estimate_figures", "dense_bytes", "estimate_modes",
-           "estimate_random", "ENV", "SAFETY"]
+           "estimate_random", "estimate_sweep", "sweep_disk_bytes", "estimate_study_results",
+           "estimate_bins", "estimate_deltas", "estimate_frames", "check_declared", "ENV",
+           "SAFETY"]
 
 ENV = "ELLIPSLEPC_MEMORY_LIMIT"
 SAFETY = 1.25          # on every fitted slope: the measured points scatter by ~10-20 %
@@ -326,6 +328,67 @@ def estimate_figures(path) -> float:
     except OSError:
         size = 0
     return 3.0 * size + 150 * 2**20
+
+
+# ------------------------------------------------------------------------------ sizes a user sets
+#
+# Every size a user controls is bounded before anything is allocated (issue 16): the number of
+# seeds of a sweep, the tasks of a study, D(omega) bins, delta grids, export frames and the
+# declared sizes of the datasets of an input file.  These models count what such a size
+# allocates (or writes) as a whole; a command checks them with :func:`check` (memory) and
+# io.atomic.space_check (disk) before any work.
+
+#: bytes a stored packing takes per particle (position, orientation, semi_axes, mass, inertia:
+#: up to 3 + 3 + 3 + 1 + 1 doubles in 3D) and per group (HDF5 headers, attributes)
+PACKING_BYTES_PER_PARTICLE = 8 * 11
+GROUP_BYTES = 8192
+#: a study record per packing: the spectral arrays kept per DOF (eigenvalues, trivial,
+#: H/S projections, translational, H and S eigenvalues) and the packing itself
+RECORD_DOUBLES_PER_DOF = 8
+
+
+def estimate_sweep(n_seeds, N, dim=2, n_dphi=1):
+    """The results of ``pack --seeds``: every packing of every seed, held at once when the
+    shards are merged into OUT (the dict of packings and the in-memory HDF5 image: x 2)."""
+    per = PACKING_BYTES_PER_PARTICLE * int(N) + GROUP_BYTES
+    return 2.0 * int(n_seeds) * (int(n_dphi) + 1) * per
+
+
+def sweep_disk_bytes(n_seeds, N, dim=2, n_dphi=1):
+    """Disk a sweep needs at its end: the shards and the merged file (x 2)."""
+    return estimate_sweep(n_seeds, N, dim, n_dphi)
+
+
+def estimate_study_results(n_packings, n_dof, n_quartic_values=0):
+    """A study's results held at once (read_study for figures and the report, the merge's
+    in-memory image): per packing record RECORD_DOUBLES_PER_DOF doubles per DOF, the quartic
+    curves and a group's overhead; x 2."""
+    per = 8.0 * (RECORD_DOUBLES_PER_DOF * int(n_dof) + int(n_quartic_values)) + GROUP_BYTES
+    return 2.0 * int(n_packings) * per
+
+
+def estimate_bins(bins, n_packings=1):
+    """D(omega) on ``bins`` log bins: edges, counts, density and the histogram's work (4
+    arrays of doubles) per packing kept."""
+    return 4 * 8.0 * int(bins) * max(int(n_packings), 1)
+
+
+def estimate_deltas(n_deltas, n_modes=1, networks=2):
+    """A delta grid of ``n_deltas`` points: the grid and the Delta V / contact-change curves
+    of every mode and network (about 6 doubles per point and mode)."""
+    return 8.0 * int(n_deltas) * (1 + 6 * max(int(n_modes), 1) * max(int(networks), 1))
+
+
+def estimate_frames(n_frames, N, columns=14):
+    """Extended XYZ: ``n_frames`` frames of ``N`` lines of about ``columns`` numbers (18
+    characters each), built as strings and joined (x 2)."""
+    return 2.0 * int(n_frames) * int(N) * (18.0 * int(columns) + 8)
+
+
+def check_declared(what: str, nbytes: float) -> None:
+    """:func:`check` of the declared size of the data an input file says it holds (read
+    whole): a small file can declare datasets of terabytes (chunked, never written)."""
+    check(f"{what} (declared dataset sizes)", float(nbytes))
 
 
 # ------------------------------------------------------------------------------ checks

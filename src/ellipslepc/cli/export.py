@@ -3,8 +3,11 @@ from __future__ import annotations
 
 import os
 
+from .. import memory
+from ..io import atomic
+from ..io.results import declared_file_bytes
 from ..studies.export import packings_from_file, write_xyz
-from .args import UsageError, check_output
+from .args import UsageError, check_output, file_kind, output_lock
 
 HELP = "extended-XYZ export of packings and normal modes (OVITO)"
 
@@ -25,6 +28,12 @@ def add_arguments(p):
 
 
 def run(a, petsc_args):
+    with output_lock(a.out, lambda: check_outputs_of(a)):
+        return cmd_export(a)
+
+
+def check_outputs_of(a):
+    """Every argument check, then --out (before the lock is taken and again under it)."""
     if not a.out.endswith(".xyz"):
         raise UsageError("ellipslepc export: --out must end in .xyz")
     if a.modes < 0:
@@ -35,7 +44,15 @@ def run(a, petsc_args):
         raise UsageError("ellipslepc export: --frames must be >= 1 and --amplitude > 0")
     if not os.path.exists(a.file):
         raise UsageError(f"ellipslepc export: {a.file}: file does not exist")
-    check_output(a.out, a.force)
+    kind = file_kind(a.file)
+    if kind is not None and kind != "a symbolic link" or not os.path.isfile(a.file):
+        raise UsageError(f"ellipslepc export: {a.file} is {kind or 'not a regular file'}, not "
+                         "a packing or results file")
+    check_output(a.out, a.force, inputs=[a.file])
+
+
+def cmd_export(a):
+    memory.check_declared(f"export of {a.file}", 2.0 * declared_file_bytes(a.file))
     try:
         packs = packings_from_file(a.file)
     except ValueError as e:
@@ -46,6 +63,16 @@ def run(a, petsc_args):
         packs = {g: p for g, p in packs.items() if any(s in g for s in a.group)}
         if not packs:
             raise UsageError(f"ellipslepc export: no group matches {', '.join(a.group)}")
+    n_frames = a.frames if a.animate is not None else len(packs)
+    first = next(iter(packs.values()))
+    need = memory.estimate_frames(n_frames, max(pk.N for pk in packs.values())
+                                  if a.animate is None else first.N, 14 + 3 * a.modes)
+    memory.check(f"export of {n_frames} frame(s)", need)
+    if a.modes or a.animate is not None:       # the modes come from the dense path
+        big = max(packs.values(), key=lambda pk: pk.N * pk.d_f)
+        memory.check(f"export --modes/--animate of N = {big.N} (dense modes)",
+                     memory.estimate_modes_dense(big.N * big.d_f, "m"))
+    atomic.space_check(os.path.abspath(a.out), need / 2)
     if a.animate is not None:
         packs = dict([next(iter(packs.items()))])
         n_dof = next(iter(packs.values())).N * next(iter(packs.values())).d_f

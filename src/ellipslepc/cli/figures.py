@@ -6,11 +6,12 @@ import os
 import sys
 
 from .. import memory
+from ..io.results import declared_file_bytes
 from ..studies.config import FitsConfig, StudyError
-from ..studies.figures import FIGURES, draw_all
-from ..studies.report import write_report
+from ..studies.figures import FIGURES
 from ..studies.runner import read_study
-from .args import UsageError
+from ..studies.scene import figure_files, write_figures_report
+from .args import UsageError, check_output_dir, check_outputs, file_kind
 
 HELP = "draw Figs. 5-20 (PNG, PDF), fit the scaling laws and write the report of a study"
 
@@ -27,12 +28,41 @@ def add_arguments(p):
                    help="scaling fits over alpha - 1 <= this (default: the study's [fits])")
     p.add_argument("--fit-alpha-min", type=float, default=None,
                    help="scaling fits over alpha - 1 > this (default: the study's [fits])")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing report and existing figure files")
     p.add_argument("--quiet", action="store_true")
 
 
+def side_outputs(figdir, report, only=None, option="--out"):
+    """[(option, path)]: the report and every figure file a run would write (checked before
+    any work by :func:`args.check_outputs`; other files in the figure directory are left
+    alone; when the directory does not exist yet, none of them does)."""
+    return [("--report", report)] + [(option, p) for p in figure_files(figdir, only)
+                                     if os.path.isdir(figdir)]
+
+
 def run(a, petsc_args):
+    kind = file_kind(a.results)
+    if kind is not None and kind != "a symbolic link":
+        raise UsageError(f"ellipslepc figures: {a.results} is {kind}, not a results file")
+    figdir = a.out or os.path.join(os.path.dirname(os.path.abspath(a.results)), "figures")
+    parent = os.path.dirname(os.path.abspath(figdir))
+    rep = a.report or os.path.join(parent, "report.md")
+    only = None
+    if a.only:
+        only = [x.strip() for x in a.only.split(",") if x.strip()]
+        bad = [x for x in only if x not in FIGURES]
+        if bad or not only:
+            raise UsageError(f"ellipslepc figures: --only: unknown figure(s) {', '.join(bad)} "
+                             f"(known: {', '.join(FIGURES)})")
+    try:
+        check_output_dir(figdir, "--out")
+        check_outputs(side_outputs(figdir, rep, only), a.force, inputs=[a.results])
+    except UsageError as e:
+        raise UsageError(f"ellipslepc figures: {e}") from None
     if os.path.isfile(a.results):
         memory.check(f"figures of {a.results}", memory.estimate_figures(a.results))
+        memory.check_declared(f"figures of {a.results}", 2.0 * declared_file_bytes(a.results))
     try:
         res = read_study(a.results)
     except StudyError as e:
@@ -49,23 +79,8 @@ def run(a, petsc_args):
         if not (lo >= 0 and hi > lo):
             raise UsageError("ellipslepc figures: need 0 <= --fit-alpha-min < --fit-alpha-max")
         res.fit_range = (float(lo), float(hi))
-    figdir = a.out or os.path.join(os.path.dirname(os.path.abspath(a.results)), "figures")
-    parent = os.path.dirname(os.path.abspath(figdir))
-    if not os.path.isdir(parent):
-        raise UsageError(f"ellipslepc figures: --out: directory {parent} does not exist")
-    rep = a.report or os.path.join(parent, "report.md")
-    if not os.path.isdir(os.path.dirname(os.path.abspath(rep))):
-        raise UsageError(f"ellipslepc figures: --report: directory of {rep} does not exist")
-    only = None
-    if a.only:
-        only = [x.strip() for x in a.only.split(",") if x.strip()]
-        bad = [x for x in only if x not in FIGURES]
-        if bad or not only:
-            raise UsageError(f"ellipslepc figures: --only: unknown figure(s) {', '.join(bad)} "
-                             f"(known: {', '.join(FIGURES)})")
-    drawn = draw_all(res, figdir, only=only, progress=None if a.quiet else
-                     (lambda m: print(m, file=sys.stderr, flush=True)))
-    path = write_report(res, drawn, rep, figdir)
+    drawn, path = write_figures_report(res, figdir, rep, only=only, progress=None if a.quiet
+                                       else (lambda m: print(m, file=sys.stderr, flush=True)))
     n = sum(1 for d in drawn.values() if d.get("files"))
     print(f"{n} figures in {figdir} (PNG and PDF); report {os.path.normpath(path)}")
     return 0

@@ -28,7 +28,8 @@ from ..errors import EllipslepcError, ResourceError
 from ..parallel import world
 from ..studies.scene import default_scene
 from . import export, figures, info, matrix, modes, pack, quartic, random, relax, show, study
-from .args import Parser, UsageError, split_petsc_args
+from .args import (Parser, UsageError, check_mpi_tmpdir, launched_ranks, petsc_message,
+                   split_petsc_args, start_petsc)
 
 #: every subcommand: a module with HELP, add_arguments(parser) and run(args, petsc_args)
 COMMANDS = {"random": random, "pack": pack, "relax": relax, "info": info, "matrix": matrix,
@@ -47,7 +48,12 @@ def build_parser():
     return p
 
 
+#: the commands that may start MPI (and PETSc): MPI_Init needs a session directory
+MPI_COMMANDS = {None, "pack", "relax", "modes", "matrix", "quartic", "study"}
+
+
 def cmd_default(petsc_args):
+    start_petsc(petsc_args)
     return default_scene(petsc_args)
 
 
@@ -130,12 +136,34 @@ def _one_thread_by_default():
         numba.set_num_threads(1)
 
 
+def user_path(name):
+    """A file name as the user knows it: without the atomic writer's ``.tmp-<pid>[.ext]``
+    suffix, and a file of a staging directory ``DIR/.tmp-<pid>/`` named in ``DIR``."""
+    name = str(name)
+    name = re.sub(r"/[.]tmp-[0-9]+/", "/", name)
+    for _ in range(2):
+        name = re.sub(r"[.]tmp-[0-9]+([.][A-Za-z0-9]+)?$", "", name)
+    return name
+
+
+def os_error_text(e):
+    """'<what>: <path>' of an OSError, with the detail a check put in (needs about ... bytes)."""
+    what = e.strerror or (os.strerror(e.errno) if e.errno else type(e).__name__)
+    name = getattr(e, "filename", None)
+    if not name:
+        return str(e)
+    other = getattr(e, "filename2", None)
+    return f"{what}: {user_path(name)}" + (f" -> {user_path(other)}" if other else "")
+
+
 def _main(argv):
     ours, petsc_args = split_petsc_args(argv)
     debug = bool(os.environ.get("ELLIPSLEPC_DEBUG")) or "--debug" in ours
     _one_thread_by_default()
     try:
         a = build_parser().parse_args(ours)
+        if a.command in MPI_COMMANDS or launched_ranks() > 1:
+            check_mpi_tmpdir()
         if a.command is None:
             return cmd_default(petsc_args)
         return COMMANDS[a.command].run(a, petsc_args)
@@ -149,11 +177,7 @@ def _main(argv):
     except EllipslepcError as e:   # input (2), format (2), solve (1): the message names the field
         return _fail(f"ellipslepc: {e}", e.exit_status)
     except OSError as e:  # writing: disk full, file too large (ulimit -f), read-only, I/O error
-        what = os.strerror(e.errno) if e.errno else type(e).__name__
-        name = getattr(e, "filename", None)
-        name = f" {re.sub(r'[.]tmp-[0-9]+$', '', str(name))}" if name else ""
-        text = str(e) if not name else f"{what}:{name}"
-        return _fail(f"ellipslepc: cannot write or read a file: {text}", 1)
+        return _fail(f"ellipslepc: cannot write or read a file: {os_error_text(e)}", 1)
     except MemoryError:   # a real allocation failure (not a refused estimate)
         return _fail("ellipslepc: out of memory", 1)
     except Terminated as e:
@@ -162,6 +186,9 @@ def _main(argv):
     except KeyboardInterrupt:
         return _fail("ellipslepc: interrupted", 130)
     except Exception as e:  # a bug: one line for the user, the traceback with --debug
+        if type(e).__module__.startswith("petsc4py") and not debug:
+            # PETSc's own error (a solver, a viewer, an option PETSc refused late): its message
+            return _fail(f"ellipslepc: PETSc: {petsc_message(e)}", 1)
         if debug:
             raise
         return _fail(f"ellipslepc: internal error ({type(e).__name__}: {_one_line(e)}); "

@@ -11,8 +11,7 @@ import time
 from .. import memory, spectra
 from ..core.packing import CONTACT_MODELS
 from ..io.packings import read_packing, read_packings
-from ..parallel import init
-from .args import UsageError, check_output, finite, positive_int
+from .args import UsageError, check_output, finite, output_lock, positive_int, start_petsc
 
 HELP = "spectra of M = H - S, H and S; zero modes of H; D(omega) (docs/format.md, Modes files)"
 
@@ -44,10 +43,18 @@ def add_arguments(p):
     p.add_argument("--quiet", action="store_true")
 
 
-def run(a, petsc_args):
+def check_outputs_of(a):
     if not a.out.endswith((".h5", ".hdf5")):
         raise UsageError("--out: the modes file must end in .h5 or .hdf5")
-    check_output(a.out, a.force)
+    check_output(a.out, a.force, inputs=[a.file])
+
+
+def run(a, petsc_args):
+    with output_lock(a.out, lambda: check_outputs_of(a)):
+        return cmd_modes(a, petsc_args)
+
+
+def cmd_modes(a, petsc_args):
     packs = {a.group: read_packing(a.file, a.group)} if a.group else read_packings(a.file)
     if not packs:
         raise UsageError(f"{a.file}: holds no packings")
@@ -65,8 +72,15 @@ def run(a, petsc_args):
             if a.solver == "dense":
                 raise UsageError("--band: spectrum slicing needs --solver slepc (or auto)")
             solver = "slepc"
+        if solver == "slepc" and a.nev is None and a.band is None and n - pk.dim < 100:
+            raise UsageError(f"--solver slepc: the default --nev 100 is more than the "
+                             f"{n - pk.dim} non-trivial modes of {g} (N = {pk.N}); give --nev "
+                             "(fewer when particles have no contacts) or use --solver dense")
         plans[g] = solver
-    # memory (issue 7): refused before any work, one line, status 1 (memory.py)
+    # memory (issue 7): refused before any work, one line, status 1 (memory.py); D(omega)'s
+    # bins are a size the user sets (issue 16)
+    if a.dos:
+        memory.check(f"D(omega) with --bins {a.bins}", memory.estimate_bins(a.bins, len(packs)))
     size = _mpi_size()
     dense = [g for g in packs if plans[g] == "dense"]
     for g in dense:
@@ -81,7 +95,7 @@ def run(a, petsc_args):
                                                      a.vectors))
     comm = None
     if any(s == "slepc" for s in plans.values()) or _mpi_size() > 1:
-        PETSc = init(["ellipslepc"] + list(petsc_args))
+        PETSc = start_petsc(petsc_args)
         comm = PETSc.COMM_WORLD
     mpi = comm.tompi4py() if comm is not None else None
     rank, size = (mpi.Get_rank(), mpi.Get_size()) if mpi is not None else (0, 1)

@@ -2,16 +2,17 @@
 ranks, resumable from OUT.parts/."""
 from __future__ import annotations
 
+import os
 import sys
 
 from .. import memory
 from ..core.packing import CONTACT_MODELS, random_packing
 from ..errors import SolveError, UsageError
-from ..io.resume import PartsDir
+from ..io import atomic
 from ..parallel import mpi_comm
 from ..relax.driver import PROTOCOL_MINIMIZERS
-from ..relax.sweep import parse_seeds, run_sweep
-from .args import check_output, finite, positive_int
+from ..relax.sweep import parse_seeds, parts_dir, run_sweep
+from .args import check_output, count_ranges, finite, output_lock, positive_int
 
 #: the minimisers of the dphi ladder (all but lbfgs, which is relax-only: not reproducible
 #: across ranks)
@@ -45,6 +46,10 @@ def add_arguments(p):
     p.add_argument("--quiet", action="store_true")
 
 
+#: the largest seed: seeds are stored as 64-bit integer attributes
+MAX_SEED = 2 ** 63 - 1
+
+
 def cmd_pack(a):
     if not a.alpha >= 1.0:
         raise UsageError(f"ellipslepc pack: --alpha must be >= 1, got {a.alpha:g}")
@@ -57,23 +62,46 @@ def cmd_pack(a):
         raise UsageError("ellipslepc pack: --ktol must be positive")
     if a.seed < 0:
         raise UsageError(f"ellipslepc pack: --seed must be >= 0, got {a.seed}")
+    if a.seed > MAX_SEED:
+        raise UsageError(f"ellipslepc pack: --seed must be < 2**63 (it is stored as a 64-bit "
+                         f"integer), got {a.seed}")
+    if a.seeds is not None:
+        # sizes before anything is built: the seed list, the sweep's results in memory at the
+        # merge and on disk (`--seeds 0-100000000000` built the whole range, 24 GB)
+        count, top = count_ranges(a.seeds)
+        if top is not None and top > MAX_SEED:
+            raise UsageError(f"ellipslepc pack: --seeds must be < 2**63 (stored as 64-bit "
+                             f"integers), got {top}")
+        nd = len(set(a.dphi))
+        memory.check(f"pack --seeds {a.seeds} ({count} seeds x {nd + 1} packings of N = "
+                     f"{a.n}, merged at the end)",
+                     memory.estimate_sweep(count, a.n, a.dim, nd) + 80.0 * count)
+        atomic.space_check(os.path.abspath(a.out), memory.sweep_disk_bytes(count, a.n, a.dim,
+                                                                          nd))
     seeds = parse_seeds(a.seeds) if a.seeds is not None else [a.seed]
-    pdir = PartsDir(a.out)
-    resuming = pdir.exists()
     comm = mpi_comm()
     rank = 0 if comm is None else comm.Get_rank()
-    if not resuming:
-        check_output(a.out, a.force)
     ratio = a.ratio if a.ratio is not None else (1.4 if a.dim == 2 else 1.0)
     params = dict(dim=a.dim, n=a.n, alpha=a.alpha, dphi=sorted(set(a.dphi)), seeds=seeds,
                   contact=a.contact, minimizer=a.minimizer, vtol=a.vtol, ratio=ratio,
                   large_fraction=a.large_fraction, ktol=a.ktol)
-    old = pdir.read_manifest() if resuming else None
-    if old is not None:
-        diff = pdir.differences(old, params)
-        if diff:
-            raise UsageError(f"ellipslepc pack: {a.out}.parts was started with other parameters "
-                             f"({', '.join(diff)}); remove it or repeat the same command")
+    pdir = parts_dir(a.out)
+
+    def check():
+        # a resume only with the manifest of an interrupted run of these parameters; anything
+        # else in OUT.parts is refused (io.resume.PartsDir.check says what to remove)
+        resuming = pdir.check(params)
+        # OUT is replaced only with --force, or when it is this run's own: the interrupted
+        # merge of a resumed sweep whose every seed is done
+        done = resuming and all(os.path.isfile(pdir.shard(f"seed{s}.h5")) for s in seeds)
+        check_output(a.out, a.force, owned=done)
+        return resuming
+    # the lock of OUT for the whole run: a second `pack --out OUT` refuses at once
+    with output_lock(a.out, check) as resuming:
+        return _sweep(a, comm, rank, seeds, ratio, params, pdir, resuming)
+
+
+def _sweep(a, comm, rank, seeds, ratio, params, pdir, resuming):
     memory.check(f"pack (N = {a.n}, {a.dim}D{'' if comm is None else f', {comm.Get_size()} ranks'})",
                  memory.estimate_pack(a.n, a.dim, len(set(a.dphi)))
                  * (1 if comm is None else comm.Get_size()))

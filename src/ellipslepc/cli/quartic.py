@@ -17,7 +17,7 @@ from .. import memory
 from ..analysis import quartic as q
 from ..io.packings import read_packing, read_packings
 from ..io.results import list_results
-from .args import UsageError, check_output
+from .args import UsageError, check_output, count_ranges, output_lock
 
 HELP = "energy response along modes, delta*, contact changes (docs/quartic.md)"
 
@@ -62,6 +62,8 @@ def parse_deltas(tokens):
                 raise UsageError(f"--deltas: delta must be > 0, got {t!r}")
             if n < 1:
                 raise UsageError(f"--deltas: COUNT must be >= 1, got {t!r}")
+            # the grid's size before it is built (1e-9:1e-1:10000000000 took the machine down)
+            memory.check(f"--deltas {t} ({n} points)", memory.estimate_deltas(len(out) + n))
             out.extend(np.logspace(math.log10(lo), math.log10(hi), n).tolist())
         else:
             try:
@@ -74,10 +76,18 @@ def parse_deltas(tokens):
     return out
 
 
-def run(a, petsc_args):
+def check_outputs_of(a):
     if not a.out.endswith((".h5", ".hdf5")):
         raise UsageError("--out: the quartic file must end in .h5 or .hdf5")
-    check_output(a.out, a.force)
+    check_output(a.out, a.force, inputs=[a.file, a.modes_file])
+
+
+def run(a, petsc_args):
+    with output_lock(a.out, lambda: check_outputs_of(a)):
+        return cmd_quartic(a, petsc_args)
+
+
+def cmd_quartic(a, petsc_args):
     deltas = parse_deltas(a.deltas) if a.deltas else None
     packs = {a.group: read_packing(a.file, a.group)} if a.group else read_packings(a.file)
     if not packs:
@@ -86,6 +96,12 @@ def run(a, petsc_args):
         have = set(list_results(a.modes_file, q.MODES_FORMAT))
     except ValueError as e:
         raise UsageError(f"--modes-file: {e}") from None
+    if a.modes not in ("low", "all"):          # an index list: its size before it is built
+        count, top = count_ranges(a.modes)
+        n_max = max(pk.N * pk.d_f for pk in packs.values())
+        if count > n_max or (top is not None and top >= n_max):
+            raise UsageError(f"ellipslepc quartic: --modes {a.modes}: more or higher indices "
+                             f"than the {n_max} modes of the largest packing")
     plans = {}
     # every check before any work: nothing is written on bad input
     for g, pk in packs.items():

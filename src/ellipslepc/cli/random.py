@@ -1,9 +1,10 @@
 """`ellipslepc random`: a random configuration in the packing format."""
 from __future__ import annotations
 
+from .. import memory
 from ..core.packing import random_packing
 from ..io.packings import write_packings
-from .args import check_output, finite, positive_int
+from .args import check_output, finite, output_lock, positive_int
 
 HELP = 'random configuration in the packing format'
 
@@ -24,8 +25,8 @@ def add_arguments(p):
 
 
 def cmd_random(a):
-    check_output(a.out, a.force)
     ratio = a.ratio if a.ratio is not None else (1.4 if a.dim == 2 else 1.0)
+    memory.check(f"random (N = {a.n}, {a.dim}D)", memory.estimate_random(a.n, a.dim))
     pk = random_packing(a.n, a.dim, a.alpha, a.phi, seed=a.seed, ratio=ratio,
                         large_fraction=a.large_fraction)
     write_packings(a.out, {"/random": pk}, overwrite=a.force)
@@ -34,4 +35,5 @@ def cmd_random(a):
 
 
 def run(a, petsc_args):
-    return cmd_random(a)
+    with output_lock(a.out, lambda: check_output(a.out, a.force)):
+        return cmd_random(a)

@@ -16,7 +16,7 @@ from ..mechanics.potential import system_from_packing
 from ..parallel import mpi_comm
 from ..relax import MINIMIZERS
 from ..relax.driver import SKIN, floor, relax, to_packing
-from .args import check_output, finite
+from .args import check_output, finite, output_lock
 
 HELP = 'minimise packings at fixed box and sizes'
 
@@ -58,8 +58,14 @@ def _relax_progress(group, N, every=10.0, checkpoint=None, checkpoint_every=300.
     return cb
 
 
+def check_outputs_of(a):
+    check_output(a.out, a.force, inputs=[a.file])
+    # OUT.ckpt is relax's own resume state (replaced and removed by it), never an input
+    check_output(PackingCheckpoint(a.out).path, True, inputs=[a.file],
+                 option="--out (its checkpoint OUT.ckpt)", owned=True)
+
+
 def cmd_relax(a):
-    check_output(a.out, a.force)
     if a.ftol is not None and not a.ftol > 0:
         raise UsageError("ellipslepc relax: --ftol must be positive")
     if not a.ktol > 0:
@@ -135,4 +141,5 @@ def cmd_relax(a):
 
 
 def run(a, petsc_args):
-    return cmd_relax(a)
+    with output_lock(a.out, lambda: check_outputs_of(a)):
+        return cmd_relax(a)

@@ -6,7 +6,7 @@ import os
 from .. import spectra
 from ..io.packings import read_packings
 from ..studies.pictures import largest_dphi_group, mode_vector, picture
-from .args import UsageError, check_output, positive_int
+from .args import UsageError, check_output, output_lock, positive_int
 
 HELP = "draw a packing to scale (contacts, forces, rattlers) and, optionally, one of its modes"
 
@@ -24,12 +24,20 @@ def add_arguments(p):
     p.add_argument("--force", action="store_true")
 
 
-def run(a, petsc_args):
+def check_outputs_of(a):
     if not a.out.lower().endswith((".png", ".pdf")):
         raise UsageError("ellipslepc show: --out must end in .png or .pdf")
     if (a.mode is None) != (a.modes_file is None):
         raise UsageError("ellipslepc show: --mode and --modes-file go together")
-    check_output(a.out, a.force)
+    check_output(a.out, a.force, inputs=[a.file, a.modes_file])
+
+
+def run(a, petsc_args):
+    with output_lock(a.out, lambda: check_outputs_of(a)):
+        return cmd_show(a)
+
+
+def cmd_show(a):
     packs = read_packings(a.file)
     if not packs:
         raise UsageError(f"ellipslepc show: {a.file} holds no packings")

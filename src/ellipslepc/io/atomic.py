@@ -16,7 +16,14 @@ time the same path is written, when their process no longer exists.
   is built in memory and written with Python's file I/O, so write errors are ordinary OSErrors.
 * :func:`temporary_name`, :func:`commit` -- the two primitives, for writers that cannot use a
   context manager (PETSc's collective binary viewer writes on every rank).
+* :class:`Staging` / :func:`staged` -- several files written together or not at all (a
+  report and its figures): each is written to a temporary (a file next to its target, or a
+  staging directory ``<dir>/.tmp-<pid>``), and only when all are written are they renamed into
+  place; on any failure every temporary is removed and nothing is replaced.
 * :func:`nbytes` -- the size estimate of an HDF5 file holding some arrays.
+
+No writer here replaces anything that is not a regular file: a directory, FIFO, device, socket
+or symbolic link found at the target when a file is committed is left alone (an OSError).
 """
 from __future__ import annotations
 
@@ -26,6 +33,7 @@ import io as _stdio
 import os
 import resource
 import shutil
+import stat
 from contextlib import contextmanager
 from typing import Iterator, Optional
 
@@ -33,7 +41,8 @@ import h5py
 import numpy as np
 
 __all__ = ["IN_MEMORY_MAX", "temporary_name", "commit", "atomic_path", "write_bytes",
-           "write_text", "h5_file", "nbytes", "space_check", "remove_stale"]
+           "write_text", "h5_file", "nbytes", "space_check", "remove_stale", "replaceable",
+           "Staging", "staged"]
 
 # Files up to this size are built in memory and written with plain file I/O: a full disk or
 # a file-size limit (ulimit -f) is then a clean OSError.  libhdf5 meeting a write error itself
@@ -51,9 +60,21 @@ def _fsync(path: str) -> None:
         os.fsync(fh.fileno())
 
 
+def replaceable(path: str) -> None:
+    """OSError unless ``path`` is missing or a regular file: a commit never replaces a
+    directory, FIFO, device, socket or symbolic link (one made since the command's checks)."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return
+    if not stat.S_ISREG(mode):
+        raise OSError(errno.EEXIST, "exists and is not a regular file (not replaced)", path)
+
+
 def commit(tmp: str, path: str) -> None:
     """Flush ``tmp`` to disk and rename it over ``path`` (then fsync the directory)."""
     _fsync(tmp)
+    replaceable(path)
     os.replace(tmp, path)
     try:  # make the rename durable too (POSIX); harmless where unsupported
         fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
@@ -76,7 +97,10 @@ def remove_stale(path: str) -> None:
             os.kill(int(pid), 0)
         except ProcessLookupError:
             try:
-                os.remove(old)
+                if os.path.isdir(old) and not os.path.islink(old):
+                    shutil.rmtree(old)          # a staging directory (:class:`Staging`)
+                else:
+                    os.remove(old)
             except OSError:
                 pass
         except (PermissionError, OverflowError, OSError):
@@ -156,6 +180,100 @@ def h5_file(path: str, estimate: int, source: Optional[str] = None, **kw) -> Ite
                 shutil.copyfile(source, tmp)
             with h5py.File(tmp, "a" if source is not None else "w", **kw) as f:
                 yield f
+
+
+class Staging:
+    """Files written together or not at all: :meth:`file` and :meth:`directory` hand out
+    temporaries to write; :meth:`commit` renames every one into place (after all were written),
+    :meth:`abort` removes them all.  Use through :func:`staged`."""
+
+    def __init__(self):
+        self.files = []    # (tmp, path)
+        self.dirs = []     # (stage, directory, created)
+
+    def file(self, path: str, suffix: str = "") -> str:
+        """The temporary name to write ``path`` to (``<path>.tmp-<pid><suffix>``)."""
+        path = os.fspath(path)
+        remove_stale(path)
+        tmp = temporary_name(path, suffix=suffix)
+        self.files.append((tmp, path))
+        return tmp
+
+    def directory(self, directory: str) -> str:
+        """A fresh staging directory ``<directory>/.tmp-<pid>`` (``directory`` is made if
+        missing); every file written into it is moved into ``directory`` on commit."""
+        directory = os.fspath(directory)
+        created = not os.path.isdir(directory)
+        os.makedirs(directory, exist_ok=True)
+        base = os.path.join(directory, "")
+        remove_stale(base)
+        stage = temporary_name(base)
+        if os.path.isdir(stage):
+            shutil.rmtree(stage)
+        self.dirs.append((stage, directory, created))
+        os.mkdir(stage)
+        return stage
+
+    def target(self, staged_path: str) -> str:
+        """Where a file written into a staging directory goes on commit."""
+        for stage, directory, _ in self.dirs:
+            if os.path.dirname(os.path.abspath(staged_path)) == os.path.abspath(stage):
+                return os.path.join(directory, os.path.basename(staged_path))
+        return staged_path
+
+    def _moves(self):
+        moves = []
+        for stage, directory, _ in self.dirs:
+            for name in sorted(os.listdir(stage)):
+                if ".tmp-" not in name:
+                    moves.append((os.path.join(stage, name), os.path.join(directory, name)))
+        return moves + [(t, p) for t, p in self.files if os.path.exists(t)]
+
+    def commit(self) -> None:
+        moves = self._moves()
+        for tmp, path in moves:           # everything is on disk before anything is replaced
+            _fsync(tmp)
+            replaceable(path)
+        for tmp, path in moves:
+            os.replace(tmp, path)
+        for stage, directory, _ in self.dirs:
+            shutil.rmtree(stage, ignore_errors=True)
+        for d in {os.path.dirname(os.path.abspath(p)) for _, p in moves}:
+            try:
+                fd = os.open(d, os.O_RDONLY)
+                try:
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+            except OSError:
+                pass
+
+    def abort(self) -> None:
+        for tmp, _ in self.files:
+            try:
+                os.remove(tmp)
+            except OSError:
+                pass
+        for stage, directory, created in self.dirs:
+            shutil.rmtree(stage, ignore_errors=True)
+            if created:
+                try:
+                    os.rmdir(directory)        # only if this command made it and it is empty
+                except OSError:
+                    pass
+
+
+@contextmanager
+def staged() -> Iterator[Staging]:
+    """A :class:`Staging`: committed when the block ends normally, aborted (every temporary
+    removed, nothing replaced) when it raises, KeyboardInterrupt and SIGTERM included."""
+    s = Staging()
+    try:
+        yield s
+        s.commit()
+    except BaseException:
+        s.abort()
+        raise
 
 
 def nbytes(arrays) -> int:

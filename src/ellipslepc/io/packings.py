@@ -16,19 +16,21 @@ missing datasets, wrong shapes or dtypes, invalid values) raise :class:`PackingF
 from __future__ import annotations
 
 import os
+import stat
 from contextlib import contextmanager
 from typing import Dict, Iterator, List, Mapping, Optional
 
 import h5py
 import numpy as np
 
+from .. import memory
 from ..core.packing import Packing
 from ..errors import FormatError, InputError, OutputExistsError
 from . import atomic
 
 __all__ = ["PackingFormatError", "H5_ERRORS", "norm_group", "plain_value", "open_readonly",
-           "find_groups", "FORMAT", "FORMAT_VERSION", "REQUIRED_DATASETS",
-           "write_packings", "append_packing", "read_packing", "read_packings", "list_packings"]
+           "find_groups", "walk_objects", "object_key", "declared_bytes", "FORMAT",
+           "FORMAT_VERSION", "REQUIRED_DATASETS", "write_packings", "append_packing", "read_packing", "read_packings", "list_packings"]
 
 FORMAT = "ellipslepc-packing"
 FORMAT_VERSION = 1
@@ -140,6 +142,9 @@ def open_readonly(path: str, error=None, what="packing file") -> h5py.File:
         raise error(path, None, None, "file does not exist")
     if os.path.isdir(path):
         raise error(path, None, None, f"is a directory, not a {what}")
+    kind = _special(path)
+    if kind is not None:         # h5py would wait on a FIFO forever
+        raise error(path, None, None, f"is {kind}, not a {what} (only regular files are read)")
     try:
         return h5py.File(path, "r")
     except H5_ERRORS as exc:
@@ -160,21 +165,84 @@ def _is_packing(g: h5py.Group) -> bool:
     return all(isinstance(g.get(name), h5py.Dataset) for name in REQUIRED_DATASETS)
 
 
+def _special(path: str) -> Optional[str]:
+    """What ``path`` is when it is not a regular file (a FIFO, a device, a socket), else None."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    if stat.S_ISREG(mode) or stat.S_ISDIR(mode):
+        return None
+    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def object_key(obj):
+    """An identity of an HDF5 object that is the same through every hard link to it."""
+    try:
+        info = h5py.h5o.get_info(obj.id)
+        return (info.fileno, info.addr)
+    except (AttributeError, TypeError, ValueError, RuntimeError, KeyError):
+        return ("id", hash(obj.id))
+
+
+def walk_objects(f: h5py.File):
+    """(path, object) of every group and dataset of ``f`` reached by hard links, each object
+    once (groups that link to each other, or to themselves, are not walked forever), in file
+    order: root first, depth first.  Soft and external links are not followed (the writers
+    never make them; an external link could name any file)."""
+    seen = set()
+    stack = [("", f)]
+    while stack:
+        prefix, obj = stack.pop()
+        k = object_key(obj)
+        if k in seen:
+            continue
+        seen.add(k)
+        yield prefix or "/", obj
+        if isinstance(obj, h5py.Group):
+            children = []
+            for key in obj:
+                if not isinstance(obj.get(key, getlink=True), h5py.HardLink):
+                    continue
+                child = obj.get(key)
+                if isinstance(child, (h5py.Group, h5py.Dataset)):
+                    children.append((f"{prefix}/{key}", child))
+            stack.extend(reversed(children))
+
+
 def find_groups(f: h5py.File, predicate) -> List[str]:
     """Paths of the groups of ``f`` for which ``predicate(group)`` holds, in file order (root
-    first, depth first)."""
-    found: List[str] = []
+    first, depth first), each group once (:func:`walk_objects`)."""
+    return [p for p, obj in walk_objects(f) if isinstance(obj, h5py.Group) and predicate(obj)]
 
-    def walk(g: h5py.Group, prefix: str) -> None:
-        if predicate(g):
-            found.append(prefix or "/")
-        for key in g:
-            child = g.get(key)
-            if isinstance(child, h5py.Group):
-                walk(child, f"{prefix}/{key}")
 
-    walk(f, "")
-    return found
+def declared_bytes(obj) -> int:
+    """Bytes the datasets under ``obj`` (a file, group or dataset) declare, as float64 where
+    they would be read as such: what reading them whole allocates, known before reading."""
+    if isinstance(obj, h5py.Dataset):
+        try:
+            return int(np.prod(obj.shape, dtype=np.float64)) * max(int(obj.dtype.itemsize), 8) \
+                if obj.shape is not None else 0
+        except (TypeError, ValueError):
+            return 0
+    return sum(declared_bytes(o) for _, o in walk_objects(obj) if isinstance(o, h5py.Dataset))
+
+
+def _check_declared(path: str, f: h5py.File, groups) -> None:
+    """memory.check of the datasets the packing groups ``groups`` declare, before any read."""
+    total = 0
+    for group in groups:
+        g = f.get(group) if group != "/" else f
+        if isinstance(g, h5py.Group):
+            for name in REQUIRED_DATASETS + OPTIONAL_DATASETS:
+                ds = g.get(name)
+                if isinstance(ds, h5py.Dataset):
+                    total += declared_bytes(ds)
+    memory.check_declared(f"reading {path}", 2.0 * total)
 
 
 def _find(f: h5py.File) -> List[str]:
@@ -276,6 +344,7 @@ def read_packings(path) -> Dict[str, Packing]:
     with _open(path) as f:
         with _guard(path):
             groups = _find(f)
+            _check_declared(path, f, groups)
         out = {}
         for g in groups:
             with _guard(path, g):
@@ -296,4 +365,5 @@ def read_packing(path, group: Optional[str] = None) -> Packing:
             group = groups[0]
         group = norm_group(group)
         with _guard(path, group):
+            _check_declared(path, f, [group])
             return _read_group(path, f, group)

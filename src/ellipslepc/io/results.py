@@ -19,12 +19,14 @@ from typing import Dict, Mapping, Optional, Tuple
 import h5py
 import numpy as np
 
+from .. import memory
 from ..errors import FormatError, OutputExistsError
 from . import atomic
-from .packings import H5_ERRORS, find_groups, norm_group, open_readonly, plain_value
+from .packings import (H5_ERRORS, declared_bytes, find_groups, norm_group, open_readonly,
+                       plain_value)
 
-__all__ = ["ResultsFormatError", "packing_digest", "write_groups", "write_results", "check_digest", "read_results",
-           "list_results"]
+__all__ = ["ResultsFormatError", "packing_digest", "write_groups", "write_results", "check_digest",
+           "read_results", "list_results", "declared_file_bytes"]
 
 
 class ResultsFormatError(FormatError):
@@ -142,6 +144,14 @@ def read_results(path, fmt: str, group: Optional[str] = None, datasets=None):
     out = {}
     try:
         root = {k: plain_value(f.attrs[k]) for k in f.attrs}
+        total = 0                  # what reading the datasets will allocate, before reading
+        for gp in groups:
+            g = f.get(gp) if gp != "/" else f
+            if isinstance(g, h5py.Group):
+                total += sum(declared_bytes(g[n]) for n in g
+                             if isinstance(g.get(n), h5py.Dataset)
+                             and (datasets is None or n in datasets))
+        memory.check_declared(f"reading {path}", 2.0 * total)
         for gp in groups:
             g = f.get(gp) if gp != "/" else f
             if not isinstance(g, h5py.Group) or plain_value(g.attrs.get("format")) != fmt + "-group":
@@ -159,3 +169,18 @@ def read_results(path, fmt: str, group: Optional[str] = None, datasets=None):
     finally:
         f.close()
     return root, out
+
+
+def declared_file_bytes(path) -> int:
+    """The bytes every dataset of the HDF5 file ``path`` declares (each object once): what
+    reading it whole allocates, for a memory check before reading (0 if it cannot be read)."""
+    try:
+        f = open_readonly(os.fspath(path), ResultsFormatError, "results file")
+    except ResultsFormatError:
+        return 0
+    try:
+        return declared_bytes(f)
+    except H5_ERRORS:
+        return 0
+    finally:
+        f.close()

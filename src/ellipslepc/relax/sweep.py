@@ -16,6 +16,16 @@ from ..io.resume import PartsDir
 from .protocol import jam
 
 
+#: the files a sweep keeps in OUT.parts/: one shard per finished seed and the protocol's
+#: checkpoints of the seeds in progress (io.resume.PartsDir refuses anything else there)
+SHARD_NAMES = (r"seed[0-9]+[.]h5", r"seed[0-9]+[.](?:onset|ladder)[.]ckpt")
+
+
+def parts_dir(out):
+    """The resume state of ``pack --out OUT``: ``OUT.parts/`` (:class:`io.resume.PartsDir`)."""
+    return PartsDir(out, command="pack", shards=SHARD_NAMES)
+
+
 def group_name(alpha, seed, dphi):
     tail = "onset" if dphi == 0 else f"dphi{dphi:.3g}"
     return f"/alpha{alpha:g}/seed{seed}/{tail}"
@@ -64,7 +74,7 @@ def _progress(rank, seed, every=2.0):
 def run_sweep(out, seeds, N, dim, alpha, dphis, comm=None, quiet=False, **jam_kw):
     """Make the packings of every seed; rank r takes seeds r, r+size, ...  Returns #packings."""
     rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
-    pdir = PartsDir(out)
+    pdir = parts_dir(out)
     parts = pdir.path
     if rank == 0:
         os.makedirs(parts, exist_ok=True)

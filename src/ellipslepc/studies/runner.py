@@ -33,7 +33,7 @@ from ..errors import SolveError
 from ..io import atomic
 from ..io.packings import plain_value
 from ..io.results import write_groups
-from ..io.resume import PartsDir
+from ..io.resume import LockedError, PartsDir, ResumeError, RunLock
 from ..relax.protocol import jam
 from .config import (QuarticConfig, StudyConfig, StudyError, Task, Variant, config_digest,
                      expand_tasks, parse_config)
@@ -206,6 +206,27 @@ def _merge(out, shards, root_attrs):
                     fi.copy(fi[g], fo[parent], name=g.rsplit("/", 1)[1])
 
 
+#: the files a study keeps in OUT.parts/: one shard per finished task (io.resume.PartsDir
+#: refuses anything else there)
+SHARD_NAMES = (r"task[0-9]{5,}[.]h5",)
+
+
+def parts_dir(out):
+    """The resume state of ``study --out OUT``: ``OUT.parts/`` (:class:`io.resume.PartsDir`)."""
+    return PartsDir(out, command="study", shards=SHARD_NAMES)
+
+
+def _complete(out, digest):
+    """Whether ``out`` is already the complete results of this study (a --partial merge
+    running late must not replace it with less)."""
+    try:
+        with h5py.File(out, "r") as f:
+            return (plain_value(f.attrs.get("config_digest")) == digest
+                    and not int(f.attrs.get("partial", 1)))
+    except Exception:  # noqa: BLE001 - missing or unreadable: not complete
+        return False
+
+
 def shard_path(parts, task):
     return os.path.join(parts, f"task{task.index:05d}.h5")     # PartsDir(out).shard(...)
 
@@ -219,34 +240,55 @@ def _shard_ok(path):
 
 
 def run_study(cfg: StudyConfig, text, out, comm=None, partial=False, quiet=False, max_tasks=None,
-              slice_=None):
+              slice_=None, announce=None):
     """Run (or resume) the study `cfg` into `out`.  Returns a dict (n_tasks, n_done, failed,
     merged).  partial: merge whatever tasks are finished (a report of a study in progress);
     max_tasks: run at most this many new tasks on each rank (then stop, resumable);
     slice_ = (k, m): only the tasks with index % m == k (independent jobs of a job array share
-    one OUT.parts; no merge then: a last run without slice_ merges)."""
+    one OUT.parts; no merge then: a last run without slice_ merges); announce: a line rank 0
+    prints once OUT.parts is checked and locked (not with quiet)."""
     rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
     tasks = expand_tasks(cfg)
-    pdir = PartsDir(out)
+    pdir = parts_dir(out)
     parts = pdir.path
     digest = config_digest(cfg)
     t_start = time.perf_counter()
     err = None
+    lock = None
     if rank == 0:
         try:
-            old = pdir.read_manifest()
-            if old is not None:
-                if old.get("config_digest") != digest:
-                    err = (f"{parts} was started with another configuration; remove it or use "
-                           "the same study file")
-            else:
+            # a resume only with the manifest of this configuration; anything else in
+            # OUT.parts is refused, saying what to remove (io.resume.PartsDir.check).
+            # --partial only reads: it makes nothing when there is no run to read
+            resuming = pdir.check(dict(config_digest=digest), keys=("config_digest",),
+                                  label="another configuration (study file)")
+            if not resuming and not partial:
                 pdir.start(dict(config_digest=digest, n_tasks=len(tasks), config=text))
+            if slice_ is not None:     # the slices share OUT.parts: each locks its own
+                lock = RunLock(os.path.join(parts, f"slice{slice_[0]}of{slice_[1]}.lock"),
+                               what=f"slice {slice_[0]}/{slice_[1]} of {out}").acquire()
+        except (ResumeError, LockedError) as e:
+            err = e
         except OSError as e:
-            err = f"{parts}: {e}"
+            err = StudyError(f"{parts}: {e}")
     if comm is not None:
         err = comm.bcast(err, root=0)
-    if err:
-        raise StudyError(err)
+    if err is not None:
+        raise err
+    if rank == 0 and announce and not quiet:
+        print(announce, file=sys.stderr, flush=True)
+    try:
+        return _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quiet,
+                          max_tasks, slice_)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quiet, max_tasks,
+               slice_):
+    rank, size = (0, 1) if comm is None else (comm.Get_rank(), comm.Get_size())
+    parts = pdir.path
 
     def say(msg):
         if not quiet:
@@ -301,14 +343,14 @@ def run_study(cfg: StudyConfig, text, out, comm=None, partial=False, quiet=False
         complete = n_done == len(tasks)
         if slice_ is not None:
             complete = False           # the slices of a job array: a plain run merges
-        if complete or (partial and done and slice_ is None):
+        if complete or (partial and done and slice_ is None and not _complete(out, digest)):
             _merge(out, done, dict(format=FORMAT, format_version=FORMAT_VERSION, config=text,
                                    config_digest=digest, name=cfg.name, n_tasks=len(tasks),
                                    n_done=n_done, partial=np.int8(not complete),
                                    failed=json.dumps(failed),
                                    wall_time=time.perf_counter() - t_start))
             merged = True
-        if complete:
+        if complete and not partial:   # --partial only reads: a plain run removes them
             pdir.remove()
     if comm is not None:
         n_done, merged = comm.bcast((n_done, merged), root=0)

@@ -1,20 +1,86 @@
-"""The default scene of `python -m ellipslepc` (``./run``): a small end-to-end study."""
+"""The default scene of `python -m ellipslepc` (``./run``): a small end-to-end study; and
+:func:`write_figures_report`, the one writer of a study's figures and report (the scene, `study`
+and `figures` use it).
+
+The scene owns ``out/default/`` and refreshes it on every run (its files are replaced without
+``--force``; nothing outside that directory is written).
+"""
 from __future__ import annotations
 
 import os
+import re
 import time
 
 import numpy as np
 
 from .. import spectra
+from ..io import atomic
 from ..io.packings import write_packings
 from ..mechanics.assembly import assemble_petsc
 from ..mechanics.potential import system_from_packing
 from ..parallel import init
 from ..relax.protocol import jam
 from . import config, runner
-from .figures import draw_all
+from . import figures as figmod
+from .figures import CAPTIONS, FIGURES, Skip
 from .report import write_report
+
+
+def figure_files(figdir, only=None):
+    """The files :func:`write_figures_report` may write into ``figdir`` (PNG and PDF of every
+    figure, or of those in ``only``): the outputs a command checks before any work."""
+    return [os.path.join(figdir, f"{name}.{ext}") for name in FIGURES
+            if not only or name in only for ext in ("png", "pdf")]
+
+
+def write_figures_report(res, figdir, report, only=None, progress=None):
+    """Draw the figures of ``res`` into ``figdir`` and write the Markdown report ``report``,
+    together or not at all: everything is written to temporaries first (a staging directory
+    ``figdir/.tmp-<pid>`` and ``report.tmp-<pid>``) and renamed into place only when all of it
+    is written (:func:`ellipslepc.io.atomic.staged`).  A write failure (full disk, read-only
+    directory) raises the OSError naming the final path and leaves nothing behind; a figure
+    without data is skipped, and one that fails otherwise is listed as failed in the report.
+    Returns ``(drawn, report)``; ``drawn`` as :func:`studies.figures.draw_all`."""
+    drawn = {}
+    stage, current = None, figdir
+    try:
+        with atomic.staged() as st:
+            stage = st.directory(figdir)
+            for name in FIGURES:
+                if only and name not in only:
+                    continue
+                current = os.path.join(figdir, f"{name}.png")
+                try:
+                    files, note = getattr(figmod, name)(res, stage)
+                    files = [st.target(f) for f in files]
+                    drawn[name] = dict(files=files, caption=CAPTIONS[name], note=note)
+                    msg = f"figures: {name} -> {files[0]}"
+                except Skip as e:
+                    drawn[name] = dict(files=[], caption=CAPTIONS[name], note=f"skipped: {e}")
+                    msg = f"figures: {name} skipped ({e})"
+                except (OSError, MemoryError):
+                    raise                    # a write failure ends the whole write
+                except Exception as e:  # noqa: BLE001 - a broken figure must not lose the others
+                    drawn[name] = dict(files=[], caption=CAPTIONS[name],
+                                       note=f"failed: {type(e).__name__}: {e}")
+                    msg = f"figures: {name} FAILED ({type(e).__name__}: {' '.join(str(e).split())})"
+                if progress:
+                    progress(msg)
+            current = report
+            write_report(res, drawn, st.file(report), figdir)
+            current = figdir
+    except OSError as e:
+        name = getattr(e, "filename", None)
+        if name is None:
+            name = current
+        else:                      # the final path, not the temporary that failed
+            for _ in range(2):
+                name = re.sub(r"[.]tmp-[0-9]+([.][A-Za-z0-9]+)?$", "", str(name))
+            if stage is not None and os.path.dirname(os.path.abspath(name)) == \
+                    os.path.abspath(stage):
+                name = os.path.join(figdir, os.path.basename(name))
+        raise OSError(e.errno, e.strerror or str(e), name) from None
+    return drawn, report
 
 
 DEFAULT_SCENE_TOML = """name = "default"
@@ -116,8 +182,7 @@ def default_scene(petsc_args=(), out_dir=None, N=64, alphas=(1.05, 2.0), dphis=(
         figdir = os.path.join(out_dir, "figures")
         print("drawing figures ...", flush=True)
         res = runner.read_study(rpath)
-        drawn = draw_all(res, figdir)
-        rep = write_report(res, drawn, os.path.join(out_dir, "report.md"), figdir)
+        drawn, rep = write_figures_report(res, figdir, os.path.join(out_dir, "report.md"))
 
         def f(x):
             return f"{x:.2e}" if np.isfinite(x) else "nan"
