@@ -77,6 +77,27 @@ def test_progress_returns_do_not_change_the_fire_trajectory(dim, monkeypatch):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+def test_chunked_compiled_loops_give_the_same_fire_and_md_runs(dim, monkeypatch):
+    """The compiled loops return to Python every CHUNK_SECONDS (signals): with one step per
+    call FIRE and damped MD must end bitwise where one long call ends."""
+    import ellipslepc.relax.fire as mn
+    runs = []
+    for seconds in (1e9, 0.0):               # 0: every call does one step
+        monkeypatch.setattr(mn, "CHUNK_SECONDS", seconds)
+        pk, s = config(dim)
+        r = fire_minimize(s, pk.mass, pk.inertia, ftol=1e-9, maxsteps=3000)
+        pk2, s2 = config(dim, seed=5)
+        m = md_minimize(s2, pk2.mass, pk2.inertia, ktol=1e-14, maxsteps=4000)
+        runs.append((r, s.position.copy(), s.orientation.copy(),
+                     m, s2.position.copy(), s2.orientation.copy()))
+    (r1, x1, u1, m1, y1, v1), (r2, x2, u2, m2, y2, v2) = runs
+    assert r1.steps == r2.steps > 100 and r1.energy == r2.energy and r1.status == r2.status
+    assert m1.steps == m2.steps > 100 and m1.energy == m2.energy and m1.status == m2.status
+    for a, b in ((x1, x2), (u1, u2), (y1, y2), (v1, v2)):
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 def test_newton_step_by_mumps_equals_superlu(dim, monkeypatch):
     """Large systems solve the Newton step with MUMPS: same polish, same floor as spsolve."""
     import ellipslepc.relax.newton as mn

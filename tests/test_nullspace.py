@@ -199,8 +199,9 @@ def test_rattlers(packs):
     assert z["nz_rule"]
     d = spectra.analyse(pk, solver="dense")
     s = spectra.analyse(pk, solver="slepc", nev=10)
-    for key in ("n_zero_h", "n_quartic", "nz_rule", "n_trivial", "n_dropped"):
+    for key in ("n_zero_h", "n_quartic", "n_self_stress", "nz_rule", "n_trivial", "n_dropped"):
         assert d.attrs[key] == s.attrs[key], key
+    assert d.attrs["n_self_stress"] == 1 and d.attrs["h_gap"] >= ns.GAP_MIN
     t = tile_packing(pk, (3, 3))
     zt, ct = zero_modes(t, "slepc")
     assert zt["n_quartic"] == ct["n_iso"] - ct["n_contacts"]

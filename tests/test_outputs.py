@@ -311,3 +311,18 @@ def test_full_disk_is_one_line_with_the_path(files, full_disk, cmd):
     assert rc == 1 and one_line(se) and out in se, se
     left = sorted(set(os.listdir(full_disk)) - {"filler"})
     assert left == [], left
+
+
+def test_launched_ranks_counts_a_pmix_step(monkeypatch):
+    """Under ``srun --mpi=pmix`` only the step's task count tells how many ranks there are: without
+    it every rank would take the run lock as rank 0 and all but one would refuse."""
+    from ellipslepc.cli.args import launched_ranks
+    for key in ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_SIZE", "MPI_LOCALNRANKS",
+                "SLURM_STEP_NUM_TASKS"):
+        monkeypatch.delenv(key, raising=False)
+    assert launched_ranks() == 1
+    monkeypatch.setenv("PMIX_RANK", "1")
+    monkeypatch.setenv("SLURM_STEP_NUM_TASKS", "2")
+    assert launched_ranks() == 2
+    monkeypatch.setenv("SLURM_STEP_NUM_TASKS", "x")
+    assert launched_ranks() == 1

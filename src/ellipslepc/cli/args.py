@@ -200,9 +200,12 @@ def check_output_dir(path, option="--out"):
 
 
 def launched_ranks():
-    """The number of ranks this process was started with (mpirun, srun with PMI), read from
-    the launcher's environment without starting MPI."""
-    for key in ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_SIZE", "MPI_LOCALNRANKS"):
+    """The number of ranks this process was started with (mpirun, srun with PMI or PMIx), read
+    from the launcher's environment without starting MPI.  PMIx exports no size: under
+    ``srun --mpi=pmix`` the step's task count stands for it.  Counting too many is harmless (MPI
+    starts as a singleton); counting too few is not (every rank would act as rank 0)."""
+    for key in ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_SIZE", "MPI_LOCALNRANKS",
+                "SLURM_STEP_NUM_TASKS"):
         try:
             n = int(os.environ.get(key, ""))
         except ValueError:

@@ -11,7 +11,7 @@ from ..studies.config import FitsConfig, StudyError
 from ..studies.figures import FIGURES
 from ..studies.runner import read_study
 from ..studies.scene import figure_files, write_figures_report
-from .args import UsageError, check_output_dir, check_outputs, file_kind
+from .args import UsageError, check_output_dir, check_outputs, file_kind, output_lock
 
 HELP = "draw Figs. 5-20 (PNG, PDF), fit the scaling laws and write the report of a study"
 
@@ -55,11 +55,20 @@ def run(a, petsc_args):
         if bad or not only:
             raise UsageError(f"ellipslepc figures: --only: unknown figure(s) {', '.join(bad)} "
                              f"(known: {', '.join(FIGURES)})")
-    try:
-        check_output_dir(figdir, "--out")
-        check_outputs(side_outputs(figdir, rep, only), a.force, inputs=[a.results])
-    except UsageError as e:
-        raise UsageError(f"ellipslepc figures: {e}") from None
+
+    def check():
+        try:
+            check_output_dir(figdir, "--out")
+            check_outputs(side_outputs(figdir, rep, only), a.force, inputs=[a.results])
+        except UsageError as e:
+            raise UsageError(f"ellipslepc figures: {e}") from None
+
+    # one run per report (report.md.lock): two figures runs into one directory would mix files
+    with output_lock(rep, check):
+        return _draw(a, figdir, rep, only)
+
+
+def _draw(a, figdir, rep, only):
     if os.path.isfile(a.results):
         memory.check(f"figures of {a.results}", memory.estimate_figures(a.results))
         memory.check_declared(f"figures of {a.results}", 2.0 * declared_file_bytes(a.results))

@@ -28,8 +28,8 @@ from ..errors import EllipslepcError, ResourceError
 from ..parallel import world
 from ..studies.scene import default_scene
 from . import export, figures, info, matrix, modes, pack, quartic, random, relax, show, study
-from .args import (Parser, UsageError, check_mpi_tmpdir, launched_ranks, petsc_message,
-                   split_petsc_args, start_petsc)
+from .args import (Parser, UsageError, check_mpi_tmpdir, launched_ranks, output_lock,
+                   petsc_message, split_petsc_args, start_petsc)
 
 #: every subcommand: a module with HELP, add_arguments(parser) and run(args, petsc_args)
 COMMANDS = {"random": random, "pack": pack, "relax": relax, "info": info, "matrix": matrix,
@@ -54,7 +54,10 @@ MPI_COMMANDS = {None, "pack", "relax", "modes", "matrix", "quartic", "study"}
 
 def cmd_default(petsc_args):
     start_petsc(petsc_args)
-    return default_scene(petsc_args)
+    out_dir = os.path.join(os.getcwd(), "out", "default")
+    os.makedirs(os.path.dirname(out_dir), exist_ok=True)
+    with output_lock(out_dir):        # out/default.lock: one default run per directory
+        return default_scene(petsc_args, out_dir=out_dir)
 
 
 class Terminated(KeyboardInterrupt):

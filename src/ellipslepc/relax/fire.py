@@ -5,7 +5,10 @@ al., Comput. Mater. Sci. 175, 109584 (2020)) runs on the generalised coordinates
 :mod:`ellipslepc.core.geometry`: translations and rotations, with masses m and moments of inertia I.
 Velocity mixing uses the mass-weighted metric (sqrt(m) v and F / sqrt(m)), so translations and
 rotations are mixed consistently.  The whole loop (frames, pair forces, integration) is one Numba
-call; it hands control back to Python only when the Verlet list must be rebuilt.  With an MPI
+call; it hands control back to Python when the Verlet list must be rebuilt, every PROGRESS_STEPS
+steps, and at least every CHUNK_SECONDS of compiled work (so that SIGINT/SIGTERM, which Python
+handles only between calls, end a run within a fraction of a second; a return that is not a
+rebuild leaves the state untouched, so the result is bitwise the same).  With an MPI
 communicator of several ranks (``fire_minimize(comm=...)``) the step loop runs in Python around the
 same compiled parts: each rank evaluates its block of the pair list, the forces are summed with an
 Allreduce, and every rank integrates the whole (replicated) configuration.
@@ -236,14 +239,22 @@ def _make_fire(d, dr):
                ktol, gamma, dt, F):
         """Damped MD, paper Eqs. 3-4 (m r'' = F - b_r v, I theta'' = T - b_theta theta', with
         b = gamma m, gamma I), by velocity Verlet with the damping treated implicitly.  Stops when
-        K/N < ktol.  st: [unused, unused, unused, steps].  Returns (status, V, residual, nc)."""
+        K/N < ktol.  st: [resume, V, n_c, steps]: a MAXSTEPS return stores the last evaluation
+        (F, V, n_c) and sets resume, so that the next call carries on without evaluating the
+        forces again (as in run).  Returns (status, V, residual, nc)."""
         N = pos.shape[0]
         Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = workspace(N)
         steps = int(st[3])
         half2 = (0.5 * skin) ** 2
-        frames(mu, semi, Q, dQ)
-        E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf,
-                             0, pairs.shape[0])
+        E = 0.0
+        nc = 0
+        if st[0] != 0.0:
+            E, nc = st[1], int(st[2])
+            st[0] = 0.0
+        else:
+            frames(mu, semi, Q, dQ)
+            E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V,
+                                 wf, 0, pairs.shape[0])
         status = MAXSTEPS
         damp = 1.0 / (1.0 + 0.5 * dt * gamma)
         while steps < maxsteps:
@@ -266,6 +277,8 @@ def _make_fire(d, dr):
             if moved_far(pos, ref, box, half2):
                 status = REBUILD
                 break
+        if status == MAXSTEPS:
+            st[0], st[1], st[2] = 1.0, E, nc
         res = max_residual(F, semi)
         st[3] = steps
         return status, E, res, nc
@@ -315,6 +328,27 @@ DT_MAX = 0.4
 # Verlet rebuild leaves the state untouched, so the result does not depend on it.
 PROGRESS_STEPS = 1000
 
+#: the longest stretch of compiled FIRE / MD steps between two returns to Python (seconds):
+#: Python runs its signal handlers only between calls, so this bounds how long SIGINT/SIGTERM wait.
+CHUNK_SECONDS = 0.25
+
+
+class _Chunks:
+    """Step budgets for the compiled loops: as many steps as the measured rate fits into
+    CHUNK_SECONDS (the first call, which may compile, gets a few)."""
+
+    def __init__(self):
+        self.steps = 8
+
+    def stop(self, done, limit):
+        """The step count at which the next call returns, at most ``limit``."""
+        return min(int(limit), int(done) + self.steps)
+
+    def measured(self, steps, seconds):
+        if steps > 0:
+            rate = steps / max(seconds, 1e-6)
+            self.steps = int(min(max(1.0, CHUNK_SECONDS * rate), 1e9))
+
 
 def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vstop=-1.0,
                   maxsteps=1_000_000, dtmax=None, dt0=None, comm=None, params=None,
@@ -356,16 +390,20 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
                                        float(dtmax), F, prm, comm, progress)
     else:
         run = _FIRE[dim]
+        chunks = _Chunks()
         while True:
-            stop = min(int(maxsteps), (int(st[3]) // PROGRESS_STEPS + 1) * PROGRESS_STEPS)
+            stop = chunks.stop(st[3], min(int(maxsteps),
+                                          (int(st[3]) // PROGRESS_STEPS + 1) * PROGRESS_STEPS))
+            s0, t1 = int(st[3]), time.perf_counter()
             status, E, res, nc = run(pos, mu, system.semi_axes, system.box, system.pairs,
                                      system.lam, minv, system.verlet.position_at_build,
                                      system.skin, system.model, system.eps, vel, st,
                                      stop, float(ftol), float(ftol_rel), float(vstop),
                                      float(dtmax), F, prm)
+            chunks.measured(int(st[3]) - s0, time.perf_counter() - t1)
             if status == MAXSTEPS and st[3] < maxsteps:
-                # only a progress stop: pos, mu, vel and st carry on unchanged
-                if progress is not None:
+                # only a chunk or progress stop: pos, mu, vel and st carry on unchanged
+                if progress is not None and int(st[3]) % PROGRESS_STEPS == 0:
                     progress("fire", int(st[3]), E / N, res, (pos, mu))
                 continue
             system.set_configuration(pos % system.box, mu)
@@ -451,11 +489,17 @@ def md_minimize(system, mass=None, inertia=None, ktol=1e-20, gamma=None, dt=None
     F = np.empty((N, system.d_f))
     pos, mu = system.position.copy(), system.orientation.copy()
     builds0 = system.n_builds
+    chunks = _Chunks()
     while True:
+        s0, t1 = int(st[3]), time.perf_counter()
         status, E, res, nc = _MD[dim](pos, mu, system.semi_axes, system.box, system.pairs,
                                       system.lam, minv, system.verlet.position_at_build,
                                       system.skin, system.model, system.eps, vel, st,
-                                      int(maxsteps), float(ktol), float(gamma), float(dt), F)
+                                      chunks.stop(st[3], maxsteps), float(ktol), float(gamma),
+                                      float(dt), F)
+        chunks.measured(int(st[3]) - s0, time.perf_counter() - t1)
+        if status == MAXSTEPS and st[3] < maxsteps:
+            continue                 # a chunk stop: pos, mu, vel, F and st carry on unchanged
         system.set_configuration(pos % system.box, mu)
         pos, mu = system.position.copy(), system.orientation.copy()
         if status != REBUILD:

@@ -20,7 +20,7 @@ from ..mechanics.potential import system_from_packing
 from .common import (NEGATIVE_REL, ModesResult, add_dos, common_attrs, packing_matrices,
                      check_dense_memory, counting, mode_projections, translation_vectors,
                      zero_count)
-from .nullspace import h_zero_modes
+from .nullspace import MODES_ATTRS, h_zero_modes
 
 def _deflated_eigh(A, T, vectors=True):
     """Eigenpairs of dense symmetric A on the complement of the orthonormal columns T.
@@ -107,8 +107,7 @@ def analyse_dense(packing, nev, vectors, want_dos, quantities, model, bins):
         ds["s_eigenvalues"] = np.linalg.eigvalsh(S.toarray())
         z = h_zero_modes(packing, system, cnt, method="auto")
         nq = z["n_quartic"]
-        attrs.update({k: z[k] for k in ("n_zero_h", "n_quartic", "h_gap", "h_zero_threshold",
-                                        "nz_rule")})
+        attrs.update({k: z[k] for k in MODES_ATTRS})
         if want_dos:
             add_dos(ds, attrs, w, packing, bins, nq)
     if vectors:

@@ -49,6 +49,8 @@ from ..parallel import block_range, init
 
 #: the gap ratio below which the count is refused
 GAP_MIN = 1e6
+#: the zero-mode attributes a modes file stores from :func:`h_zero_modes` (docs/format.md)
+MODES_ATTRS = ("n_zero_h", "n_quartic", "n_self_stress", "h_gap", "h_zero_threshold", "nz_rule")
 #: a zero eigenvalue of G lies below ZERO_REL ||G||_inf
 ZERO_REL = 1e-8
 #: lowest eigenvalues of G computed first (doubled while they are all zeros)

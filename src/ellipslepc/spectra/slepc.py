@@ -29,7 +29,7 @@ from ..mechanics.potential import system_from_packing
 from ..parallel import block_range, init
 from .common import (NEGATIVE_REL, ModesResult, add_dos, common_attrs, counting, dos_edges,
                      mode_projections, omega_unit, translation_vectors)
-from .nullspace import h_zero_modes
+from .nullspace import MODES_ATTRS, h_zero_modes
 
 
 def translation_vecs(mass, dim, keep, A):
@@ -171,8 +171,7 @@ def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm
         t1 = time.perf_counter()
         z = h_zero_modes(pk, system, cnt, method="slepc", comm=comm)
         nq = z["n_quartic"]
-        attrs.update({k: z[k] for k in ("n_zero_h", "n_quartic", "h_gap", "h_zero_threshold",
-                                        "nz_rule")})
+        attrs.update({k: z[k] for k in MODES_ATTRS})
         timings["h_zero_modes"] = time.perf_counter() - t1
         if want_dos:
             t1 = time.perf_counter()

@@ -729,6 +729,8 @@ def draw_all(res, outdir, progress=None, only=None) -> Dict[str, dict]:
         except Skip as e:
             out[name] = dict(files=[], caption=CAPTIONS[name], note=f"skipped: {e}")
             msg = f"figures: {name} skipped ({e})"
+        except OSError:         # writing failed (disk full, read-only): the whole run fails
+            raise
         except Exception as e:  # a broken figure must not lose the others
             import traceback
             traceback.print_exc()
