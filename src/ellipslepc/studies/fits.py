@@ -11,6 +11,9 @@ Definitions (Schreck, Mailman, Chakraborty, O'Hern, Phys. Rev. E 85, 061305 (201
   of the rotational band (:func:`band_medians`) are a second, robust estimator.
 * <delta*> (Sec. III C) is the mean of delta* over every analysed mode of the quartic band of
   every packing of a set (:func:`set_delta_star`).
+* 1 - e_0 . e_0^DM (Sec. I, ~ dphi^2) of a quartic-band mode is 1 - sqrt(1 - null_defect)
+  (:func:`e0_deviation`); a set's value is the median over its analysed band modes
+  (:func:`e0_table`).  N_r / N (Sec. II E) per aspect ratio: :func:`rattler_fraction`.
 * Fit ranges: alpha_min < alpha - 1 <= alpha_max with aspect ratios compared to
   :data:`ALPHA_ATOL`; the fits in dphi (omega_1, delta*) over the paper's compression range of
   Figs. 9b / 10b (:data:`PAPER_DPHI_RANGE`, [fits] dphi_min / dphi_max), and again over every
@@ -192,6 +195,80 @@ def quartic_rows(r):
 
 def dphis_with(recs):
     return sorted(set(float(r.attrs["dphi"]) for r in recs if float(r.attrs["dphi"]) > 0))
+
+
+def pick_N(recs, target):
+    """The system size to draw when a figure of the paper is at N = `target`: target itself when
+    the records have it, else the nearest in log N (the larger on a tie); None without
+    records."""
+    Ns = sorted({int(r.attrs["N"]) for r in recs})
+    if not Ns:
+        return None
+    if int(target) in Ns:
+        return int(target)
+    return min(Ns, key=lambda n: (abs(math.log(n / target)), -n))
+
+
+def at_N(recs, N):
+    """The records of system size N."""
+    return [r for r in recs if int(r.attrs["N"]) == int(N)]
+
+
+def same_dphi(a, b):
+    """Whether two compressions are the same (relative tolerance DPHI_RTOL; 0 only equals 0)."""
+    return math.isclose(float(a), float(b), rel_tol=DPHI_RTOL, abs_tol=0.0)
+
+
+# ------------------------------------------------------------------------------- rattlers
+
+def rattler_fraction(recs):
+    """N_r / N per aspect ratio (Sec. II E): [(alpha, mean, s.e.m., packings)] in increasing
+    alpha, the mean and standard error over the packings of `recs` (N_r: particles with fewer
+    than d + 1 contacts, removed recursively, the n_rattlers attribute)."""
+    out = []
+    for a in values_of(recs, "alpha"):
+        x = [float(r.attrs["n_rattlers"]) / float(r.attrs["N"]) for r in sel(recs, alpha=a)
+             if "n_rattlers" in r.attrs]
+        m, e, n = mean_sem(x)
+        out.append((a, m, e, n))
+    return out
+
+
+# ------------------------------------------------------------------------------- e_0 vs e_0^DM
+
+def e0_deviation(r):
+    """1 - e_0 . e_0^DM of every analysed quartic-band mode of a record (Sec. I: ~ dphi^2).
+
+    The band mode m = e_0^DM (a unit eigenvector of the mass-weighted M) and e_0 = P0 m / |P0 m|,
+    the unit vector of the null space of the mass-weighted H nearest to it (P0 its projector),
+    have e_0 . e_0^DM = |P0 m| = sqrt(1 - d), where d = 1 - |P0 m|^2 is the null-space defect
+    the quartic analysis stores (quartic_null_defect); computed as d / (1 + sqrt(1 - d)), without
+    cancellation.  Empty without the per-mode data."""
+    if "quartic_null_defect" not in r.data or "quartic_quartic_band" not in r.data:
+        return np.zeros(0)
+    d = np.asarray(r["quartic_null_defect"], dtype=float)
+    band = np.asarray(r["quartic_quartic_band"], dtype=bool)
+    d = np.clip(d[band & np.isfinite(d)], 0.0, 1.0)
+    return d / (1.0 + np.sqrt(1.0 - d))
+
+
+def e0_table(recs):
+    """One dict per set (:func:`group_sets`) with quartic-band data: dim, N, alpha, variant,
+    dphi, median (the median of 1 - e_0 . e_0^DM over every analysed band mode of every
+    packing of the set, :func:`e0_deviation`), modes, packings, records."""
+    out = []
+    for key, rr in group_sets(recs).items():
+        dim, N, alpha, variant, dphi = key
+        vals = [e0_deviation(r) for r in rr]
+        vals = [v for v in vals if len(v)]
+        if not vals:
+            continue
+        allv = np.concatenate(vals)
+        out.append(dict(dim=dim, N=N, alpha=alpha, variant=variant, dphi=dphi,
+                        median=float(np.median(allv)), modes=int(len(allv)),
+                        packings=len(vals), records=rr))
+    return out
+
 
 def fit_loglog(y, *xs):
     """log y = c + sum_k a_k log x_k by least squares: (a (k,), se (k,), n, c).  Standard
@@ -631,6 +708,24 @@ def compute_fits(res) -> List[dict]:
                 fit_offset(f"delta* offset fit ({D})",
                            "delta* = A (dphi + dphi_0)^a (alpha-1)^b", qs, "delta_star", 0.5,
                            -0.25, est + "; every dphi > 0, dphi_0 fitted", pspan=span_ds)
+        # 1 - e_0 . e_0^DM of the quartic band (Sec. I: ~ dphi^2; no figure in the paper)
+        es = [s for s in e0_table(pk) if s["median"] > 0]
+        if es:
+            ey = np.array([s["median"] for s in es], dtype=float)
+            exd = np.array([s["dphi"] for s in es])
+            exa = np.array([s["alpha"] - 1 for s in es])
+            if len(set(exa)) > 1:
+                a, se, n, _ = fit_loglog(ey, exd, exa)
+            else:
+                a, se, n, _ = fit_loglog(ey, exd)
+            add(f"1 - e_0.e_0^DM ({D})", "1 - e_0.e_0^DM ~ dphi^a" + (" (alpha-1)^b"
+                                                                   if len(set(exa)) > 1 else ""),
+                "a (dphi)", 2.0, a[0], se[0], n, f"{arng}, every dphi > 0 with quartic data",
+                srecs(es), exa, exd,
+                "median of 1 - e_0.e_0^DM = 1 - sqrt(1 - null_defect) over the analysed "
+                "quartic-band modes of each (alpha, dphi) set",
+                why="" if len(set(exd)) > 1 else "quartic-band data at fewer than 2 dphi",
+                paper_span=span_w1)
         # <T> of the low and intermediate bands at the smallest dphi (Figs. 16b, 17 insets)
         T = np.array([low_mid_T(r) for r in r0]).reshape(-1, 2)
         for j, band in ((0, "low"), (1, "intermediate")):
