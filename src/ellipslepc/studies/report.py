@@ -11,7 +11,7 @@ from ..io import atomic
 from .config import expand_tasks
 from .fits import (ALPHA_ATOL, PAPER_DPHI_RANGE, PAPER_N, VERDICT_RTOL, alpha_range,
                    compute_fits, dos_bins, dphi_range, ensemble_table, main, mean_sem,
-                   values_of)
+                   rattler_fraction, values_of)
 
 
 def _f(x, fmt=".3g"):
@@ -56,6 +56,38 @@ def summary_rows(res):
                                           for r in rr])[0]
         rows.append(row)
     return rows
+
+
+def rattler_section(res):
+    """The report's lines on N_r / N vs alpha (Sec. II E): one row per (dim, N, alpha) of the
+    main series, mean ± s.e.m. over the packings at onset and over those at dphi > 0."""
+    L = ["## Rattlers: N_r / N vs alpha\n",
+         "The paper (Sec. II E): the number of rattlers (particles with fewer than d + 1 "
+         "contacts, removed recursively) falls from about 5% of the system at alpha = 1 to "
+         "zero for alpha > 1.2, in 2D and 3D.  Ours: N_r / N, mean ± s.e.m. over the packings "
+         "of the main series (figure extra_rattlers).\n",
+         "| dim | N | alpha | packings at onset | N_r/N at onset | packings at dphi > 0 | "
+         "N_r/N at dphi > 0 |",
+         "|---|---|---|---|---|---|---|"]
+    n = 0
+    for dim in (2, 3):
+        rr = main(res, dim)
+        for N in sorted({int(r.attrs["N"]) for r in rr}):
+            x = [r for r in rr if int(r.attrs["N"]) == N]
+            on = {row[0]: row for row in rattler_fraction([r for r in x
+                                                           if r.attrs["dphi"] == 0])}
+            co = {row[0]: row for row in rattler_fraction([r for r in x
+                                                           if r.attrs["dphi"] > 0])}
+            for a in values_of(x, "alpha"):
+                o = on.get(a, (a, math.nan, math.nan, 0))
+                c = co.get(a, (a, math.nan, math.nan, 0))
+                L.append(f"| {dim} | {N} | {a:g} | {o[3]} | {_pm(o[1], o[2], '.4f')} | "
+                         f"{c[3]} | {_pm(c[1], c[2], '.4f')} |")
+                n += 1
+    if not n:
+        return []
+    L.append("")
+    return L
 
 
 def missing_packings(res):
@@ -108,6 +140,10 @@ def _fits_method(res, lo, hi):
         "the aspect ratios where omega_2 < omega_3 (Sec. III A); <T> at the smallest dphi.\n"
         "* **delta\\*** is <delta*>, the mean of delta* over every analysed mode of the quartic "
         "band of every packing of a set (Sec. III C; modes with c4 <= 0 have none).\n"
+        "* **1 - e_0.e_0^DM** (Sec. I: ~ dphi^2, no figure in the paper): e_0^DM a "
+        "quartic-band mode of M, e_0 the unit null vector of H nearest to it, so "
+        "e_0.e_0^DM = sqrt(1 - null defect); one point per (alpha, dphi) set, the median over "
+        "every analysed band mode, fitted over every dphi > 0 with quartic data.\n"
         "* **Verdict**: reproduced when |ours - paper| <= max(2 s.e., "
         f"{VERDICT_RTOL:.0%} of the paper's value); inconclusive when the s.e. exceeds a "
         "quarter of the paper's value or cannot be computed; not tested without enough "
@@ -166,6 +202,8 @@ def write_report(res, drawn, path, figdir):
             L.append(f"| {dim} | {a:g} | {len(x)} | {rule} | {_pm(*mean_sem([r.attrs['z'] for r in on])[:2], '.4f')} | "
                      f"{_pm(*mean_sem([r.attrs['phi_J'] for r in on])[:2], '.5f')} |")
     L.append("")
+    # ---------------------------------------------------------------- rattlers
+    L.extend(rattler_section(res))
     # ---------------------------------------------------------------- fits
     fits = compute_fits(res)
     L.append("## Scaling laws: ours vs the paper\n")
