@@ -248,6 +248,15 @@ def test_a_2d_only_study_draws_2d_only_figures(drawn):
     assert "N = 30 (the paper: 240, not in the study)" in out["fig14"]["note"]
 
 
+def test_a_3d_only_study_keeps_the_papers_panel_b(drawn):
+    out = figures.draw_all(results(quartic_3d(N=512)), "out",
+                           only=["fig06", "fig14", "fig15", "extra_e0"])
+    assert out["fig06"]["files"] == [] and "no 2D" in out["fig06"]["note"]
+    for name in ("fig14", "fig15", "extra_e0"):
+        ax, = main_axes(drawn[name])
+        assert ax.get_title().startswith("(b) 3D, N = 512"), name
+
+
 def test_legends_sit_beside_the_data(drawn, tmp_path):
     """Rendered: no legend overlaps the axes it belongs to."""
     res = results(quartic_2d(N=240) + quartic_3d(N=512))

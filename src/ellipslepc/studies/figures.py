@@ -63,6 +63,8 @@ def _save(fig, outdir, name):
 STYLES = ["-", ":", "--", "-.", (0, (3, 1, 1, 1, 1, 1)), (0, (5, 1)), (0, (1, 1))]
 COLORS = ["k", "tab:red", "tab:green", "tab:blue", "tab:purple", "tab:cyan", "tab:orange"]
 MARKERS = ["o", "s", "D", "^", "v", "x", "+", "*"]
+#: the paper's panel of each dimension in the 2D / 3D figures (Figs. 5, 14, 15): (a) 2D, (b) 3D
+PANEL = {2: "a", 3: "b"}
 
 
 # ------------------------------------------------------------------------------- data helpers
@@ -210,7 +212,8 @@ def fig05(res, outdir):
         raise Skip("no onset packings in the main series")
     fig, axes = _figure(len(panels), width=4.2)
     notes = []
-    for ax, (dim, N, rr, nN), lab in zip(axes, panels, "ab"):
+    for ax, (dim, N, rr, nN) in zip(axes, panels):
+        lab = PANEL[dim]
         zi = 6 if dim == 2 else 10
         ax.axhline(zi, ls="--", color="k", lw=0.8, label=f"z_iso = {zi}")
         xs, ms, es = [], [], []
@@ -489,7 +492,8 @@ def fig14(res, outdir):
         raise Skip("no quartic response in the study")
     fig, axes = _figure(len(panels), width=4.4)
     drawn, notes = [], []
-    for ax, (dim, N, qr, nN), lab in zip(axes, panels, "ab"):
+    for ax, (dim, N, qr, nN) in zip(axes, panels):
+        lab = PANEL[dim]
         d0, nd = _paper_dphi(qr, 1e-7)
         if d0 is None:
             d0, nd = 0.0, "dphi = 0 (the paper: 1e-07, not in the study)"
@@ -532,7 +536,8 @@ def fig15(res, outdir):
         raise Skip("no quartic response of ellipse/ellipsoid packings")
     fig, axes = _figure(len(panels), width=4.8, height=3.3)
     drawn = []
-    for ax, (dim, N, qr, nN), lab in zip(axes, panels, "ab"):
+    for ax, (dim, N, qr, nN) in zip(axes, panels):
+        lab = PANEL[dim]
         a = nearest(values_of(qr, "alpha"), 1.1)
         d0, nd = _paper_dphi(sel(qr, alpha=a), 1e-7)
         if d0 is None:
@@ -880,7 +885,8 @@ def extra_e0(res, outdir):
         raise Skip("no quartic-band null defects (quartic_null_defect) above onset")
     fig, axes = _figure(len(panels), width=4.4)
     notes = []
-    for ax, (dim, N, t), lab in zip(axes, panels, "ab"):
+    for ax, (dim, N, t) in zip(axes, panels):
+        lab = PANEL[dim]
         al = sorted({s["alpha"] for s in t})
         for k, a in enumerate(al):
             ss = sorted([s for s in t if s["alpha"] == a], key=lambda s: s["dphi"])
