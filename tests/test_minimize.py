@@ -135,3 +135,53 @@ def test_auto_relax_is_insensitive_to_one_ulp_and_lbfgs_reaches_the_floor():
     dx -= pk.box * np.rint(dx / pk.box)
     dx -= dx.mean(axis=0)
     assert np.abs(dx).max() < 1e-12
+
+
+def _fire_energy_after(steps, vtol):
+    """V after `steps` steps of the FIRE run that relax(stop="vtol") makes (same start, same
+    parameters, so bitwise the same trajectory, cut short by maxsteps)."""
+    pk, s = config(2)
+    r = fire_minimize(s, pk.mass, pk.inertia, ftol=1e-15, ftol_rel=0.0, vstop=vtol, dvtol=vtol,
+                      maxsteps=steps)
+    assert r.status == "maxsteps" and r.steps == steps
+    return r.energy
+
+
+def test_vtol_stop_is_the_papers_rule_and_sets_the_accuracy():
+    """stop = "vtol" (paper Sec. II B, Fig. 18a): FIRE ends at V/N <= V_tol or at a relative
+    energy change |V_{t+1} - V_t| / V_t <= V_tol between successive steps; V_tol = 1e-8 ends
+    sooner, and less balanced, than 1e-16."""
+    from ellipslepc.relax import relax
+    from ellipslepc.relax.driver import measured_residual
+    out = {}
+    for vtol in (1e-8, 1e-16):
+        pk, s = config(2)
+        r = relax(s, pk.mass, pk.inertia, vstop=vtol, stop="vtol")
+        assert r.converged and r.steps > 2, r
+        V1 = r.energy                     # V at the last evaluation, where FIRE stopped
+        # the rule holds at the stop ...
+        V0 = _fire_energy_after(r.steps - 1, vtol)
+        if r.status == "energy change below V_tol":
+            assert abs(V1 - V0) <= vtol * V0, (vtol, V0, V1)
+        else:
+            assert r.status == "energy below vstop" and V1 / pk.N <= vtol
+        # ... and did not one step before
+        Vm = _fire_energy_after(r.steps - 2, vtol)
+        assert abs(V0 - Vm) > vtol * Vm and V0 / pk.N > vtol
+        out[vtol] = (r.steps, measured_residual(s)[1])
+    (n8, res8), (n16, res16) = out[1e-8], out[1e-16]
+    assert n8 < n16 and res8 > 10 * res16, out
+
+
+def test_stop_rules_refuse_bad_input():
+    from ellipslepc.errors import InputError
+    from ellipslepc.relax import relax
+    from ellipslepc.relax.protocol import jam
+    pk, s = config(2)
+    for kw, msg in ((dict(stop="bogus"), "stop: must be one of floor, vtol"),
+                    (dict(stop="vtol", minimizer="md", vstop=1e-8), "needs minimizer"),
+                    (dict(stop="vtol"), "V_tol = vstop > 0")):
+        with pytest.raises(InputError, match=msg):
+            relax(s, pk.mass, pk.inertia, **kw)
+    with pytest.raises(InputError, match="needs minimizer"):
+        jam(12, 2, 1.05, dphis=[1e-5], stop="vtol", minimizer="md")

@@ -58,6 +58,9 @@ def _cfg(tmp_path, text, name="s.toml"):
     (TINY.replace("N = [16]", "N = ['a']"), "must be a number"),
     (TINY + "\n[spectra]\nsolver = 'magic'\n", "solver"),
     (TINY + "\n[[series]]\nname = 'b'\nvariants = [{contact = 'xx'}]\n", "contact"),
+    (TINY + "\n[[series]]\nname = 'b'\nvariants = [{stop = 'cg'}]\n", "stop: must be 'floor' or"),
+    (TINY + "\n[[series]]\nname = 'b'\nvariants = [{stop = 'vtol', minimizer = 'md'}]\n",
+     "needs minimizer auto or fire"),
     (TINY.replace("N = [16]", "N = [4]").replace("alpha = [1.05, 2.0]", "alpha = [4.0]"),
      "too small"),
     ("name = 'x'\n", "[study] table"),
@@ -154,6 +157,26 @@ def test_config_digest_is_the_dict_configs(name):
     # [fits] and description do not enter it
     other = dataclasses.replace(cfg, description="x", fits=study_config.FitsConfig(0.1, 0.01))
     assert study_config.config_digest(other) == study_config.config_digest(cfg)
+
+
+def test_variant_stop_rule_enters_the_digest_only_when_used():
+    """stop = "floor" (the default) leaves a file's digest as it was before the key existed;
+    stop = "vtol" (the paper's V_tol rule) makes other tasks, hence another digest."""
+    digests = {}
+    for stop in (None, "floor", "vtol"):
+        v = "{vtol = 1e-8}" if stop is None else f"{{vtol = 1e-8, stop = '{stop}'}}"
+        cfg = study_config.parse_config(TINY + f"[[series]]\nname = 'b'\nvariants = [{v}]\n")
+        assert cfg.series[1].variants[0].stop == (stop or "floor")
+        digests[stop] = study_config.config_digest(cfg)
+    assert digests[None] == digests["floor"] != digests["vtol"]
+    assert digests[None] == _dict_config_digest(TINY + "[[series]]\nname = 'b'\n"
+                                                "variants = [{vtol = 1e-8}]\n")
+    # the shipped fig18a series minimise to V_tol
+    for name in ("paper-2d", "paper-2d-n64"):
+        cfg, _ = study_config.load_config(os.path.join(ROOT, "studies", f"{name}.toml"))
+        fig18a = [s for s in cfg.series if s.name == "fig18a"][0]
+        assert {v.stop for v in fig18a.variants} == {"vtol"}
+        assert {v.vtol for v in fig18a.variants} == {1e-16, 1e-8}
 
 
 def test_config_objects():

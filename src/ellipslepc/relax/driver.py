@@ -33,6 +33,17 @@ MINIMIZERS = ("auto", "fire", "cg", "newton", "md", "lbfgs")
 #: all but lbfgs, which is relax-only (its minimum depends on the rank count)
 PROTOCOL_MINIMIZERS = tuple(m for m in MINIMIZERS if m != "lbfgs")
 
+#: how a minimisation ends (docs/packing.md, "Stopping rules"):
+#: "floor" (the default): to the round-off floor of the residual (a protocol step: until
+#: V/N <= V_tol or a positive-energy minimum is found); "vtol": the paper's rule of Sec. II B,
+#: V/N <= V_tol or |V_{t+1} - V_t| / V_t <= V_tol between successive iterations (FIRE steps),
+#: whichever comes first, with no Newton polish: V_tol sets the minimiser's accuracy (Fig. 18a)
+STOP_RULES = ("floor", "vtol")
+
+#: the minimisers that the "vtol" rule applies to: FIRE is the iteration it counts ("auto"
+#: without its Newton polish is FIRE alone); md stops on K_tol, TAO and Newton on residuals
+VTOL_MINIMIZERS = ("auto", "fire")
+
 #: contact model name of each integer code of core.geometry (System.model)
 MODEL_NAMES = {code: name for name, code in MODELS.items()}
 
@@ -43,7 +54,7 @@ TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-sea
 PROTOCOL_FIRE_CHUNK = 3000
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
-          minimizer="auto", ktol=1e-20, comm=None, progress=None):
+          minimizer="auto", ktol=1e-20, comm=None, progress=None, stop="floor"):
     """Minimise `system` in place with `minimizer` (docs/packing.md):
 
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
@@ -62,10 +73,18 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     L-BFGS) in place of FIRE as the first stage:
     2.8x less CPU than FIRE from a random overlapping start at 2D N = 1e4, but a 1-ulp change
     of the input moves its minimum by 1e-2 (FIRE: 2e-16), so its result depends on the rank
-    count (docs/packing.md, "L-BFGS").  Returns a MinResult.
+    count (docs/packing.md, "L-BFGS").
+    stop: one of STOP_RULES.  "vtol" (minimizer auto or fire, vstop = V_tol > 0, protocol steps
+    and ladder alike) is :func:`vtol_minimize`, the paper's stopping rule.  Returns a MinResult.
     """
     if minimizer not in MINIMIZERS:
         raise InputError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
+    check_stop(stop, minimizer)
+    if stop == "vtol":
+        if not vstop > 0:
+            raise InputError(f"stop 'vtol': needs V_tol = vstop > 0, got {vstop!r}")
+        return vtol_minimize(system, mass, inertia, vstop, ftol=ftol, maxsteps=maxsteps,
+                             comm=comm, progress=progress)
     t0 = time.perf_counter()
     if vstop >= 0:
         fr = system.forces()
@@ -142,6 +161,33 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
             r.status = "energy below vstop"
     r.wall_time = time.perf_counter() - t0
     return r
+
+def check_stop(stop, minimizer):
+    """InputError (one line) unless `stop` is one of STOP_RULES and fits `minimizer`."""
+    if stop not in STOP_RULES:
+        raise InputError(f"stop: must be one of {', '.join(STOP_RULES)}, got {stop!r}")
+    if stop == "vtol" and minimizer not in VTOL_MINIMIZERS:
+        raise InputError(f"stop 'vtol' (the paper's V_tol rule on FIRE steps) needs minimizer "
+                         f"{' or '.join(VTOL_MINIMIZERS)}, got {minimizer!r}")
+
+
+def vtol_minimize(system, mass, inertia, vtol, ftol=1e-15, maxsteps=2_000_000, comm=None,
+                  progress=None):
+    """The paper's minimisation (Sec. II B) with FIRE as the routine: stop when V/N <= vtol
+    (status "energy below vstop") or when the relative energy change between successive FIRE
+    steps |V_{t+1} - V_t| / V_t <= vtol (status "energy change below V_tol"), whichever comes
+    first; FIRE's residual rule stays only as a backstop at `ftol` (the round-off floor).
+    No Newton polish: the packing is as accurate as vtol makes it (its residual scales about as
+    sqrt(vtol) of the contact force).  converged: any of these rules, not maxsteps."""
+    t0 = time.perf_counter()
+    r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=0.0, vstop=vtol, dvtol=vtol,
+                      maxsteps=maxsteps, comm=comm, progress=progress)
+    if r.status == "energy change below dvtol":
+        r.status = "energy change below V_tol"
+    r.converged = r.status != "maxsteps"
+    r.wall_time = time.perf_counter() - t0
+    return r
+
 
 def _fmean(system, fr):
     """Mean contact-force magnitude eps (1 - s) / sigma of a ForceResult (0 without contacts)."""

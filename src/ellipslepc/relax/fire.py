@@ -16,6 +16,8 @@ Allreduce, and every rank integrates the whole (replicated) configuration.
 Stopping rules (whichever comes first):
   * residual = max_i max(|F_i|, |T_i| / B_i) <= max(ftol, ftol_rel * mean contact force);
   * V/N <= vstop (the protocol's "unjammed" test, paper Sec. II B);
+  * |V_{t+1} - V_t| / V_t <= dvtol between successive FIRE steps t, t + 1 (the paper's
+    energy-change rule of Sec. II B, with dvtol = V_tol; off at dvtol = 0, the default);
   * maxsteps.
 """
 from __future__ import annotations
@@ -31,9 +33,9 @@ from ..core.packing import default_inertia
 from ..mechanics.potential import pair_force
 from ..parallel import block_range
 
-CONVERGED, UNJAMMED, MAXSTEPS, REBUILD = 0, 1, 2, 3
+CONVERGED, UNJAMMED, MAXSTEPS, REBUILD, ENERGY_CHANGE = 0, 1, 2, 3, 4
 STATUS = {CONVERGED: "converged", UNJAMMED: "energy below vstop", MAXSTEPS: "maxsteps",
-          REBUILD: "rebuild"}
+          REBUILD: "rebuild", ENERGY_CHANGE: "energy change below dvtol"}
 
 # FIRE parameters (Bitzek 2006 defaults)
 N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99
@@ -138,13 +140,16 @@ def _make_fire(d, dr):
         return False
 
     @njit(cache=True)
-    def stop_rule(res, E, nc, fsum, N, ftol, ftol_rel, vstop, steps, maxsteps):
-        """The stopping rules of the module docstring: CONVERGED, UNJAMMED, MAXSTEPS or -1."""
+    def stop_rule(res, E, E_prev, nc, fsum, N, ftol, ftol_rel, vstop, dvtol, steps, maxsteps):
+        """The stopping rules of the module docstring: CONVERGED, UNJAMMED, ENERGY_CHANGE,
+        MAXSTEPS or -1.  E_prev: V of the previous step (NaN at the first evaluation)."""
         fmean = fsum / nc if nc > 0 else 0.0
         if res <= max(ftol, ftol_rel * fmean):
             return CONVERGED
         if E / N <= vstop:
             return UNJAMMED
+        if dvtol > 0.0 and E_prev == E_prev and abs(E - E_prev) <= dvtol * E_prev:
+            return ENERGY_CHANGE
         if steps >= maxsteps:
             return MAXSTEPS
         return -1
@@ -194,13 +199,15 @@ def _make_fire(d, dr):
 
     @njit(cache=True)
     def run(pos, mu, semi, box, pairs, lam, minv, ref, skin, model, eps, vel, st, maxsteps,
-            ftol, ftol_rel, vstop, dtmax, F, prm):
+            ftol, ftol_rel, vstop, dvtol, dtmax, F, prm):
         """FIRE steps until a stopping rule or a needed rebuild.
 
-        st (float array): [dt, alpha, npos, steps_done, resume, V, n_c, sum f]; updated in
-        place.  A MAXSTEPS return stores the last evaluation (F, V, n_c, sum f) and sets resume,
-        so that the next call carries on without evaluating the forces again (a second
+        st (float array): [dt, alpha, npos, steps_done, resume, V, n_c, sum f, V_prev]; updated
+        in place.  A MAXSTEPS return stores the last evaluation (F, V, n_c, sum f) and sets
+        resume, so that the next call carries on without evaluating the forces again (a second
         evaluation at the same point would differ in round-off: the PW lambda is warm-started).
+        V_prev (the energy of the step before, for dvtol; NaN before the first step) is set just
+        before each step, so that a resumed call tests the same pair of energies again.
         minv (N, d_f): inverse masses/inertias.  Returns (status, V, residual, n_contacts).
         """
         N = pos.shape[0]
@@ -222,12 +229,14 @@ def _make_fire(d, dr):
                 E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h,
                                      W, V, wf, 0, pairs.shape[0])
             res = max_residual(F, semi)
-            stop = stop_rule(res, E, nc, fsum, N, ftol, ftol_rel, vstop, st[3], maxsteps)
+            stop = stop_rule(res, E, st[8], nc, fsum, N, ftol, ftol_rel, vstop, dvtol, st[3],
+                             maxsteps)
             if stop >= 0:
                 status = stop
                 if stop == MAXSTEPS:
                     st[4], st[5], st[6], st[7] = 1.0, E, nc, fsum
                 break
+            st[8] = E
             fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
             if moved_far(pos, ref, box, half2):     # the Verlet list must be rebuilt
                 status = REBUILD
@@ -352,11 +361,13 @@ class _Chunks:
 
 def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vstop=-1.0,
                   maxsteps=1_000_000, dtmax=None, dt0=None, comm=None, params=None,
-                  progress=None):
+                  progress=None, dvtol=0.0):
     """Minimise the energy of a :class:`~ellipslepc.mechanics.potential.System` in place with FIRE.
 
     ftol: absolute residual target; ftol_rel: relative to the mean contact force; vstop: stop
-    when V/N <= vstop.  dtmax defaults to DT_MAX * 2 B_min * sqrt(m_min / eps) (DT_MAX = 0.4:
+    when V/N <= vstop; dvtol > 0: stop when |V_{t+1} - V_t| / V_t <= dvtol between two
+    successive steps (status "energy change below dvtol"; the paper's rule, Sec. II B, with
+    vstop = dvtol = V_tol: relax.driver's stop = "vtol").  dtmax defaults to DT_MAX * 2 B_min * sqrt(m_min / eps) (DT_MAX = 0.4:
     0.4 / sqrt(k_max), k_max = eps / (2 B_min)^2 the stiffest contact).
     params: FIRE's (N_min, f_inc, f_dec, alpha0, f_alpha), default Bitzek et al.'s.
     comm: an mpi4py communicator with more than one rank: every rank holds the whole
@@ -378,7 +389,8 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
         dtmax = DT_MAX * 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
     prm = np.array((N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA) if params is None else params,
                    dtype=float)
-    st = np.array([dtmax / 10.0 if dt0 is None else dt0, prm[3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    st = np.array([dtmax / 10.0 if dt0 is None else dt0, prm[3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                   np.nan])
     vel = np.zeros((N, system.d_f))
     F = np.empty((N, system.d_f))
     pos = system.position.copy()
@@ -387,7 +399,7 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
     if comm is not None and comm.Get_size() > 1:
         status, E, res, nc = _fire_mpi(system, pos, mu, minv, vel, st, int(maxsteps),
                                        float(ftol), float(ftol_rel), float(vstop),
-                                       float(dtmax), F, prm, comm, progress)
+                                       float(dvtol), float(dtmax), F, prm, comm, progress)
     else:
         run = _FIRE[dim]
         chunks = _Chunks()
@@ -399,7 +411,7 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
                                      system.lam, minv, system.verlet.position_at_build,
                                      system.skin, system.model, system.eps, vel, st,
                                      stop, float(ftol), float(ftol_rel), float(vstop),
-                                     float(dtmax), F, prm)
+                                     float(dvtol), float(dtmax), F, prm)
             chunks.measured(int(st[3]) - s0, time.perf_counter() - t1)
             if status == MAXSTEPS and st[3] < maxsteps:
                 # only a chunk or progress stop: pos, mu, vel and st carry on unchanged
@@ -413,13 +425,14 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
                 break
             if progress is not None and int(st[3]) % PROGRESS_STEPS == 0:
                 progress("fire", int(st[3]), E / N, res, (pos, mu))
-    conv = status == CONVERGED or (status == UNJAMMED and vstop >= 0)
+    conv = status == CONVERGED or (status == UNJAMMED and vstop >= 0) or \
+        status == ENERGY_CHANGE
     return MinResult(STATUS[status], conv, int(st[3]), float(E), float(res), int(nc),
                      system.n_builds - builds0, time.perf_counter() - t0)
 
 
-def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, dtmax, F, prm,
-              comm, progress=None):
+def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, dvtol, dtmax, F,
+              prm, comm, progress=None):
     """FIRE with the pair forces split over the ranks of `comm` (see fire_minimize)."""
     from mpi4py import MPI
     P_ = _PARTS[system.dim]
@@ -443,9 +456,11 @@ def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, d
         comm.Allreduce(MPI.IN_PLACE, red, op=MPI.SUM)
         E, nc, fsum = float(red[0]), int(round(red[1])), float(red[2])
         res = P_["max_residual"](F, semi)
-        status = P_["stop_rule"](res, E, nc, fsum, N, ftol, ftol_rel, vstop, st[3], maxsteps)
+        status = P_["stop_rule"](res, E, st[8], nc, fsum, N, ftol, ftol_rel, vstop, dvtol, st[3],
+                                 maxsteps)
         if status >= 0:
             break
+        st[8] = E
         if progress is not None and st[3] > 0 and int(st[3]) % PROGRESS_STEPS == 0:
             progress("fire", int(st[3]), E / N, res, (pos, mu))
         step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)

@@ -6,6 +6,9 @@ compression and decompression, halving the step, whenever the minimised V/N cros
 (upwards) or V_tol (downwards); stop when V_tol < V/N < 2 V_tol (V_tol = 1e-16): that packing
 fraction is phi_J.  Each asked dphi is then reached from the onset packing by compression plus
 minimisation, polished with Newton's method on the exact Hessian to the round-off floor.
+With ``stop="vtol"`` (relax.driver.STOP_RULES) every minimisation, protocol steps and ladder,
+ends by the paper's own rule instead: V/N <= V_tol or a relative energy change <= V_tol between
+successive FIRE steps, so that V_tol also sets how accurate the packings are (Fig. 18a).
 """
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ from ..errors import SolveError
 from ..io.packings import read_packings, write_packings
 from ..io.resume import load_state, save_state
 from ..mechanics.potential import System
-from .driver import SKIN, relax, to_packing
+from .driver import SKIN, check_stop, relax, to_packing
 
 V_TOL = 1e-16
 
@@ -45,11 +48,13 @@ def _system(pos, mu, semi, box, model):
 
 def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                progress: Optional[Callable] = None, minimizer="auto", comm=None,
-               checkpoint=None, checkpoint_every=60.0):
+               checkpoint=None, checkpoint_every=60.0, stop="floor"):
     """Compress/decompress pk (at its phi) until vtol < V/N < 2 vtol; returns (system, phi, log).
 
     minimizer: "cg" or "newton" run the protocol's minimisations with TAO too (the paper used CG
     throughout); anything else uses FIRE + Newton ("md" and "fire" only change the ladder).
+    stop: "floor" (default) or "vtol": every step minimised by the paper's rule (FIRE until
+    V/N <= vtol or |V_{t+1} - V_t| / V_t <= vtol; relax.driver.vtol_minimize).
     checkpoint: a .npz path; the protocol state (step k, phi, step size, direction, positions,
     orientations, semi-axes, history) is written there every `checkpoint_every` seconds and
     when the onset is found, and a call that finds it there carries on from it.  Every protocol
@@ -88,7 +93,8 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
         phi = phi_new
         system = _system(pos, mu, semi, pk.box, model)
         r = relax(system, pk.mass, pk.inertia, vstop=vtol, ftol=1e-15 * semi[:, 1].min(),
-                  minimizer=minimizer if minimizer in ("cg", "newton") else "auto", comm=comm)
+                  minimizer=minimizer if minimizer in ("cg", "newton") else "auto", comm=comm,
+                  stop=stop)
         vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
         history.append((phi, vn, direction, step))
@@ -114,8 +120,13 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
 
 def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
         model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto",
-        ktol=1e-20, comm=None, checkpoint=None, checkpoint_every=60.0) -> JammingResult:
+        ktol=1e-20, comm=None, checkpoint=None, checkpoint_every=60.0,
+        stop="floor") -> JammingResult:
     """Make the onset packing and one packing per asked dphi (paper Sec. II B).
+
+    stop: how every minimisation ends (relax.driver.STOP_RULES): "floor" (default: to the
+    round-off floor; vtol is then only the onset window) or "vtol" (the paper's rule with
+    V_tol = vtol, minimizer auto or fire; the packings carry the attribute stop = "vtol").
 
     comm: an mpi4py communicator whose ranks all work on this one packing (call collectively).
     checkpoint: a path prefix for resumable state: PREFIX.onset.ckpt (see find_onset) and
@@ -123,17 +134,20 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     the same arguments and prefix resumes where the last one stopped, with the same result;
     the caller removes the files once it has stored the result.
     """
+    check_stop(stop, minimizer)
     t0 = time.perf_counter()
     pk0 = random_packing(N, dim, alpha, phi0, seed=seed, ratio=ratio,
                          large_fraction=large_fraction)
     system, _, history = find_onset(
         pk0, vtol=vtol, step0=step0, model=model, progress=progress, minimizer=minimizer,
         comm=comm, checkpoint=None if checkpoint is None else checkpoint + ".onset.ckpt",
-        checkpoint_every=checkpoint_every)
+        checkpoint_every=checkpoint_every, stop=stop)
     # phi_J is the packing fraction of the onset packing, computed from its sizes and box
     phi_J = packing_fraction(system.semi_axes, system.box, dim)
     extra = dict(alpha_nominal=float(alpha), protocol="compress-decompress", v_tol=vtol,
                  phi0=phi0)
+    if stop != "floor":
+        extra["stop"] = stop          # only then: the default packings' attributes unchanged
     onset = to_packing(system, pk0.mass, pk0.inertia, phi_J, 0.0, seed, extra)
     out = {0.0: onset}
     pos, mu = onset.position, onset.orientation
@@ -165,7 +179,8 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
             semi = _scaled(onset.semi_axes, phi_J, phi_J + x, dim)   # from the onset sizes
             sysd = _system(pos, mu, semi, onset.box, model)
             r = relax(sysd, onset.mass, onset.inertia,
-                      minimizer=minimizer if x == dphi else "auto", ktol=ktol, comm=comm)
+                      minimizer=minimizer if x == dphi else "auto", ktol=ktol, comm=comm,
+                      stop=stop, vstop=vtol if stop == "vtol" else -1.0)
             pos, mu = sysd.position, sysd.orientation
         done = dphi
         unjammed = r.energy / N < vtol

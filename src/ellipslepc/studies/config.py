@@ -28,7 +28,7 @@ from .. import memory
 from ..core.geometry import dof_per_particle
 from ..core.packing import CONTACT_MODELS, random_packing
 from ..errors import InputError
-from ..relax.driver import PROTOCOL_MINIMIZERS
+from ..relax.driver import PROTOCOL_MINIMIZERS, STOP_RULES, VTOL_MINIMIZERS
 from ..spectra import SOLVERS, choose_solver
 
 __all__ = ["StudyError", "StudyConfig", "SpectraConfig", "QuarticConfig", "FitsConfig", "Series",
@@ -50,6 +50,7 @@ class Variant:
     minimizer: str              # one of relax.driver.PROTOCOL_MINIMIZERS
     vtol: float
     ktol: float
+    stop: str = "floor"         # relax.driver.STOP_RULES: "vtol" = the paper's V_tol rule
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,11 @@ _SERIES_KEYS = {
 }
 
 _VARIANT_KEYS = {"label": None, "contact": "pw", "minimizer": "auto", "vtol": 1e-16,
-                 "ktol": 1e-20}
+                 "ktol": 1e-20, "stop": "floor"}
+
+#: variant keys added after study digests were first stored in OUT.parts manifests: left out
+#: of config_digest while they have this default, so that a file not using them keeps its digest
+_DIGEST_NEUTRAL_VARIANT_KEYS = {"stop": "floor"}
 
 _SPECTRA_KEYS = _defaults(SpectraConfig)
 
@@ -203,6 +208,12 @@ def _variant(where, v):
     if out["minimizer"] not in PROTOCOL_MINIMIZERS:
         _err(f"{where}.minimizer", f"must be one of {', '.join(PROTOCOL_MINIMIZERS)}, got "
                                    f"{out['minimizer']!r}")
+    if out["stop"] not in STOP_RULES:
+        _err(f"{where}.stop", f"must be {_alternatives(STOP_RULES, quote=True)}, got "
+                              f"{out['stop']!r}")
+    if out["stop"] == "vtol" and out["minimizer"] not in VTOL_MINIMIZERS:
+        _err(f"{where}.stop", f"'vtol' (the paper's V_tol rule on FIRE steps) needs minimizer "
+                              f"{_alternatives(VTOL_MINIMIZERS)}, got {out['minimizer']!r}")
     _num(f"{where}.vtol", out["vtol"], 0, lo_open=True)
     _num(f"{where}.ktol", out["ktol"], 0, lo_open=True)
     out["vtol"], out["ktol"] = float(out["vtol"]), float(out["ktol"])
@@ -390,8 +401,14 @@ def check_sizes(cfg: StudyConfig):
 def config_digest(cfg: StudyConfig):
     """Digest of what determines the tasks and their results (not [fits] or description):
     sha256 of the JSON of :meth:`StudyConfig.as_dict` (sorted keys), the manifest of
-    OUT.parts/ holds it, so it must not change for a given study file."""
+    OUT.parts/ holds it, so it must not change for a given study file (keys added later are left
+    out at their defaults: _DIGEST_NEUTRAL_VARIANT_KEYS)."""
     keep = {k: v for k, v in cfg.as_dict().items() if k not in ("fits", "description")}
+    for s in keep["series"]:
+        for v in s["variants"]:
+            for k, default in _DIGEST_NEUTRAL_VARIANT_KEYS.items():
+                if v.get(k) == default:
+                    del v[k]
     return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()
 
 

@@ -700,7 +700,8 @@ CAPTIONS = {
     "fig16": "Fig. 16: translational content T vs omega (2D), (a) larger, (b) small alpha; inset: "
              "<T> of the low (squares) and intermediate (circles) bands vs alpha - 1, slope 1.5.",
     "fig17": "Fig. 17: the same as Fig. 16 in 3D; inset slope 1.25.",
-    "fig18": "Fig. 18: D(omega) for (a) Perram-Wertheim vs Gay-Berne at V_tol = 1e-16, 1e-8, "
+    "fig18": "Fig. 18: D(omega) for (a) Perram-Wertheim vs Gay-Berne at V_tol = 1e-16, 1e-8 "
+             "(the minimiser's stopping tolerance where the variant has stop = 'vtol'), "
              "(b) CG vs damped MD with K_tol = 1e-16, 1e-24.",
     "fig19": "Fig. 19: D(omega) vs system size N (2D, alpha = 1.05, dphi = 1e-7).",
     "fig20": "Fig. 20: Delta V/N along quartic modes (a) fixed network, (b) contacts may form; "

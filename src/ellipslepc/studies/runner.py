@@ -46,7 +46,7 @@ FORMAT_VERSION = 1
 
 #: summary attributes of every packing group
 ATTRS = ("series", "task", "dim", "N", "alpha", "dphi", "phi", "phi_J", "seed", "contact",
-         "minimizer", "vtol", "ktol", "variant", "z", "z_iso", "n_contacts", "n_iso",
+         "minimizer", "vtol", "ktol", "stop", "variant", "z", "z_iso", "n_contacts", "n_iso",
          "n_rattlers", "n_quartic", "nz_rule", "h_gap", "omega_unit", "omega_1", "omega_2",
          "omega_3", "energy_per_n", "residual", "delta_unit", "delta_star_low", "n_modes_quartic")
 #: arrays kept from spectra.analyse
@@ -69,7 +69,7 @@ def variant_info(v: Variant, series, task, alpha=None):
     """The attributes of a packing group that say which series, task and variant made it, and
     the aspect ratio the task asked for (`alpha`, stored as given; None: the packing's own)."""
     info = dict(series=series, task=task, minimizer=v.minimizer, vtol=v.vtol, ktol=v.ktol,
-                variant=v.label)
+                stop=v.stop, variant=v.label)
     if alpha is not None:
         info["alpha"] = float(alpha)
     return info
@@ -146,7 +146,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
     v = task.variant
     t0 = time.perf_counter()
     res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v.contact,
-              vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress)
+              vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress, stop=v.stop)
     out = {}
     info = variant_info(v, task.series, task.name, alpha=task.alpha)
     skipped = []

@@ -136,7 +136,7 @@ def default_scene(petsc_args=(), out_dir=None, N=64, alphas=(1.05, 2.0), dphis=(
                       + (f"dphi={dstep:.0e}" if step < 0 else f"step {step}")
                       + f" phi={phi:.8f} V/N={vn:.2e}", flush=True)
         res = jam(N, 2, alpha, dphis=dphis, seed=1, model=v.contact, vtol=v.vtol,
-                  minimizer=v.minimizer, ktol=v.ktol, progress=progress)
+                  minimizer=v.minimizer, ktol=v.ktol, progress=progress, stop=v.stop)
         for dphi, pk in res.packings.items():
             tag = "onset" if dphi == 0 else f"dphi{dphi:g}"
             mine[f"/alpha{alpha:g}/{tag}"] = pk
