@@ -185,3 +185,56 @@ def test_stop_rules_refuse_bad_input():
             relax(s, pk.mass, pk.inertia, **kw)
     with pytest.raises(InputError, match="needs minimizer"):
         jam(12, 2, 1.05, dphis=[1e-5], stop="vtol", minimizer="md")
+
+
+@pytest.fixture(scope="module")
+def fig18b_start():
+    """Fig. 18b's packing class: 2D N = 12, alpha = 1.05, the onset compressed by dphi = 1e-5
+    (the start of the ladder's damped MD)."""
+    from ellipslepc.relax.protocol import jam
+    on = jam(12, 2, 1.05, dphis=(), seed=2).onset
+
+    def start():
+        from ellipslepc.mechanics.potential import System
+        from ellipslepc.relax.driver import SKIN
+        semi = on.semi_axes * ((on.phi_J + 1e-5) / on.phi_J) ** 0.5
+        return System(on.position, on.orientation, semi, on.box,
+                      skin=SKIN * float(semi[:, 1].min()))
+    return on, start
+
+
+def test_md_reaches_k_tol_1e24_near_jamming_with_near_critical_damping(fig18b_start):
+    """Damped MD (Eqs. 3-4) with b/m = 2 omega_min reaches K/N < 1e-24; the contact-time
+    damping 1/t_c, overdamped for the soft modes (decay omega_min^2 t_c), does not in as many
+    steps."""
+    from ellipslepc.relax.fire import lowest_mode
+    on, start = fig18b_start
+    s = start()
+    w2 = lowest_mode(s, on.mass, on.inertia)
+    tc = 2.0 * s.semi_axes[:, 1].min() * np.sqrt(on.mass.min() / s.eps)
+    assert 0 < np.sqrt(w2) * tc < 0.1            # soft modes: far below the contact frequency
+    r = md_minimize(s, on.mass, on.inertia, ktol=1e-24)
+    assert r.converged and r.status == "converged" and r.kinetic < 1e-24, r
+    assert r.gamma == pytest.approx(2.0 * np.sqrt(w2))
+    slow = md_minimize(start(), on.mass, on.inertia, ktol=1e-24, gamma=1.0 / tc,
+                       maxsteps=r.steps)
+    assert not slow.converged and slow.kinetic > 100 * 1e-24, slow
+
+
+def test_md_reports_the_round_off_floor_of_k(fig18b_start):
+    """K/N = 1e-32 is below what double precision sustains for this packing (positions resolve
+    one ulp, the residual stays at a few times floor(system)): MD stops there and says so."""
+    from ellipslepc.relax.driver import floor
+    from ellipslepc.relax.fire import MD_FLOOR_RESIDUAL
+    on, start = fig18b_start
+    s = start()
+    r = md_minimize(s, on.mass, on.inertia, ktol=1e-32, maxsteps=3_000_000)
+    assert r.status == "round-off floor" and not r.converged, r
+    assert r.steps < 3_000_000 and 1e-32 < r.kinetic < 1e-26, r
+    assert r.residual <= MD_FLOOR_RESIDUAL * floor(s)
+    # the ladder keeps that packing, marked with the K/N reached
+    from ellipslepc.relax.protocol import jam
+    pk = jam(12, 2, 1.05, dphis=[1e-5], seed=2, minimizer="md", ktol=1e-32).packings[1e-5]
+    ea = pk.extra_attrs
+    assert ea["md_status"] == "round-off floor" and ea["converged"] == 1
+    assert ea["md_kinetic"] > 1e-32

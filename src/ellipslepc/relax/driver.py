@@ -18,7 +18,7 @@ from ..core.geometry import MODELS
 from ..core.packing import Packing
 from ..errors import InputError
 from ..parallel import init
-from .fire import MinResult, fire_minimize, md_minimize, residual
+from .fire import MinResult, fire_minimize, floor, md_minimize, residual
 from .newton import newton_polish
 from .tao import tao_minimize
 
@@ -60,7 +60,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
     floor (FIRE alone slows down badly near onset, along the flat quartic directions; Newton
     converges in a few iterations from 1e-4); fire: FIRE alone to 1e-9 of the contact force;
-    cg / newton: TAO bncg / bnls; md: damped MD to K/N < ktol.  vstop >= 0 (protocol steps):
+    cg / newton: TAO bncg / bnls; md: damped MD to K/N < ktol or to the
+    round-off floor of K (relax.fire.md_minimize: status "round-off floor", not converged).  vstop >= 0 (protocol steps):
     also stop once V/N <= vstop; a configuration without any overlap (V = 0 exactly) is
     returned at once, and FIRE runs in chunks of PROTOCOL_FIRE_CHUNK steps, each followed by
     Newton's method (which either finds the positive-energy minimum, or drives V/N below vstop
@@ -228,12 +229,6 @@ def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0, comm=None,
         vstop >= 0 and "user" in r.message)
     return MinResult(status if ok else str(r.reason), ok, int(r.iterations), float(r.energy),
                      float(r.residual), nc, 0, float(r.wall_time))
-
-def floor(system):
-    """Scale of the double-precision floor of the residual: |F| from one-ulp position noise."""
-    sa = system.semi_axes
-    k = system.eps / (2.0 * sa[:, 1].min()) ** 2           # stiffest contact
-    return float(k * np.spacing(np.max(system.box)))
 
 def measured_residual(system):
     """(absolute residual, residual / mean contact-force magnitude)."""

@@ -30,12 +30,14 @@ from numba import njit
 
 from ..core import geometry as geo
 from ..core.packing import default_inertia
+from ..mechanics.assembly import assemble
 from ..mechanics.potential import pair_force
 from ..parallel import block_range
 
-CONVERGED, UNJAMMED, MAXSTEPS, REBUILD, ENERGY_CHANGE = 0, 1, 2, 3, 4
+CONVERGED, UNJAMMED, MAXSTEPS, REBUILD, ENERGY_CHANGE, FLOOR = 0, 1, 2, 3, 4, 5
 STATUS = {CONVERGED: "converged", UNJAMMED: "energy below vstop", MAXSTEPS: "maxsteps",
-          REBUILD: "rebuild", ENERGY_CHANGE: "energy change below dvtol"}
+          REBUILD: "rebuild", ENERGY_CHANGE: "energy change below dvtol",
+          FLOOR: "round-off floor"}
 
 # FIRE parameters (Bitzek 2006 defaults)
 N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99
@@ -245,12 +247,16 @@ def _make_fire(d, dr):
 
     @njit(cache=True)
     def run_md(pos, mu, semi, box, pairs, lam, minv, ref, skin, model, eps, vel, st, maxsteps,
-               ktol, gamma, dt, F):
+               ktol, gamma, dt, F, window, res_floor):
         """Damped MD, paper Eqs. 3-4 (m r'' = F - b_r v, I theta'' = T - b_theta theta', with
         b = gamma m, gamma I), by velocity Verlet with the damping treated implicitly.  Stops when
-        K/N < ktol.  st: [resume, V, n_c, steps]: a MAXSTEPS return stores the last evaluation
-        (F, V, n_c) and sets resume, so that the next call carries on without evaluating the
-        forces again (as in run).  Returns (status, V, residual, nc)."""
+        K/N < ktol (CONVERGED), or at the round-off floor (FLOOR): K has not halved over the
+        last `window` steps (window > 0) while the residual is <= res_floor.
+        st: [resume, V, n_c, steps, K_ref, step_ref, K]: a MAXSTEPS return stores the last
+        evaluation (F, V, n_c) and sets resume, so that the next call carries on without
+        evaluating the forces again (as in run); K_ref is K at step step_ref, the start of the
+        current window, and K the kinetic energy after the last step.
+        Returns (status, V, residual, nc)."""
         N = pos.shape[0]
         Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = workspace(N)
         steps = int(st[3])
@@ -280,9 +286,16 @@ def _make_fire(d, dr):
                     vel[k, m] = (vel[k, m] + 0.5 * dt * F[k, m] * minv[k, m]) * damp
                     K += 0.5 * vel[k, m] ** 2 / minv[k, m]
             steps += 1
+            st[6] = K
             if K / N < ktol:
                 status = CONVERGED
                 break
+            if window > 0 and steps - st[5] >= window:
+                if K > 0.5 * st[4] and max_residual(F, semi) <= res_floor:
+                    status = FLOOR
+                    break
+                st[4] = K
+                st[5] = steps
             if moved_far(pos, ref, box, half2):
                 status = REBUILD
                 break
@@ -315,6 +328,8 @@ class MinResult:
     n_contacts: int
     rebuilds: int
     wall_time: float
+    kinetic: float = float("nan")    # damped MD: K/N at the stop (paper's K_tol criterion)
+    gamma: float = float("nan")      # damped MD: the damping rate b_r / m = b_theta / I used
 
 
 def inverse_masses(mass, inertia, dim):
@@ -481,13 +496,59 @@ def force_residual(force, semi_axes, dim):
     return float(max(F.max(initial=0.0), T.max(initial=0.0)))
 
 
+#: damped MD picks its damping from the spectrum of M (dense LAPACK) up to this many DOFs
+MD_DENSE_MAX_DOF = 3000
+
+#: eigenvalues of the mass-weighted M below this fraction of the largest count as zero modes
+#: (translations, rattlers, trivial rotations: round-off, ~1e-16 of it); quartic-band modes
+#: at dphi = 1e-8 are ~1e-9 of it
+MD_ZERO_MODE = 1e-12
+
+#: the round-off floor test of damped MD: no halving of K over MD_FLOOR_WINDOW e-folding times
+#: of the slowest mode's amplitude, with the residual below MD_FLOOR_RESIDUAL x floor(system)
+MD_FLOOR_WINDOW = 10.0
+MD_FLOOR_RESIDUAL = 100.0
+
+
+def floor(system):
+    """Scale of the double-precision floor of the residual: |F| from one-ulp position noise."""
+    sa = system.semi_axes
+    k = system.eps / (2.0 * sa[:, 1].min()) ** 2           # stiffest contact
+    return float(k * np.spacing(np.max(system.box)))
+
+
+def lowest_mode(system, mass, inertia):
+    """omega_min^2: the lowest eigenvalue of the mass-weighted dynamical matrix M above
+    MD_ZERO_MODE of its largest (dense, up to MD_DENSE_MAX_DOF DOFs); None when larger or when
+    M has no positive mode."""
+    if system.N * system.d_f > MD_DENSE_MAX_DOF:
+        return None
+    M = assemble(system, which=("M",), mass=mass, inertia=inertia, mass_weighted=True)["M"]
+    w = np.linalg.eigvalsh(M.toarray())
+    if not len(w) or w[-1] <= 0.0:
+        return None
+    w = w[w > MD_ZERO_MODE * w[-1]]
+    return float(w[0])
+
+
 def md_minimize(system, mass=None, inertia=None, ktol=1e-20, gamma=None, dt=None,
                 maxsteps=5_000_000):
     """Damped molecular dynamics (paper Eqs. 3-4) until the kinetic energy per particle K/N < ktol.
 
     The paper integrates with a fifth-order Gear predictor-corrector; this uses velocity Verlet
-    with implicit damping.  Defaults: t_c = 2 B_min sqrt(m_min / eps) (the contact time scale),
-    dt = 0.05 t_c, damping rate gamma = 1 / t_c (b_r = gamma m, b_theta = gamma I).
+    with implicit damping, b_r = gamma m, b_theta = gamma I.  t_c = 2 B_min sqrt(m_min / eps)
+    (the contact time scale), dt = 0.05 t_c.  Damping (gamma=None): near-critical for the
+    lowest mode, gamma = 2 omega_min (omega_min^2 = :func:`lowest_mode` at the start), so that
+    every mode decays at least at the rate omega_min; the contact-time damping 1 / t_c leaves
+    the soft modes of a packing near jamming overdamped, decaying at omega_min^2 t_c only (2D
+    N = 12, alpha = 1.05, dphi = 1e-5: omega_min t_c = 1.2e-3, K/N still 6e-23 after 5e6
+    steps; docs/packing.md, "Damped MD").  Without a spectrum (more than MD_DENSE_MAX_DOF DOFs,
+    or no positive mode) gamma = 1 / t_c.
+    Round-off floor: K cannot fall below the level that the residual's round-off sustains
+    (positions resolve only an ulp: K/N ~ 1e-30 for that packing); near-critical damping stops
+    with status "round-off floor" once K has not halved for MD_FLOOR_WINDOW / omega_min while
+    the residual is at most MD_FLOOR_RESIDUAL x floor(system).  The result's `kinetic` is K/N
+    at the stop and `gamma` the damping used.
     """
     t0 = time.perf_counter()
     N, dim = system.N, system.dim
@@ -498,8 +559,17 @@ def md_minimize(system, mass=None, inertia=None, ktol=1e-20, gamma=None, dt=None
     minv = inverse_masses(mass, inertia, dim)
     tc = 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
     dt = 0.05 * tc if dt is None else dt
-    gamma = 1.0 / tc if gamma is None else gamma
-    st = np.zeros(4)
+    window = 0
+    if gamma is None:
+        w2 = lowest_mode(system, mass, inertia)
+        if w2 is None:
+            gamma = 1.0 / tc
+        else:
+            gamma = 2.0 * np.sqrt(w2)
+            window = int(np.ceil(MD_FLOOR_WINDOW / (0.5 * gamma * dt)))
+    res_floor = MD_FLOOR_RESIDUAL * floor(system)
+    st = np.zeros(7)
+    st[4] = np.inf
     vel = np.zeros((N, system.d_f))
     F = np.empty((N, system.d_f))
     pos, mu = system.position.copy(), system.orientation.copy()
@@ -511,7 +581,7 @@ def md_minimize(system, mass=None, inertia=None, ktol=1e-20, gamma=None, dt=None
                                       system.lam, minv, system.verlet.position_at_build,
                                       system.skin, system.model, system.eps, vel, st,
                                       chunks.stop(st[3], maxsteps), float(ktol), float(gamma),
-                                      float(dt), F)
+                                      float(dt), F, int(window), float(res_floor))
         chunks.measured(int(st[3]) - s0, time.perf_counter() - t1)
         if status == MAXSTEPS and st[3] < maxsteps:
             continue                 # a chunk stop: pos, mu, vel, F and st carry on unchanged
@@ -520,7 +590,8 @@ def md_minimize(system, mass=None, inertia=None, ktol=1e-20, gamma=None, dt=None
         if status != REBUILD:
             break
     return MinResult(STATUS[status], status == CONVERGED, int(st[3]), float(E), float(res),
-                     int(nc), system.n_builds - builds0, time.perf_counter() - t0)
+                     int(nc), system.n_builds - builds0, time.perf_counter() - t0,
+                     kinetic=float(st[6]) / N, gamma=float(gamma))
 
 
 def residual(system):

@@ -186,9 +186,14 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
         unjammed = r.energy / N < vtol
         if progress is not None:
             progress(-1, phi_J + dphi, r.energy / N, 0, dphi)
-        pk = to_packing(sysd, onset.mass, onset.inertia, phi_J, dphi, seed,
-                        dict(extra, converged=int(r.converged and not unjammed),
-                             unjammed=int(unjammed)))
+        more = dict(converged=int(r.converged and not unjammed), unjammed=int(unjammed))
+        if minimizer == "md":
+            # K/N reached and why MD stopped: "round-off floor" when double precision kept K
+            # above K_tol (relax.fire.md_minimize); that packing is as balanced as MD gets
+            more.update(md_kinetic=r.kinetic, md_status=r.status, md_gamma=r.gamma,
+                        converged=int((r.converged or r.status == "round-off floor")
+                                      and not unjammed))
+        pk = to_packing(sysd, onset.mass, onset.inertia, phi_J, dphi, seed, dict(extra, **more))
         out[dphi] = pk
         if writer:
             write_packings(ladder, {f"/dphi{i}": p for i, p in enumerate(out.values())},

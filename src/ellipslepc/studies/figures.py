@@ -545,6 +545,15 @@ def fig18(res, outdir):
         N, a, d = rr[0].attrs["N"], rr[0].attrs["alpha"], rr[0].attrs["dphi"]
         _variant_dos(ax, rr, f"({lab}) N = {N}, alpha = {a:g}, dphi = {d:g}")
         notes.append(f"{s}: {len(rr)} packings")
+        for v in sorted({r.attrs["variant"] for r in rr}):
+            kn = [float(r.attrs.get("md_kinetic", math.nan)) for r in rr
+                  if r.attrs["variant"] == v]
+            kn = [k for k in kn if math.isfinite(k)]
+            if kn:     # damped MD: the K/N reached, and the stops at the round-off floor
+                nf = sum(int(r.attrs.get("md_floor", 0)) for r in rr if r.attrs["variant"] == v)
+                notes.append(f"{v}: K/N reached {min(kn):.1e}..{max(kn):.1e}"
+                             + (f", {nf} of {len(kn)} at the round-off floor (K_tol not "
+                                "reachable in double precision)" if nf else ""))
     if not notes:
         plt.close(fig)
         raise Skip("no series fig18a / fig18b in the study")

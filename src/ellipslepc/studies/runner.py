@@ -48,7 +48,8 @@ FORMAT_VERSION = 1
 ATTRS = ("series", "task", "dim", "N", "alpha", "dphi", "phi", "phi_J", "seed", "contact",
          "minimizer", "vtol", "ktol", "stop", "variant", "z", "z_iso", "n_contacts", "n_iso",
          "n_rattlers", "n_quartic", "nz_rule", "h_gap", "omega_unit", "omega_1", "omega_2",
-         "omega_3", "energy_per_n", "residual", "delta_unit", "delta_star_low", "n_modes_quartic")
+         "omega_3", "energy_per_n", "residual", "delta_unit", "delta_star_low", "n_modes_quartic",
+         "md_kinetic", "md_floor")
 #: arrays kept from spectra.analyse
 DATASETS = ("eigenvalues", "trivial", "h_projection", "s_projection", "translational",
             "h_eigenvalues", "s_eigenvalues", "dos_edges", "dos")
@@ -91,6 +92,10 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
     at.update(dim=pk.dim, N=pk.N, alpha=alpha, dphi=float(pk.dphi), phi=float(pk.phi),
               phi_J=float(pk.phi_J), seed=int(pk.seed), contact=model,
               energy_per_n=float(pk.energy / pk.N), residual=float(ea.get("residual", math.nan)))
+    # damped MD (minimizer md, ladder packings): K/N reached, and whether double precision
+    # stopped it above K_tol (relax.fire.md_minimize, "round-off floor")
+    at["md_kinetic"] = float(ea.get("md_kinetic", math.nan))
+    at["md_floor"] = int(ea.get("md_status", "") == "round-off floor")
     for k in ("z", "z_iso", "n_contacts", "n_iso", "n_rattlers", "n_quartic", "nz_rule",
               "h_gap", "omega_unit", "omega_1", "omega_2", "omega_3"):
         v = m.attrs.get(k, math.nan)
