@@ -238,3 +238,18 @@ def test_md_reports_the_round_off_floor_of_k(fig18b_start):
     ea = pk.extra_attrs
     assert ea["md_status"] == "round-off floor" and ea["converged"] == 1
     assert ea["md_kinetic"] > 1e-32
+
+
+def test_jam_with_stop_vtol_makes_less_balanced_packings_at_larger_v_tol():
+    """jam(stop="vtol"): every minimisation (protocol and ladder) ends by the paper's rule, so
+    the V_tol = 1e-8 packing (Fig. 18a) is far less balanced than the 1e-16 one; the default
+    jam stores no stop attribute."""
+    from ellipslepc.relax.protocol import jam
+    res = {}
+    for vtol in (1e-8, 1e-16):
+        pk = jam(12, 2, 1.05, dphis=[1e-7], seed=2, vtol=vtol, stop="vtol").packings[1e-7]
+        assert pk.extra_attrs["stop"] == "vtol" and pk.extra_attrs["converged"] == 1
+        res[vtol] = pk.extra_attrs["residual"]
+    assert res[1e-8] > 100 * res[1e-16], res
+    pk = jam(12, 2, 1.05, dphis=[1e-7], seed=2).packings[1e-7]
+    assert "stop" not in pk.extra_attrs and pk.extra_attrs["residual"] < res[1e-16]
