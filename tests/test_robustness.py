@@ -450,6 +450,10 @@ def bad_input_cases(fx) -> List[Case]:
         ("variant contact 'xx'", base + '[[series]]\nname = "s"\nvariants = [{contact = "xx"}]\n',
          "contact"),
         ("variant vtol = 0", base + '[[series]]\nname = "s"\nvariants = [{vtol = 0.0}]\n', "vtol"),
+        ("variant stop 'xx'", base + '[[series]]\nname = "s"\nvariants = [{stop = "xx"}]\n',
+         "stop"),
+        ("variant stop 'vtol' with md", base + '[[series]]\nname = "s"\nvariants = [{stop = '
+         '"vtol", minimizer = "md"}]\n', "needs minimizer"),
     ]:
         path = toml(name, text)
         add("study", f"config: {name}", ["study", path, "--out", S, "--quiet", "--no-figures"], 2,
