@@ -299,3 +299,26 @@ def test_one_and_two_ranks_and_run_to_run(packs, tmp_path):
             assert r["ranks"] == n
             assert r["gram_sha256"] == out[1][name]["gram_sha256"]     # G itself, bitwise
             assert r["h_gap"] >= ns.GAP_MIN
+
+
+@pytest.mark.parametrize("solver", ["dense", "slepc"])
+def test_zero_count_tried_keeps_the_modes(packs, monkeypatch, solver):
+    """zero_count="try" (packings minimised only to V_tol): a count without a gap is stored as
+    n_quartic = -1 with its reason and the spectrum and D(omega) are kept; "require" refuses."""
+    from ellipslepc.errors import InputError, SolveError
+    pk = packs["e2"]
+    ref = spectra.analyse(pk, solver=solver, nev=10 if solver == "slepc" else None)
+
+    def no_gap(*a, **k):
+        raise SolveError("zero modes of H: no gap (test)")
+    monkeypatch.setattr(ns, "h_zero_modes", no_gap)
+    with pytest.raises(SolveError, match="no gap"):
+        spectra.analyse(pk, solver=solver, nev=10 if solver == "slepc" else None)
+    r = spectra.analyse(pk, solver=solver, nev=10 if solver == "slepc" else None,
+                        zero_count="try")
+    assert r.attrs["n_quartic"] == -1 and r.attrs["n_self_stress"] == -1
+    assert not r.attrs["nz_rule"] and "no gap" in r.attrs["zero_count_error"]
+    assert np.array_equal(r.datasets["eigenvalues"], ref.datasets["eigenvalues"])
+    assert len(r.datasets["dos"]) == len(ref.datasets["dos"]) and r.datasets["dos"].sum() > 0
+    with pytest.raises(InputError, match="zero_count"):
+        spectra.analyse(pk, solver=solver, zero_count="maybe")

@@ -70,8 +70,9 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     k0 = 0
     writer = checkpoint is not None and (comm is None or comm.Get_rank() == 0)
     st = load_state(checkpoint)
-    if st is not None and st["position"].shape != (N, dim):
-        st = None                         # a checkpoint of another packing: start afresh
+    if st is not None and (st["position"].shape != (N, dim)
+                           or str(st.get("stop", "floor")) != stop):
+        st = None      # a checkpoint of another packing or stopping rule: start afresh
     if st is not None:
         pos, mu, semi = st["position"].copy(), st["orientation"].copy(), st["semi_axes"].copy()
         phi, step, direction = float(st["phi"]), float(st["step"]), int(st["direction"])
@@ -84,7 +85,8 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
         if writer:
             save_state(checkpoint, k=k, phi=phi, step=step, direction=direction,
                         position=pos, orientation=mu, semi_axes=semi, found=int(found),
-                        history=np.array(history, dtype=float).reshape(-1, 4))
+                        history=np.array(history, dtype=float).reshape(-1, 4),
+                        stop=np.array(stop))
 
     last = time.perf_counter()
     for k in range(k0, max_steps):

@@ -20,7 +20,7 @@ from ..mechanics.potential import system_from_packing
 from .common import (NEGATIVE_REL, ModesResult, add_dos, common_attrs, packing_matrices,
                      check_dense_memory, counting, mode_projections, translation_vectors,
                      zero_count)
-from .nullspace import MODES_ATTRS, h_zero_modes
+from .nullspace import MODES_ATTRS, h_zero_modes, h_zero_modes_or_none
 
 def _deflated_eigh(A, T, vectors=True):
     """Eigenpairs of dense symmetric A on the complement of the orthonormal columns T.
@@ -69,7 +69,8 @@ def quartic_count(packing, model=None, method="auto"):
     z = h_zero_modes(packing, system, cnt, method=method)
     return z["n_quartic"], z["h_gap"], z["h_zero_threshold"]
 
-def analyse_dense(packing, nev, vectors, want_dos, quantities, model, bins):
+def analyse_dense(packing, nev, vectors, want_dos, quantities, model, bins,
+                  zero_count="require"):
     t0 = time.perf_counter()
     dim, df, n = packing.dim, packing.d_f, packing.N * packing.d_f
     check_dense_memory(n, quantities)
@@ -105,9 +106,9 @@ def analyse_dense(packing, nev, vectors, want_dos, quantities, model, bins):
         wh = np.linalg.eigvalsh(H.toarray())
         ds["h_eigenvalues"] = wh
         ds["s_eigenvalues"] = np.linalg.eigvalsh(S.toarray())
-        z = h_zero_modes(packing, system, cnt, method="auto")
-        nq = z["n_quartic"]
-        attrs.update({k: z[k] for k in MODES_ATTRS})
+        z = h_zero_modes_or_none(packing, system, cnt, method="auto", zero_count=zero_count)
+        nq = max(z["n_quartic"], 0)
+        attrs.update({k: z[k] for k in MODES_ATTRS + ("zero_count_error",) if k in z})
         if want_dos:
             add_dos(ds, attrs, w, packing, bins, nq)
     if vectors:

@@ -28,7 +28,8 @@ from .slepc import analyse_slepc
 
 
 def analyse(packing, solver="auto", nev=None, vectors=False, dos=True, quantities="all",
-            model=None, bins=50, comm=None, options=None, progress=None, band=None):
+            model=None, bins=50, comm=None, options=None, progress=None, band=None,
+            zero_count="require"):
     """Modes of one packing (docs/format.md, "Modes files") -> :class:`ModesResult`.
 
     solver: auto (dense up to DENSE_MAX degrees of freedom), dense, slepc.
@@ -37,11 +38,16 @@ def analyse(packing, solver="auto", nev=None, vectors=False, dos=True, quantitie
     quantities: "all" or "m" (eigenpairs of M only: no H, S, D(omega) or projections).
     band: (omega_lo, omega_hi) in the paper's units: every mode inside, by SLEPc spectrum
     slicing (implies solver="slepc"; nev is then ignored).
+    zero_count: "require" (a zero count of H without a gap is a SolveError) or "try" (it is
+    stored as n_quartic = -1 with its reason in ``zero_count_error``, and the modes are kept:
+    for packings not minimised to the round-off floor, spectra/nullspace.py).
     """
     if solver not in SOLVERS:
         raise InputError(f"solver: must be one of {', '.join(SOLVERS)}, got {solver!r}")
     if quantities not in ("all", "m"):
         raise InputError(f"quantities: must be 'all' or 'm', got {quantities!r}")
+    if zero_count not in ("require", "try"):
+        raise InputError(f"zero_count: must be 'require' or 'try', got {zero_count!r}")
     n = packing.N * packing.d_f
     if nev is not None:
         nev = int(nev)
@@ -57,9 +63,11 @@ def analyse(packing, solver="auto", nev=None, vectors=False, dos=True, quantitie
     if solver == "auto":
         solver = choose_solver(n, nev)
     if solver == "dense":
-        return analyse_dense(packing, nev, vectors, dos, quantities, model, bins)
+        return analyse_dense(packing, nev, vectors, dos, quantities, model, bins,
+                             zero_count=zero_count)
     return analyse_slepc(packing, nev if nev is not None else min(100, n - packing.dim),
-                         vectors, dos, quantities, model, bins, comm, options, band=band)
+                         vectors, dos, quantities, model, bins, comm, options, band=band,
+                         zero_count=zero_count)
 
 
 # ------------------------------------------------------------------------------- files

@@ -272,6 +272,26 @@ def null_count(packing, system, pairs, lam, keep, method="auto", comm=None, what
                      dict(stats, total=time.perf_counter() - t0))
 
 
+#: what a modes file stores when the count was asked as "try" and had no gap
+NO_COUNT = dict(n_zero_h=-1, n_quartic=-1, h_gap=math.nan, h_zero_threshold=math.nan,
+                n_self_stress=-1, nz_rule=False)
+
+
+def h_zero_modes_or_none(packing, system, cnt, method="auto", comm=None, zero_count="require"):
+    """:func:`h_zero_modes`, or with ``zero_count="try"`` the attributes of NO_COUNT plus
+    ``zero_count_error`` (the one-line reason) when the count has no gap, as on a packing that
+    was not minimised to the round-off floor (a study variant with stop = "vtol").  "require"
+    lets the SolveError through."""
+    if zero_count not in ("require", "try"):
+        raise InputError(f"zero_count: must be 'require' or 'try', got {zero_count!r}")
+    try:
+        return h_zero_modes(packing, system, cnt, method=method, comm=comm)
+    except SolveError as e:
+        if zero_count == "require":
+            raise
+        return dict(NO_COUNT, zero_count_error=str(e))
+
+
 def h_zero_modes(packing, system, cnt, method="auto", comm=None):
     """The zero modes of the mass-weighted H of a packing, as the modes file reports them.
 

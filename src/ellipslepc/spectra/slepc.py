@@ -29,7 +29,7 @@ from ..mechanics.potential import system_from_packing
 from ..parallel import block_range, init
 from .common import (NEGATIVE_REL, ModesResult, add_dos, common_attrs, counting, dos_edges,
                      mode_projections, omega_unit, translation_vectors)
-from .nullspace import MODES_ATTRS, h_zero_modes
+from .nullspace import MODES_ATTRS, h_zero_modes_or_none
 
 
 def translation_vecs(mass, dim, keep, A):
@@ -114,7 +114,7 @@ def _largest_eigenvalue(A, comm):
 
 
 def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm, options,
-                  band=None):
+                  band=None, zero_count="require"):
     PETSc = init()
     comm = PETSc.COMM_WORLD if comm is None else comm
     mpi = comm.tompi4py()
@@ -169,9 +169,10 @@ def analyse_slepc(packing, nev, vectors, want_dos, quantities, model, bins, comm
         # zero modes of H: all of them (full H), and on the non-rattlers (their contacts),
         # from the null space of the Gram matrix of the contact Jacobian
         t1 = time.perf_counter()
-        z = h_zero_modes(pk, system, cnt, method="slepc", comm=comm)
-        nq = z["n_quartic"]
-        attrs.update({k: z[k] for k in MODES_ATTRS})
+        z = h_zero_modes_or_none(pk, system, cnt, method="slepc", comm=comm,
+                                 zero_count=zero_count)
+        nq = max(z["n_quartic"], 0)
+        attrs.update({k: z[k] for k in MODES_ATTRS + ("zero_count_error",) if k in z})
         timings["h_zero_modes"] = time.perf_counter() - t1
         if want_dos:
             t1 = time.perf_counter()

@@ -80,8 +80,11 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
     """(datasets, attrs) of one packing: spectra + (optionally) quartic response."""
     sp = cfg.spectra
     model = pk.contact_model
+    # a packing minimised only to V_tol (stop = "vtol", Fig. 18a) need not have a clean null
+    # space of H: its zero count is tried (n_quartic = -1 without a gap), its modes kept
+    loose = pk.extra_attrs.get("stop", "floor") != "floor"
     m = spectra.analyse(pk, solver=sp.solver, nev=sp.nev, vectors=do_quartic, dos=True,
-                        model=model, bins=sp.bins)
+                        model=model, bins=sp.bins, zero_count="try" if loose else "require")
     ds = {k: np.asarray(m.datasets[k]) for k in DATASETS if k in m.datasets}
     at = dict(info)
     ea = pk.extra_attrs
@@ -102,7 +105,7 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
         at[k] = v if v is not None else math.nan
     at["delta_star_low"] = math.nan
     at["n_modes_quartic"] = 0
-    if do_quartic and cfg.quartic.wanted:
+    if do_quartic and cfg.quartic.wanted and at["n_quartic"] >= 0:
         qd = _quartic(pk, m, cfg, progress)
         if qd is not None:
             qds, qat = qd
