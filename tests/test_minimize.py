@@ -135,3 +135,121 @@ def test_auto_relax_is_insensitive_to_one_ulp_and_lbfgs_reaches_the_floor():
     dx -= pk.box * np.rint(dx / pk.box)
     dx -= dx.mean(axis=0)
     assert np.abs(dx).max() < 1e-12
+
+
+def _fire_energy_after(steps, vtol):
+    """V after `steps` steps of the FIRE run that relax(stop="vtol") makes (same start, same
+    parameters, so bitwise the same trajectory, cut short by maxsteps)."""
+    pk, s = config(2)
+    r = fire_minimize(s, pk.mass, pk.inertia, ftol=1e-15, ftol_rel=0.0, vstop=vtol, dvtol=vtol,
+                      maxsteps=steps)
+    assert r.status == "maxsteps" and r.steps == steps
+    return r.energy
+
+
+def test_vtol_stop_is_the_papers_rule_and_sets_the_accuracy():
+    """stop = "vtol" (paper Sec. II B, Fig. 18a): FIRE ends at V/N <= V_tol or at a relative
+    energy change |V_{t+1} - V_t| / V_t <= V_tol between successive steps; V_tol = 1e-8 ends
+    sooner, and less balanced, than 1e-16."""
+    from ellipslepc.relax import relax
+    from ellipslepc.relax.driver import measured_residual
+    out = {}
+    for vtol in (1e-8, 1e-16):
+        pk, s = config(2)
+        r = relax(s, pk.mass, pk.inertia, vstop=vtol, stop="vtol")
+        assert r.converged and r.steps > 2, r
+        V1 = r.energy                     # V at the last evaluation, where FIRE stopped
+        # the rule holds at the stop ...
+        V0 = _fire_energy_after(r.steps - 1, vtol)
+        if r.status == "energy change below V_tol":
+            assert abs(V1 - V0) <= vtol * V0, (vtol, V0, V1)
+        else:
+            assert r.status == "energy below vstop" and V1 / pk.N <= vtol
+        # ... and did not one step before
+        Vm = _fire_energy_after(r.steps - 2, vtol)
+        assert abs(V0 - Vm) > vtol * Vm and V0 / pk.N > vtol
+        out[vtol] = (r.steps, measured_residual(s)[1])
+    (n8, res8), (n16, res16) = out[1e-8], out[1e-16]
+    assert n8 < n16 and res8 > 10 * res16, out
+
+
+def test_stop_rules_refuse_bad_input():
+    from ellipslepc.errors import InputError
+    from ellipslepc.relax import relax
+    from ellipslepc.relax.protocol import jam
+    pk, s = config(2)
+    for kw, msg in ((dict(stop="bogus"), "stop: must be one of floor, vtol"),
+                    (dict(stop="vtol", minimizer="md", vstop=1e-8), "needs minimizer"),
+                    (dict(stop="vtol"), "V_tol = vstop > 0")):
+        with pytest.raises(InputError, match=msg):
+            relax(s, pk.mass, pk.inertia, **kw)
+    with pytest.raises(InputError, match="needs minimizer"):
+        jam(12, 2, 1.05, dphis=[1e-5], stop="vtol", minimizer="md")
+
+
+@pytest.fixture(scope="module")
+def fig18b_start():
+    """Fig. 18b's packing class: 2D N = 12, alpha = 1.05, the onset compressed by dphi = 1e-5
+    (the start of the ladder's damped MD)."""
+    from ellipslepc.relax.protocol import jam
+    on = jam(12, 2, 1.05, dphis=(), seed=2).onset
+
+    def start():
+        from ellipslepc.mechanics.potential import System
+        from ellipslepc.relax.driver import SKIN
+        semi = on.semi_axes * ((on.phi_J + 1e-5) / on.phi_J) ** 0.5
+        return System(on.position, on.orientation, semi, on.box,
+                      skin=SKIN * float(semi[:, 1].min()))
+    return on, start
+
+
+def test_md_reaches_k_tol_1e24_near_jamming_with_near_critical_damping(fig18b_start):
+    """Damped MD (Eqs. 3-4) with b/m = 2 omega_min reaches K/N < 1e-24; the contact-time
+    damping 1/t_c, overdamped for the soft modes (decay omega_min^2 t_c), does not in as many
+    steps."""
+    from ellipslepc.relax.fire import lowest_mode
+    on, start = fig18b_start
+    s = start()
+    w2 = lowest_mode(s, on.mass, on.inertia)
+    tc = 2.0 * s.semi_axes[:, 1].min() * np.sqrt(on.mass.min() / s.eps)
+    assert 0 < np.sqrt(w2) * tc < 0.1            # soft modes: far below the contact frequency
+    r = md_minimize(s, on.mass, on.inertia, ktol=1e-24)
+    assert r.converged and r.status == "converged" and r.kinetic < 1e-24, r
+    assert r.gamma == pytest.approx(2.0 * np.sqrt(w2))
+    slow = md_minimize(start(), on.mass, on.inertia, ktol=1e-24, gamma=1.0 / tc,
+                       maxsteps=r.steps)
+    assert not slow.converged and slow.kinetic > 100 * 1e-24, slow
+
+
+def test_md_reports_the_round_off_floor_of_k(fig18b_start):
+    """K/N = 1e-32 is below what double precision sustains for this packing (positions resolve
+    one ulp, the residual stays at a few times floor(system)): MD stops there and says so."""
+    from ellipslepc.relax.driver import floor
+    from ellipslepc.relax.fire import MD_FLOOR_RESIDUAL
+    on, start = fig18b_start
+    s = start()
+    r = md_minimize(s, on.mass, on.inertia, ktol=1e-32, maxsteps=3_000_000)
+    assert r.status == "round-off floor" and not r.converged, r
+    assert r.steps < 3_000_000 and 1e-32 < r.kinetic < 1e-26, r
+    assert r.residual <= MD_FLOOR_RESIDUAL * floor(s)
+    # the ladder keeps that packing, marked with the K/N reached
+    from ellipslepc.relax.protocol import jam
+    pk = jam(12, 2, 1.05, dphis=[1e-5], seed=2, minimizer="md", ktol=1e-32).packings[1e-5]
+    ea = pk.extra_attrs
+    assert ea["md_status"] == "round-off floor" and ea["converged"] == 1
+    assert ea["md_kinetic"] > 1e-32
+
+
+def test_jam_with_stop_vtol_makes_less_balanced_packings_at_larger_v_tol():
+    """jam(stop="vtol"): every minimisation (protocol and ladder) ends by the paper's rule, so
+    the V_tol = 1e-8 packing (Fig. 18a) is far less balanced than the 1e-16 one; the default
+    jam stores no stop attribute."""
+    from ellipslepc.relax.protocol import jam
+    res = {}
+    for vtol in (1e-8, 1e-16):
+        pk = jam(12, 2, 1.05, dphis=[1e-7], seed=2, vtol=vtol, stop="vtol").packings[1e-7]
+        assert pk.extra_attrs["stop"] == "vtol" and pk.extra_attrs["converged"] == 1
+        res[vtol] = pk.extra_attrs["residual"]
+    assert res[1e-8] > 100 * res[1e-16], res
+    pk = jam(12, 2, 1.05, dphis=[1e-7], seed=2).packings[1e-7]
+    assert "stop" not in pk.extra_attrs and pk.extra_attrs["residual"] < res[1e-16]

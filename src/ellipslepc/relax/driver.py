@@ -18,7 +18,7 @@ from ..core.geometry import MODELS
 from ..core.packing import Packing
 from ..errors import InputError
 from ..parallel import init
-from .fire import MinResult, fire_minimize, md_minimize, residual
+from .fire import MinResult, fire_minimize, floor, md_minimize, residual
 from .newton import newton_polish
 from .tao import tao_minimize
 
@@ -33,6 +33,17 @@ MINIMIZERS = ("auto", "fire", "cg", "newton", "md", "lbfgs")
 #: all but lbfgs, which is relax-only (its minimum depends on the rank count)
 PROTOCOL_MINIMIZERS = tuple(m for m in MINIMIZERS if m != "lbfgs")
 
+#: how a minimisation ends (docs/packing.md, "Stopping rules"):
+#: "floor" (the default): to the round-off floor of the residual (a protocol step: until
+#: V/N <= V_tol or a positive-energy minimum is found); "vtol": the paper's rule of Sec. II B,
+#: V/N <= V_tol or |V_{t+1} - V_t| / V_t <= V_tol between successive iterations (FIRE steps),
+#: whichever comes first, with no Newton polish: V_tol sets the minimiser's accuracy (Fig. 18a)
+STOP_RULES = ("floor", "vtol")
+
+#: the minimisers that the "vtol" rule applies to: FIRE is the iteration it counts ("auto"
+#: without its Newton polish is FIRE alone); md stops on K_tol, TAO and Newton on residuals
+VTOL_MINIMIZERS = ("auto", "fire")
+
 #: contact model name of each integer code of core.geometry (System.model)
 MODEL_NAMES = {code: name for name, code in MODELS.items()}
 
@@ -43,13 +54,14 @@ TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-sea
 PROTOCOL_FIRE_CHUNK = 3000
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
-          minimizer="auto", ktol=1e-20, comm=None, progress=None):
+          minimizer="auto", ktol=1e-20, comm=None, progress=None, stop="floor"):
     """Minimise `system` in place with `minimizer` (docs/packing.md):
 
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
     floor (FIRE alone slows down badly near onset, along the flat quartic directions; Newton
     converges in a few iterations from 1e-4); fire: FIRE alone to 1e-9 of the contact force;
-    cg / newton: TAO bncg / bnls; md: damped MD to K/N < ktol.  vstop >= 0 (protocol steps):
+    cg / newton: TAO bncg / bnls; md: damped MD to K/N < ktol or to the
+    round-off floor of K (relax.fire.md_minimize: status "round-off floor", not converged).  vstop >= 0 (protocol steps):
     also stop once V/N <= vstop; a configuration without any overlap (V = 0 exactly) is
     returned at once, and FIRE runs in chunks of PROTOCOL_FIRE_CHUNK steps, each followed by
     Newton's method (which either finds the positive-energy minimum, or drives V/N below vstop
@@ -62,10 +74,18 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     L-BFGS) in place of FIRE as the first stage:
     2.8x less CPU than FIRE from a random overlapping start at 2D N = 1e4, but a 1-ulp change
     of the input moves its minimum by 1e-2 (FIRE: 2e-16), so its result depends on the rank
-    count (docs/packing.md, "L-BFGS").  Returns a MinResult.
+    count (docs/packing.md, "L-BFGS").
+    stop: one of STOP_RULES.  "vtol" (minimizer auto or fire, vstop = V_tol > 0, protocol steps
+    and ladder alike) is :func:`vtol_minimize`, the paper's stopping rule.  Returns a MinResult.
     """
     if minimizer not in MINIMIZERS:
         raise InputError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
+    check_stop(stop, minimizer)
+    if stop == "vtol":
+        if not vstop > 0:
+            raise InputError(f"stop 'vtol': needs V_tol = vstop > 0, got {vstop!r}")
+        return vtol_minimize(system, mass, inertia, vstop, ftol=ftol, maxsteps=maxsteps,
+                             comm=comm, progress=progress)
     t0 = time.perf_counter()
     if vstop >= 0:
         fr = system.forces()
@@ -143,6 +163,33 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     r.wall_time = time.perf_counter() - t0
     return r
 
+def check_stop(stop, minimizer):
+    """InputError (one line) unless `stop` is one of STOP_RULES and fits `minimizer`."""
+    if stop not in STOP_RULES:
+        raise InputError(f"stop: must be one of {', '.join(STOP_RULES)}, got {stop!r}")
+    if stop == "vtol" and minimizer not in VTOL_MINIMIZERS:
+        raise InputError(f"stop 'vtol' (the paper's V_tol rule on FIRE steps) needs minimizer "
+                         f"{' or '.join(VTOL_MINIMIZERS)}, got {minimizer!r}")
+
+
+def vtol_minimize(system, mass, inertia, vtol, ftol=1e-15, maxsteps=2_000_000, comm=None,
+                  progress=None):
+    """The paper's minimisation (Sec. II B) with FIRE as the routine: stop when V/N <= vtol
+    (status "energy below vstop") or when the relative energy change between successive FIRE
+    steps |V_{t+1} - V_t| / V_t <= vtol (status "energy change below V_tol"), whichever comes
+    first; FIRE's residual rule stays only as a backstop at `ftol` (the round-off floor).
+    No Newton polish: the packing is as accurate as vtol makes it (its residual scales about as
+    sqrt(vtol) of the contact force).  converged: any of these rules, not maxsteps."""
+    t0 = time.perf_counter()
+    r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=0.0, vstop=vtol, dvtol=vtol,
+                      maxsteps=maxsteps, comm=comm, progress=progress)
+    if r.status == "energy change below dvtol":
+        r.status = "energy change below V_tol"
+    r.converged = r.status != "maxsteps"
+    r.wall_time = time.perf_counter() - t0
+    return r
+
+
 def _fmean(system, fr):
     """Mean contact-force magnitude eps (1 - s) / sigma of a ForceResult (0 without contacts)."""
     m = fr.s < 1.0
@@ -182,12 +229,6 @@ def _tao_relax(system, method, ftol, maxit, vstop=-1.0, ftol_rel=0.0, comm=None,
         vstop >= 0 and "user" in r.message)
     return MinResult(status if ok else str(r.reason), ok, int(r.iterations), float(r.energy),
                      float(r.residual), nc, 0, float(r.wall_time))
-
-def floor(system):
-    """Scale of the double-precision floor of the residual: |F| from one-ulp position noise."""
-    sa = system.semi_axes
-    k = system.eps / (2.0 * sa[:, 1].min()) ** 2           # stiffest contact
-    return float(k * np.spacing(np.max(system.box)))
 
 def measured_residual(system):
     """(absolute residual, residual / mean contact-force magnitude)."""

@@ -696,6 +696,15 @@ def fig18(res, outdir):
         N, a, d = rr[0].attrs["N"], rr[0].attrs["alpha"], rr[0].attrs["dphi"]
         _variant_dos(ax, rr, f"({lab}) N = {N}, alpha = {a:g}, dphi = {d:g}")
         notes.append(f"{s}: {len(rr)} packings")
+        for v in sorted({r.attrs["variant"] for r in rr}):
+            kn = [float(r.attrs.get("md_kinetic", math.nan)) for r in rr
+                  if r.attrs["variant"] == v]
+            kn = [k for k in kn if math.isfinite(k)]
+            if kn:     # damped MD: the K/N reached, and the stops at the round-off floor
+                nf = sum(int(r.attrs.get("md_floor", 0)) for r in rr if r.attrs["variant"] == v)
+                notes.append(f"{v}: K/N reached {min(kn):.1e}..{max(kn):.1e}"
+                             + (f", {nf} of {len(kn)} at the round-off floor (K_tol not "
+                                "reachable in double precision)" if nf else ""))
     missing = [s for s in ("fig18a", "fig18b") if s not in [p[0] for p in panels]]
     if missing:
         notes.append(f"no series {', '.join(missing)} in the study")
@@ -923,6 +932,7 @@ CAPTIONS = {
     "fig08": "Fig. 8: D(omega) of N = 240 ellipse packings at dphi = 1e-7, 1e-5, 1e-3, 1e-2, "
              "(a) alpha = 1.05, (b) alpha = 2.",
     "fig09": "Fig. 9: (a) omega_1, omega_2, omega_3 of the ensemble D(omega) of each "
+<<<<<<< HEAD
              "(alpha, dphi) set vs alpha - 1 (2D, N = 240, dphi = 1e-8; omega_2, omega_3 where "
              "omega_2 < omega_3); lines slope 1/2, 1. (b) omega_1 / dphi^1/2 for each dphi of "
              "1e-7 ... 1e-2 (N = 240); line slope 1/2.",
@@ -950,6 +960,27 @@ CAPTIONS = {
              "(circles) bands vs alpha - 1, slope 1.5.",
     "fig17": "Fig. 17: the same as Fig. 16 in 3D (N = 512, dphi = 1e-6); inset slope 1.25.",
     "fig18": "Fig. 18: D(omega) for (a) Perram-Wertheim vs Gay-Berne at V_tol = 1e-16, 1e-8, "
+=======
+             "(alpha, dphi) set vs alpha - 1 (2D; omega_2, omega_3 where omega_2 < omega_3); "
+             "lines slope 1/2, 1. (b) omega_1 / dphi^1/2 for each dphi; line slope 1/2.",
+    "fig10": "Fig. 10: the same as Fig. 9 in 3D.",
+    "fig11": "Fig. 11: D(omega_h) of the stiffness matrix H vs dphi (2D, alpha near 1.05); "
+             "vertical line: omega_tol, the lowest frequency of M at the smallest dphi.",
+    "fig12": "Fig. 12: H_i and -S_i vs omega^2 (2D, alpha near 1.05): (a) upper bands H_i with "
+             "inset -S_i/dphi, (b) low band -S_i with inset H_i/dphi^2 vs omega^2/dphi.",
+    "fig13": "Fig. 13: disks: (a) H_i vs omega^2, (b) -S_i/dphi vs omega^2 (symlog).",
+    "fig14": "Fig. 14: Delta V/N vs delta along the lowest non-trivial mode, disks vs ellipses "
+             "(alpha near 1.1), (a) 2D, (b) 3D; lines slope 2 and 4.",
+    "fig15": "Fig. 15: Delta V/N along quartic (solid) and other (dashed) modes, alpha near 1.1; "
+             "vertical line: delta* averaged over the quartic modes; insets: <delta*>/dphi^1/2 "
+             "(the mean over every analysed quartic-band mode of each set) vs alpha - 1 for "
+             "each dphi (line slope -1/4).",
+    "fig16": "Fig. 16: translational content T vs omega (2D), (a) larger, (b) small alpha; inset: "
+             "<T> of the low (squares) and intermediate (circles) bands vs alpha - 1, slope 1.5.",
+    "fig17": "Fig. 17: the same as Fig. 16 in 3D; inset slope 1.25.",
+    "fig18": "Fig. 18: D(omega) for (a) Perram-Wertheim vs Gay-Berne at V_tol = 1e-16, 1e-8 "
+             "(the minimiser's stopping tolerance where the variant has stop = 'vtol'), "
+>>>>>>> h14a
              "(b) CG vs damped MD with K_tol = 1e-16, 1e-24.",
     "fig19": "Fig. 19: D(omega) vs system size N = 30, 120, 240, 960 (2D, alpha = 1.05, "
              "dphi = 1e-7).",

@@ -46,9 +46,10 @@ FORMAT_VERSION = 1
 
 #: summary attributes of every packing group
 ATTRS = ("series", "task", "dim", "N", "alpha", "dphi", "phi", "phi_J", "seed", "contact",
-         "minimizer", "vtol", "ktol", "variant", "z", "z_iso", "n_contacts", "n_iso",
+         "minimizer", "vtol", "ktol", "stop", "variant", "z", "z_iso", "n_contacts", "n_iso",
          "n_rattlers", "n_quartic", "nz_rule", "h_gap", "omega_unit", "omega_1", "omega_2",
-         "omega_3", "energy_per_n", "residual", "delta_unit", "delta_star_low", "n_modes_quartic")
+         "omega_3", "energy_per_n", "residual", "delta_unit", "delta_star_low", "n_modes_quartic",
+         "md_kinetic", "md_floor")
 #: arrays kept from spectra.analyse
 DATASETS = ("eigenvalues", "trivial", "h_projection", "s_projection", "translational",
             "h_eigenvalues", "s_eigenvalues", "dos_edges", "dos")
@@ -69,7 +70,7 @@ def variant_info(v: Variant, series, task, alpha=None):
     """The attributes of a packing group that say which series, task and variant made it, and
     the aspect ratio the task asked for (`alpha`, stored as given; None: the packing's own)."""
     info = dict(series=series, task=task, minimizer=v.minimizer, vtol=v.vtol, ktol=v.ktol,
-                variant=v.label)
+                stop=v.stop, variant=v.label)
     if alpha is not None:
         info["alpha"] = float(alpha)
     return info
@@ -79,8 +80,11 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
     """(datasets, attrs) of one packing: spectra + (optionally) quartic response."""
     sp = cfg.spectra
     model = pk.contact_model
+    # a packing minimised only to V_tol (stop = "vtol", Fig. 18a) need not have a clean null
+    # space of H: its zero count is tried (n_quartic = -1 without a gap), its modes kept
+    loose = pk.extra_attrs.get("stop", "floor") != "floor"
     m = spectra.analyse(pk, solver=sp.solver, nev=sp.nev, vectors=do_quartic, dos=True,
-                        model=model, bins=sp.bins)
+                        model=model, bins=sp.bins, zero_count="try" if loose else "require")
     ds = {k: np.asarray(m.datasets[k]) for k in DATASETS if k in m.datasets}
     at = dict(info)
     ea = pk.extra_attrs
@@ -91,13 +95,17 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
     at.update(dim=pk.dim, N=pk.N, alpha=alpha, dphi=float(pk.dphi), phi=float(pk.phi),
               phi_J=float(pk.phi_J), seed=int(pk.seed), contact=model,
               energy_per_n=float(pk.energy / pk.N), residual=float(ea.get("residual", math.nan)))
+    # damped MD (minimizer md, ladder packings): K/N reached, and whether double precision
+    # stopped it above K_tol (relax.fire.md_minimize, "round-off floor")
+    at["md_kinetic"] = float(ea.get("md_kinetic", math.nan))
+    at["md_floor"] = int(ea.get("md_status", "") == "round-off floor")
     for k in ("z", "z_iso", "n_contacts", "n_iso", "n_rattlers", "n_quartic", "nz_rule",
               "h_gap", "omega_unit", "omega_1", "omega_2", "omega_3"):
         v = m.attrs.get(k, math.nan)
         at[k] = v if v is not None else math.nan
     at["delta_star_low"] = math.nan
     at["n_modes_quartic"] = 0
-    if do_quartic and cfg.quartic.wanted:
+    if do_quartic and cfg.quartic.wanted and at["n_quartic"] >= 0:
         qd = _quartic(pk, m, cfg, progress)
         if qd is not None:
             qds, qat = qd
@@ -146,7 +154,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
     v = task.variant
     t0 = time.perf_counter()
     res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v.contact,
-              vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress)
+              vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress, stop=v.stop)
     out = {}
     info = variant_info(v, task.series, task.name, alpha=task.alpha)
     skipped = []
