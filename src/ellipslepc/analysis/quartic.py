@@ -202,9 +202,13 @@ def _dot(a, b):
 class Reference:
     """The reference packing and its pairs, for accurate overlap changes under displacements.
 
-    pairs: candidate pairs whose bounding spheres (radius A) come within `reach` (the largest
-    particle displacement that will be applied, default 0.3 b_s) of each other; contact: the
-    mask of the pairs in contact (s < 1) at the reference.
+    pairs: the candidate pairs, every pair that can touch under a displacement moving no
+    particle centre further than `reach` (default 0.3 b_s): bounding spheres (radius A, which a
+    rotation does not change) within 2 reach of each other, from the neighbour list of
+    core.neighbours; contact: the mask of the pairs in contact (s < 1) at the reference.  The
+    free network (contacts may form, paper App. A) needs every such pair, so the methods that
+    evaluate it first :meth:`cover` the displacement, extending the list when it moves a
+    particle further than `reach`.
     """
 
     def __init__(self, packing, reach=None, model=None):
@@ -221,8 +225,12 @@ class Reference:
         self.gm = mass_metric(packing.mass, packing.inertia, packing.dim)
         self.b_s = 2.0 * float(self.semi[:, 1].min())
         self.delta_unit = self.b_s * math.sqrt(float(np.mean(packing.mass)))
-        self.reach = 0.3 * self.b_s if reach is None else float(reach)
         self.Q = shape_matrices(self.mu, self.semi[:, 0], self.semi[:, 1])
+        self._candidates(0.3 * self.b_s if reach is None else float(reach))
+
+    def _candidates(self, reach):
+        """The candidate pairs for displacements up to `reach` and their reference values."""
+        self.reach = reach
         vl = VerletList(self.semi[:, 0], self.box, 2.0 * self.reach + 1e-12 * self.b_s)
         vl.update(self.pos)
         self.pairs = np.asarray(vl.pairs, dtype=np.int64).reshape(-1, 2)
@@ -241,6 +249,19 @@ class Reference:
         self.s0 = np.sqrt(self.F0)
         self.contact = self.s0 < 1.0
         self.overlap0 = 1.0 - self.s0
+
+    def cover(self, u):
+        """Make `pairs` hold every pair that can touch under the displacement u (N, d_f): when u
+        moves a particle centre further than `reach`, the candidate list is rebuilt with a
+        reach 1.25 times that.  The contacts are the same pairs before and after (index arrays
+        of `pairs` from before a rebuild are stale).  Returns whether it was rebuilt."""
+        d = self.dim
+        u = np.asarray(u, dtype=float).reshape(self.N, self.d_f)
+        need = float(np.sqrt(np.max(np.sum(u[:, :d] ** 2, axis=1)))) if self.N else 0.0
+        if need <= self.reach:
+            return False
+        self._candidates(1.25 * need)
+        return True
 
     # -- displacement of a mode
     def mode_displacement(self, e):
@@ -305,6 +326,7 @@ class Reference:
         if network == "fixed":
             sel = self.contact
         elif network == "free":
+            self.cover(u)
             sel = None
         else:
             raise InputError(f"network: 'fixed' or 'free', got {network!r}")
@@ -328,6 +350,7 @@ class Reference:
 
     def min_gap_new(self, u):
         """min over non-contact pairs of s' (first new contact when < 1)."""
+        self.cover(u)
         ds, s1, _, _ = self.delta_s(u, ~self.contact)
         return float(s1.min()) if len(s1) else math.inf
 
@@ -469,6 +492,8 @@ def _pair_forces(ref, u, network):
     """Energy-free generalised forces (N, d_f) in the chart at the reference: -dV/du."""
     d = ref.dim
     u = u.reshape(ref.N, ref.d_f)
+    if network != "fixed":
+        ref.cover(u)
     pos = (ref.pos + u[:, :d]) % ref.box
     mu = rotate_orientation(ref.mu, u[:, d:])
     system = System.__new__(System)
