@@ -80,3 +80,19 @@ def test_analyse_first_new_contact_and_n_new():
     after = d > dc
     np.testing.assert_allclose((D["dV_free"] - D["dV_fixed"])[0, after], extra[after], rtol=1e-9)
     assert np.all(np.abs(D["dV_free"] - D["dV_fixed"])[0, ~after] <= 2 * D["dV_error"][0, ~after])
+
+
+def test_band_spread_takes_modes_across_the_band():
+    nt = np.arange(3, 3 + 300)          # non-trivial modes after 3 trivial ones
+    got = q.band_spread(nt, 240, 4)
+    assert got[0] == nt[0] and got[-1] == nt[239]       # the band's lowest and highest
+    steps = np.diff(got)
+    assert steps.max() - steps.min() <= 1               # evenly spaced
+    assert np.all(np.isin(got, nt[:240]))
+    np.testing.assert_array_equal(q.band_spread(nt, 3, 5), nt[:3])
+    assert list(q.band_spread(nt, 240, 1)) == [nt[0]]
+    with pytest.raises(q.QuarticInputError):
+        q.band_spread(nt, 240, 0)
+    modes = q.Modes(eigenvalues=np.zeros(303), trivial=np.arange(303) < 3,
+                    vectors=np.zeros((909, 303)), vector_index=np.arange(303), n_quartic=240)
+    np.testing.assert_array_equal(q.select_modes(modes, "spread:4"), got)

@@ -143,17 +143,42 @@ def count_quartic(packing, model=None):
     return int(max(nq, 0))
 
 
+def band_spread(nontrivial, n_quartic, k):
+    """`k` modes evenly spaced across the quartic band (the lowest n_quartic of the non-trivial
+    modes `nontrivial`), its lowest and highest included: the band modes at band positions
+    round(j (n_quartic - 1) / (k - 1)), j = 0 .. k - 1 (every band mode when k >= n_quartic).
+    Fig. 20 (App. A) takes modes across the band (17, 23, 38, 78 of N = 240): at alpha = 1.002
+    the lowest band modes form their first new contact only above delta*, many higher ones far
+    below it (docs/quartic.md, "Fig. 20")."""
+    nt = np.asarray(nontrivial, dtype=np.int64)[: max(int(n_quartic), 0)]
+    k = int(k)
+    if k < 1:
+        raise QuarticInputError(f"spread:K: need K >= 1 modes, got {k}")
+    if len(nt) <= k:
+        return nt.copy()
+    if k == 1:
+        return nt[:1].copy()
+    pos = np.unique(np.rint(np.linspace(0, len(nt) - 1, k)).astype(np.int64))
+    return nt[pos]
+
+
 def select_modes(modes: Modes, spec="low"):
     """Indices into eigenvalues: 'low' (the quartic band: lowest n_quartic non-trivial modes,
     or the lowest non-trivial mode if there is no band), 'all' (every non-trivial mode with a
-    stored vector) or a list / string '3,5,10-12'."""
+    stored vector), 'spread:K' (K band modes evenly spaced across the band, :func:`band_spread`)
+    or a list / string '3,5,10-12'."""
     have = set(int(k) for k in modes.vector_index)
     nt = modes.nontrivial
     K = len(modes.eigenvalues)
+    spread = re.fullmatch(r"spread:(\d+)", spec.strip()) if isinstance(spec, str) else None
     if isinstance(spec, str) and spec == "low":
         idx = nt[: max(modes.n_quartic, 1)]
     elif isinstance(spec, str) and spec == "all":
         idx = np.array([k for k in nt if k in have], dtype=np.int64)
+    elif spread:
+        if modes.n_quartic < 1:
+            raise QuarticInputError("--modes spread:K: the packing has no quartic band")
+        idx = band_spread(nt, modes.n_quartic, int(spread.group(1)))
     else:
         idx = parse_index_list(spec) if isinstance(spec, str) else np.asarray(spec, dtype=np.int64)
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)

@@ -27,7 +27,8 @@ def add_arguments(p):
     p.add_argument("--modes-file", required=True, help="modes file with eigenvectors (--vectors)")
     p.add_argument("--modes", default="low",
                    help="low (the quartic band; default), all (every stored non-trivial "
-                        "vector) or a list of indices into eigenvalues, e.g. 3,5,10-12")
+                        "vector), spread:K (K modes evenly spaced across the quartic band) "
+                        "or a list of indices into eigenvalues, e.g. 3,5,10-12")
     p.add_argument("--deltas", default=None, nargs="+",
                    help="amplitudes (> 0), or LO:HI:COUNT for log-spaced ones; default "
                         "1e-9:1e-1:33 in units of --delta-unit bs")
