@@ -15,6 +15,7 @@ import pytest
 
 from conftest import ROOT, mpi_env
 
+from ellipslepc.analysis import quartic
 from ellipslepc.studies import runner as study
 from ellipslepc.studies import config as study_config
 from ellipslepc.cli import main
@@ -122,7 +123,9 @@ def _dict_config_digest(text):
                     dphi=dphi, samples=s["samples"], seed0=s["seed0"],
                     variants=[variant(v) for v in (s["variants"] if s["variants"] is not None
                                                    else [{}])],
-                    quartic=s["quartic"], quartic_dphi=sorted({float(x) for x in lst(qd)}))
+                    quartic=s["quartic"], quartic_dphi=sorted({float(x) for x in lst(qd)}),
+                    # a key added since: in the digest only where a file gives it
+                    **({"quartic_spread": s["quartic_spread"]} if "quartic_spread" in s else {}))
 
     cfg = dict(name=raw.get("name", "study"),
                spectra=dict(dict(solver="auto", bins=50, nev=None), **raw.get("spectra", {})),
@@ -401,3 +404,63 @@ def test_delta_star_is_the_mean_over_every_band_mode(band_task):
     assert at["delta_star_low"] == pytest.approx(np.nanmean(star[band]), rel=1e-12)
     # and not the mean of the three lowest (what the shipped paper configurations did)
     assert at["delta_star_low"] != pytest.approx(np.nanmean(star[band][:3]), rel=1e-6)
+
+
+# ------------------------------------------------------------------------------- issue 14, item 8
+
+SPREAD = BAND.replace('name = "band"', 'name = "spread"') + """
+[[series]]
+name = "fig20"
+N = [16]
+alpha = [1.05]
+dphi = [1e-6]
+quartic_spread = 3
+"""
+
+
+def test_quartic_spread_in_the_schema_and_the_digest():
+    cfg = study_config.parse_config(SPREAD)
+    main_, fig20 = cfg.series
+    assert main_.quartic_spread is None and fig20.quartic_spread == 3
+    assert [t.quartic_spread for t in study_config.expand_tasks(cfg)] == [None, 3]
+    assert study_config.config_digest(cfg) == _dict_config_digest(SPREAD)
+    other = study_config.parse_config(SPREAD.replace("quartic_spread = 3", "quartic_spread = 4"))
+    assert study_config.config_digest(other) != study_config.config_digest(cfg)
+    for bad in ("0", "2.5", "'band'"):
+        with pytest.raises(study_config.StudyError, match="quartic_spread"):
+            study_config.parse_config(SPREAD.replace("quartic_spread = 3",
+                                                     f"quartic_spread = {bad}"))
+
+
+def test_quartic_spread_selection_spans_the_band():
+    q = study_config.parse_config(SPREAD).quartic
+    nt = np.arange(3, 3 + 400)
+    idx = study.quartic_selection(nt, 150, q, spread=4)
+    assert list(idx) == list(quartic.band_spread(nt, 150, 4))
+    assert idx[0] == nt[0] and idx[-1] == nt[149] and len(idx) == 4
+    assert list(study.quartic_selection(nt, 0, q, spread=4)) == [nt[0]]     # no band
+
+
+@pytest.mark.parametrize("name", ["paper-2d", "paper-2d-n64"])
+def test_paper_2d_studies_have_the_fig20_series(name):
+    """Fig. 20 at the paper's setting: N = 240 (paper-2d), alpha = 1.002, dphi = 1e-8, modes
+    across the quartic band, the free network on."""
+    cfg, _ = study_config.load_config(os.path.join(ROOT, "studies", f"{name}.toml"))
+    s, = [x for x in cfg.series if x.name == "fig20"]
+    assert s.alpha == [1.002] and s.quartic_dphi == [1e-8] and s.dims == [2]
+    assert s.quartic and s.quartic_spread >= 4 and cfg.quartic.free
+    if name == "paper-2d":
+        assert s.N == [240]
+
+
+def test_spread_task_analyses_modes_across_the_band():
+    cfg = study_config.parse_config(SPREAD)
+    task = [t for t in study_config.expand_tasks(cfg) if t.series == "fig20"][0]
+    groups, _, skipped = study.run_task(task, cfg)
+    assert not skipped
+    ds, at = groups["/" + task.name + "/dphi1e-06"]
+    nq = int(at["n_quartic"])
+    nt = np.nonzero(~np.asarray(ds["trivial"], dtype=bool))[0]
+    assert nq > 3
+    np.testing.assert_array_equal(ds["quartic_mode_index"], quartic.band_spread(nt, nq, 3))
+    assert np.all(ds["quartic_quartic_band"])

@@ -66,6 +66,9 @@ class Series:
     variants: List[Variant]
     quartic: bool
     quartic_dphi: List[float]   # 0.0 = the onset
+    #: K modes evenly spaced across the quartic band instead of [quartic] modes / above_band
+    #: (analysis.quartic.band_spread; Fig. 20); None: [quartic] decides
+    quartic_spread: Optional[int] = None
 
 
 @dataclass(frozen=True)
@@ -141,7 +144,10 @@ def _defaults(cls):
 _SERIES_KEYS = {
     "dims": [2], "N": [64], "alpha": [1.05], "dphi": [1e-6], "samples": 1, "seed0": 1,
     "variants": None, "quartic": True, "quartic_dphi": None, "label": "",
+    "quartic_spread": None,
 }
+#: series keys added after the configuration digest was fixed: they enter it only when given
+_LATER_SERIES_KEYS = ("quartic_spread",)
 
 _VARIANT_KEYS = {"label": None, "contact": "pw", "minimizer": "auto", "vtol": 1e-16,
                  "ktol": 1e-20}
@@ -248,10 +254,13 @@ def _series(where, s, base):
             _err(f"{where}.quartic_dphi", f"{x:g} is not one of the dphi (or 0 = onset)")
     if not isinstance(out.get("label", ""), str):
         _err(f"{where}.label", "must be a string")
+    spread = out["quartic_spread"]
+    if spread is not None:
+        spread = int(_num(f"{where}.quartic_spread", spread, 1, integer=True))
     return Series(name=out["name"], label=out.get("label", ""), dims=sorted(set(dims)),
                   N=sorted(set(Ns)), alpha=sorted(set(alphas)), dphi=sorted(set(dphis)),
                   samples=int(samples), seed0=int(seed0), variants=variants,
-                  quartic=out["quartic"], quartic_dphi=sorted(set(qd)))
+                  quartic=out["quartic"], quartic_dphi=sorted(set(qd)), quartic_spread=spread)
 
 def parse_config(text, where="config") -> StudyConfig:
     """The study configuration (defaults filled in) from TOML text; StudyError if bad."""
@@ -350,6 +359,7 @@ class Task:
     dphi: list
     quartic: bool
     quartic_dphi: list
+    quartic_spread: Optional[int] = None
 
     @property
     def name(self):
@@ -371,7 +381,7 @@ def expand_tasks(cfg: StudyConfig) -> List[Task]:
     tasks = []
     for i, (k, si, dim, N, alpha, vi, s, v) in enumerate(rows):
         tasks.append(Task(i, s.name, dim, N, alpha, v, vi, s.seed0 + k, s.dphi, s.quartic,
-                          s.quartic_dphi))
+                          s.quartic_dphi, s.quartic_spread))
     return tasks
 
 def check_sizes(cfg: StudyConfig):
@@ -390,8 +400,11 @@ def check_sizes(cfg: StudyConfig):
 def config_digest(cfg: StudyConfig):
     """Digest of what determines the tasks and their results (not [fits] or description):
     sha256 of the JSON of :meth:`StudyConfig.as_dict` (sorted keys), the manifest of
-    OUT.parts/ holds it, so it must not change for a given study file."""
+    OUT.parts/ holds it, so it must not change for a given study file: series keys added
+    since (quartic_spread) enter it only when the file gives them."""
     keep = {k: v for k, v in cfg.as_dict().items() if k not in ("fits", "description")}
+    keep["series"] = [{k: v for k, v in s.items() if k not in _LATER_SERIES_KEYS or v is not None}
+                      for s in keep["series"]]
     return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()
 
 
@@ -409,7 +422,8 @@ def estimate_study(cfg: StudyConfig) -> float:
                 need = max(memory.estimate_pack(N, dim, len(s.dphi)), m)
                 if s.quartic:
                     # "band": at most every rotational mode, N (d_f - d)
-                    nb = cfg.quartic.band_modes(N * (dof_per_particle(dim) - dim))
+                    nb = s.quartic_spread or cfg.quartic.band_modes(
+                        N * (dof_per_particle(dim) - dim))
                     need = max(need, m + memory.estimate_quartic(N, dim, nb))
                 worst = max(worst, need)
     return worst

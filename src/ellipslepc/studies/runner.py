@@ -75,8 +75,9 @@ def variant_info(v: Variant, series, task, alpha=None):
     return info
 
 
-def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
-    """(datasets, attrs) of one packing: spectra + (optionally) quartic response."""
+def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None, spread=None):
+    """(datasets, attrs) of one packing: spectra + (optionally) quartic response (of the
+    modes of :func:`quartic_selection`; `spread`: the series' quartic_spread)."""
     sp = cfg.spectra
     model = pk.contact_model
     m = spectra.analyse(pk, solver=sp.solver, nev=sp.nev, vectors=do_quartic, dos=True,
@@ -97,8 +98,8 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
         at[k] = v if v is not None else math.nan
     at["delta_star_low"] = math.nan
     at["n_modes_quartic"] = 0
-    if do_quartic and cfg.quartic.wanted:
-        qd = _quartic(pk, m, cfg, progress)
+    if do_quartic and (cfg.quartic.wanted or spread):
+        qd = _quartic(pk, m, cfg, progress, spread)
         if qd is not None:
             qds, qat = qd
             for k in QUARTIC_DATASETS:
@@ -112,25 +113,29 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None):
     return ds, at
 
 
-def quartic_selection(nontrivial, n_quartic, q: QuarticConfig):
+def quartic_selection(nontrivial, n_quartic, q: QuarticConfig, spread=None):
     """Indices (into eigenvalues) of the modes the study analyses: the lowest
     ``q.band_modes(n_quartic)`` non-trivial modes (every band mode for modes = "band"), then
-    the `above_band` modes just above the band; without a band, the lowest non-trivial mode."""
+    the `above_band` modes just above the band; with `spread` (a series' quartic_spread),
+    instead `spread` modes evenly spaced across the band (quartic.band_spread, Fig. 20);
+    without a band, the lowest non-trivial mode."""
     nt = np.asarray(nontrivial, dtype=np.int64)
     nq = int(n_quartic)
     if len(nt) == 0:
         return np.zeros(0, dtype=np.int64)
+    if spread and nq > 0:
+        return quartic.band_spread(nt, nq, spread)
     low = list(nt[: q.band_modes(nq)]) if nq > 0 else [nt[0]]
     above = list(nt[nq: nq + q.above_band]) if nq > 0 else []
     return np.array(sorted(set(int(k) for k in low + above)), dtype=np.int64)
 
 
-def _quartic(pk, m, cfg: StudyConfig, progress=None):
+def _quartic(pk, m, cfg: StudyConfig, progress=None, spread=None):
     """Quartic response of the modes of :func:`quartic_selection` (quartic.analyse, fixed and
     free networks)."""
     q = cfg.quartic
     modes = quartic.modes_from_group(m.datasets, m.attrs, pk)
-    idx = quartic_selection(modes.nontrivial, modes.n_quartic, q)
+    idx = quartic_selection(modes.nontrivial, modes.n_quartic, q, spread)
     if len(idx) == 0:
         return None
     ref = quartic.Reference(pk, reach=1e-300, model=pk.contact_model)
@@ -161,7 +166,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
         do_q = task.quartic and any(math.isclose(dphi, x, rel_tol=1e-9, abs_tol=0.0)
                                     or (x == 0.0 and dphi == 0.0) for x in task.quartic_dphi)
         tag = "onset" if dphi == 0 else f"dphi{dphi:.3g}"
-        ds, at = analyse_packing(pk, cfg, info, do_q)
+        ds, at = analyse_packing(pk, cfg, info, do_q, spread=task.quartic_spread)
         at["wall_time_jam"] = float(res.wall_time)
         out[f"/{task.name}/{tag}"] = (ds, at)
         if log is not None:
