@@ -23,6 +23,7 @@ from ellipslepc.core.packing import CONTACT_MODELS
 from ellipslepc.relax.driver import PROTOCOL_MINIMIZERS
 from ellipslepc.spectra import SOLVERS
 from ellipslepc.studies.scene import DEFAULT_SCENE_TOML
+from ellipslepc.studies import figures as study_figures
 from ellipslepc.studies.figures import FIGURES
 from ellipslepc.studies.fits import fit_loglog
 
@@ -464,3 +465,41 @@ def test_spread_task_analyses_modes_across_the_band():
     assert nq > 3
     np.testing.assert_array_equal(ds["quartic_mode_index"], quartic.band_spread(nt, nq, 3))
     assert np.all(ds["quartic_quartic_band"])
+
+
+def _quartic_record(series, modes, early, N=240, alpha=1.002, dphi=1e-8):
+    """A record with the quartic curves of band modes `modes` (delta* = 1e-3, Eq. 22 on the
+    fixed network); the modes in `early` form a new contact at 0.1 delta*, the others at
+    5 delta*, and the free network adds (delta - delta_c)^2 / 2N after it."""
+    d = np.logspace(-8, -1, 15)
+    K = len(modes)
+    star = np.full(K, 1e-3)
+    w2 = np.full(K, 1e-7)
+    c4 = w2 / (2 * N * star ** 2)                      # delta* = omega / sqrt(2 N c4)
+    fixed = 0.5 * w2[:, None] * d ** 2 / N + c4[:, None] * d ** 4
+    first = np.where(np.isin(modes, early), 0.1, 5.0) * star
+    past = d[None, :] > first[:, None]
+    free = fixed + np.where(past, 0.5 * (d[None, :] - first[:, None]) ** 2 / N, 0.0)
+    data = dict(quartic_mode_index=np.asarray(modes), quartic_delta=d, quartic_dV_fixed=fixed,
+                quartic_dV_free=free, quartic_n_new=past.astype(int),
+                quartic_first_new_contact_delta=first, quartic_quartic_band=np.ones(K, bool),
+                quartic_delta_star=star)
+    attrs = dict(series=series, task=f"{series}/t", dim=2, N=N, alpha=alpha, dphi=dphi,
+                 delta_unit=1.0)
+    return study.Record(f"/{series}/t/dphi{dphi:.3g}", attrs, data)
+
+
+def test_fig20_draws_the_fig20_series_and_its_early_contact_modes(tmp_path):
+    """Fig. 20 uses the series fig20 (not the main series), and of its analysed band modes
+    those whose first new contact is below delta* (App. A), filled up to four."""
+    modes = list(range(10, 18))
+    recs = [_quartic_record("main", [3, 4, 5], early=[]),
+            _quartic_record("fig20", modes, early=[11, 14, 16])]
+    files, note = study_figures.fig20(study.Results("x.h5", {}, recs), str(tmp_path))
+    assert all(os.path.exists(f) for f in files)
+    assert "series fig20" in note and "3 of 8 analysed band modes" in note
+    drawn = [int(m) for m in re.findall(r"(\d+) \(first new contact", note)]
+    assert len(drawn) == 4 and {11, 14, 16} <= set(drawn)
+    # without the series: the main series, its lowest modes
+    files, note = study_figures.fig20(study.Results("x.h5", {}, recs[:1]), str(tmp_path))
+    assert "series main" in note and "0 of 3" in note

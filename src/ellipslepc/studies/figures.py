@@ -14,6 +14,7 @@ from typing import Dict
 import numpy as np
 
 from .. import spectra
+from ..analysis import quartic
 from ..io import atomic
 from .pictures import draw_packing, mode_vector, record_packing
 from .fits import (dos_bins, dphis_with, ensemble_dos, ensemble_frequencies, ensemble_table,
@@ -572,25 +573,42 @@ def fig19(res, outdir):
 
 
 def fig20(res, outdir):
+    """Fig. 20 (App. A): the series "fig20" (the paper's N = 240, alpha = 1.002, dphi = 1e-8,
+    with modes spread across the quartic band, quartic_spread), else the main series nearest
+    to it.  Four of the analysed band modes: those whose first new contact forms below their
+    delta* (evenly spaced among them), filled up with the others; the note says how many."""
     plt = _plt()
-    qr = [r for r in _quartic_recs(res, 2) if r.attrs["alpha"] > 1]
+    qr = [r for r in main(res, 2, series="fig20") if "quartic_mode_index" in r.data]
+    qr = qr or [r for r in _quartic_recs(res, 2) if r.attrs["alpha"] > 1]
     if not qr:
         raise Skip("no 2D quartic response")
     a = nearest(values_of(qr, "alpha"), 1.002)
     d0 = _qd0(sel(qr, alpha=a))
     r = sel(qr, alpha=a, dphi=d0)[0]
-    rows = [q for q in quartic_rows(r) if q["band"]][:4] or quartic_rows(r)[:4]
+    band = [q for q in quartic_rows(r) if q["band"]]
+    # App. A: the modes whose first new contact forms below delta* (where Eq. 22 fails),
+    # evenly spaced among them, then the other band modes if there are fewer than four
+    early = [q for q in band if q["first_new"] < q["delta_star"]]
+    rows = _spread_rows(early, 4)
+    taken = {q["mode"] for q in rows}
+    rows += _spread_rows([q for q in band if q["mode"] not in taken], 4 - len(rows))
+    rows = sorted(rows, key=lambda q: q["mode"]) or quartic_rows(r)[:4]
     if rows[0]["free"] is None:
         raise Skip("no free-network response (quartic.free = false)")
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
+    notes = []
     for k, q in enumerate(rows):
         kw = dict(ls=STYLES[k], color=COLORS[k], label=f"mode {q['mode']}")
         for ax, key in ((axes[0], "fixed"), (axes[1], "free")):
             ok = q[key] > 0
             ax.plot(q["delta"][ok], q[key][ok], **kw)
+            if np.isfinite(q["delta_star"]):
+                ax.axvline(q["delta_star"], color=COLORS[k], lw=0.6, ls=":")
         axes[2].plot(q["delta"], q["n_new"], **kw)
         if np.isfinite(q["first_new"]):
             axes[2].axvline(q["first_new"], color=COLORS[k], lw=0.8)
+        notes.append(f"{q['mode']} (first new contact {q['first_new']:.2g}, "
+                     f"delta* {q['delta_star']:.2g})")
     for ax, lab in zip(axes[:2], ("(a) fixed network", "(b) contacts may form")):
         xr = np.array([1e-8, 1e-3])
         _slope_line(ax, xr, 1e-28, 4, "k:", "slope 4", xr)
@@ -600,14 +618,23 @@ def fig20(res, outdir):
         ax.set_ylabel("Delta V / N")
         ax.set_title(lab)
     axes[2].set_xscale("log")
-    axes[2].set_ylabel("N'_c (changed contacts)")
+    axes[2].set_ylabel("N'_c (new contacts)")
     axes[2].set_title("(c)")
     for ax in axes:
         ax.set_xlabel("delta")
         ax.legend(fontsize=6)
     fig.suptitle(f"2D, N = {r.attrs['N']}, alpha = {a:g}, dphi = {d0:g}")
-    return _save(fig, outdir, "fig20"), f"alpha = {a:g}, dphi = {d0:g}, modes " + \
-        ", ".join(str(q["mode"]) for q in rows)
+    return _save(fig, outdir, "fig20"), f"series {r.attrs.get('series')}, alpha = {a:g}, " \
+        f"dphi = {d0:g}; {len(early)} of {len(band)} analysed band modes form a new contact " \
+        f"below delta*; modes " + "; ".join(notes)
+
+
+def _spread_rows(rows, k):
+    """At most k of the quartic rows, evenly spaced in mode (quartic.band_spread)."""
+    if k <= 0 or not rows:
+        return []
+    pick = set(int(m) for m in quartic.band_spread([q["mode"] for q in rows], len(rows), k))
+    return [q for q in rows if q["mode"] in pick]
 
 
 def extra_phij_nz(res, outdir):
@@ -703,8 +730,11 @@ CAPTIONS = {
     "fig18": "Fig. 18: D(omega) for (a) Perram-Wertheim vs Gay-Berne at V_tol = 1e-16, 1e-8, "
              "(b) CG vs damped MD with K_tol = 1e-16, 1e-24.",
     "fig19": "Fig. 19: D(omega) vs system size N (2D, alpha = 1.05, dphi = 1e-7).",
-    "fig20": "Fig. 20: Delta V/N along quartic modes (a) fixed network, (b) contacts may form; "
-             "(c) number of changed contacts; vertical lines: first new contact.",
+    "fig20": "Fig. 20: Delta V/N along quartic modes (a) fixed network, (b) contacts may form "
+             "(dotted vertical lines: each mode's delta*); (c) the number of new contacts N'_c; "
+             "vertical lines: the delta of each mode's first new contact.  Modes: of the band "
+             "modes analysed (spread across the band), up to four whose first new contact "
+             "forms below delta*, then others.",
     "extra_phij_nz": "Extra: (a) phi_J vs alpha; (b) fraction of packings with "
                      "N_z = N_iso - N_c vs alpha.",
     "extra_packings": "Extra: the packings, to scale (3D: the section by the mid-plane), with "
