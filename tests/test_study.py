@@ -15,6 +15,7 @@ import pytest
 
 from conftest import ROOT, mpi_env
 
+from ellipslepc.analysis import quartic
 from ellipslepc.studies import runner as study
 from ellipslepc.studies import config as study_config
 from ellipslepc.cli import main
@@ -22,6 +23,7 @@ from ellipslepc.core.packing import CONTACT_MODELS
 from ellipslepc.relax.driver import PROTOCOL_MINIMIZERS
 from ellipslepc.spectra import SOLVERS
 from ellipslepc.studies.scene import DEFAULT_SCENE_TOML
+from ellipslepc.studies import figures as study_figures
 from ellipslepc.studies.figures import FIGURES
 from ellipslepc.studies.fits import fit_loglog
 
@@ -125,7 +127,9 @@ def _dict_config_digest(text):
                     dphi=dphi, samples=s["samples"], seed0=s["seed0"],
                     variants=[variant(v) for v in (s["variants"] if s["variants"] is not None
                                                    else [{}])],
-                    quartic=s["quartic"], quartic_dphi=sorted({float(x) for x in lst(qd)}))
+                    quartic=s["quartic"], quartic_dphi=sorted({float(x) for x in lst(qd)}),
+                    # a key added since: in the digest only where a file gives it
+                    **({"quartic_spread": s["quartic_spread"]} if "quartic_spread" in s else {}))
 
     cfg = dict(name=raw.get("name", "study"),
                spectra=dict(dict(solver="auto", bins=50, nev=None), **raw.get("spectra", {})),
@@ -424,3 +428,101 @@ def test_delta_star_is_the_mean_over_every_band_mode(band_task):
     assert at["delta_star_low"] == pytest.approx(np.nanmean(star[band]), rel=1e-12)
     # and not the mean of the three lowest (what the shipped paper configurations did)
     assert at["delta_star_low"] != pytest.approx(np.nanmean(star[band][:3]), rel=1e-6)
+
+
+# ------------------------------------------------------------------------------- issue 14, item 8
+
+SPREAD = BAND.replace('name = "band"', 'name = "spread"') + """
+[[series]]
+name = "fig20"
+N = [16]
+alpha = [1.05]
+dphi = [1e-6]
+quartic_spread = 3
+"""
+
+
+def test_quartic_spread_in_the_schema_and_the_digest():
+    cfg = study_config.parse_config(SPREAD)
+    main_, fig20 = cfg.series
+    assert main_.quartic_spread is None and fig20.quartic_spread == 3
+    assert [t.quartic_spread for t in study_config.expand_tasks(cfg)] == [None, 3]
+    assert study_config.config_digest(cfg) == _dict_config_digest(SPREAD)
+    other = study_config.parse_config(SPREAD.replace("quartic_spread = 3", "quartic_spread = 4"))
+    assert study_config.config_digest(other) != study_config.config_digest(cfg)
+    for bad in ("0", "2.5", "'band'"):
+        with pytest.raises(study_config.StudyError, match="quartic_spread"):
+            study_config.parse_config(SPREAD.replace("quartic_spread = 3",
+                                                     f"quartic_spread = {bad}"))
+
+
+def test_quartic_spread_selection_spans_the_band():
+    q = study_config.parse_config(SPREAD).quartic
+    nt = np.arange(3, 3 + 400)
+    idx = study.quartic_selection(nt, 150, q, spread=4)
+    assert list(idx) == list(quartic.band_spread(nt, 150, 4))
+    assert idx[0] == nt[0] and idx[-1] == nt[149] and len(idx) == 4
+    assert list(study.quartic_selection(nt, 0, q, spread=4)) == [nt[0]]     # no band
+
+
+@pytest.mark.parametrize("name", ["paper-2d", "paper-2d-n64"])
+def test_paper_2d_studies_have_the_fig20_series(name):
+    """Fig. 20 at the paper's setting: N = 240 (paper-2d), alpha = 1.002, dphi = 1e-8, modes
+    across the quartic band, the free network on."""
+    cfg, _ = study_config.load_config(os.path.join(ROOT, "studies", f"{name}.toml"))
+    s, = [x for x in cfg.series if x.name == "fig20"]
+    assert s.alpha == [1.002] and s.quartic_dphi == [1e-8] and s.dims == [2]
+    assert s.quartic and s.quartic_spread >= 4 and cfg.quartic.free
+    if name == "paper-2d":
+        assert s.N == [240]
+
+
+def test_spread_task_analyses_modes_across_the_band():
+    cfg = study_config.parse_config(SPREAD)
+    task = [t for t in study_config.expand_tasks(cfg) if t.series == "fig20"][0]
+    groups, _, skipped = study.run_task(task, cfg)
+    assert not skipped
+    ds, at = groups["/" + task.name + "/dphi1e-06"]
+    nq = int(at["n_quartic"])
+    nt = np.nonzero(~np.asarray(ds["trivial"], dtype=bool))[0]
+    assert nq > 3
+    np.testing.assert_array_equal(ds["quartic_mode_index"], quartic.band_spread(nt, nq, 3))
+    assert np.all(ds["quartic_quartic_band"])
+
+
+def _quartic_record(series, modes, early, N=240, alpha=1.002, dphi=1e-8):
+    """A record with the quartic curves of band modes `modes` (delta* = 1e-3, Eq. 22 on the
+    fixed network); the modes in `early` form a new contact at 0.1 delta*, the others at
+    5 delta*, and the free network adds (delta - delta_c)^2 / 2N after it."""
+    d = np.logspace(-8, -1, 15)
+    K = len(modes)
+    star = np.full(K, 1e-3)
+    w2 = np.full(K, 1e-7)
+    c4 = w2 / (2 * N * star ** 2)                      # delta* = omega / sqrt(2 N c4)
+    fixed = 0.5 * w2[:, None] * d ** 2 / N + c4[:, None] * d ** 4
+    first = np.where(np.isin(modes, early), 0.1, 5.0) * star
+    past = d[None, :] > first[:, None]
+    free = fixed + np.where(past, 0.5 * (d[None, :] - first[:, None]) ** 2 / N, 0.0)
+    data = dict(quartic_mode_index=np.asarray(modes), quartic_delta=d, quartic_dV_fixed=fixed,
+                quartic_dV_free=free, quartic_n_new=past.astype(int),
+                quartic_first_new_contact_delta=first, quartic_quartic_band=np.ones(K, bool),
+                quartic_delta_star=star)
+    attrs = dict(series=series, task=f"{series}/t", dim=2, N=N, alpha=alpha, dphi=dphi,
+                 delta_unit=1.0)
+    return study.Record(f"/{series}/t/dphi{dphi:.3g}", attrs, data)
+
+
+def test_fig20_draws_the_fig20_series_and_its_early_contact_modes(tmp_path):
+    """Fig. 20 uses the series fig20 (not the main series), and of its analysed band modes
+    those whose first new contact is below delta* (App. A), filled up to four."""
+    modes = list(range(10, 18))
+    recs = [_quartic_record("main", [3, 4, 5], early=[]),
+            _quartic_record("fig20", modes, early=[11, 14, 16])]
+    files, note = study_figures.fig20(study.Results("x.h5", {}, recs), str(tmp_path))
+    assert all(os.path.exists(f) for f in files)
+    assert "series fig20" in note and "3 of 8 analysed band modes" in note
+    drawn = [int(m) for m in re.findall(r"(\d+) \(first new contact", note)]
+    assert len(drawn) == 4 and {11, 14, 16} <= set(drawn)
+    # without the series: the main series, its lowest modes
+    files, note = study_figures.fig20(study.Results("x.h5", {}, recs[:1]), str(tmp_path))
+    assert "series main" in note and "0 of 3" in note

@@ -143,17 +143,42 @@ def count_quartic(packing, model=None):
     return int(max(nq, 0))
 
 
+def band_spread(nontrivial, n_quartic, k):
+    """`k` modes evenly spaced across the quartic band (the lowest n_quartic of the non-trivial
+    modes `nontrivial`), its lowest and highest included: the band modes at band positions
+    round(j (n_quartic - 1) / (k - 1)), j = 0 .. k - 1 (every band mode when k >= n_quartic).
+    Fig. 20 (App. A) takes modes across the band (17, 23, 38, 78 of N = 240): at alpha = 1.002
+    the lowest band modes form their first new contact only above delta*, many higher ones far
+    below it (docs/quartic.md, "Fig. 20")."""
+    nt = np.asarray(nontrivial, dtype=np.int64)[: max(int(n_quartic), 0)]
+    k = int(k)
+    if k < 1:
+        raise QuarticInputError(f"spread:K: need K >= 1 modes, got {k}")
+    if len(nt) <= k:
+        return nt.copy()
+    if k == 1:
+        return nt[:1].copy()
+    pos = np.unique(np.rint(np.linspace(0, len(nt) - 1, k)).astype(np.int64))
+    return nt[pos]
+
+
 def select_modes(modes: Modes, spec="low"):
     """Indices into eigenvalues: 'low' (the quartic band: lowest n_quartic non-trivial modes,
     or the lowest non-trivial mode if there is no band), 'all' (every non-trivial mode with a
-    stored vector) or a list / string '3,5,10-12'."""
+    stored vector), 'spread:K' (K band modes evenly spaced across the band, :func:`band_spread`)
+    or a list / string '3,5,10-12'."""
     have = set(int(k) for k in modes.vector_index)
     nt = modes.nontrivial
     K = len(modes.eigenvalues)
+    spread = re.fullmatch(r"spread:(\d+)", spec.strip()) if isinstance(spec, str) else None
     if isinstance(spec, str) and spec == "low":
         idx = nt[: max(modes.n_quartic, 1)]
     elif isinstance(spec, str) and spec == "all":
         idx = np.array([k for k in nt if k in have], dtype=np.int64)
+    elif spread:
+        if modes.n_quartic < 1:
+            raise QuarticInputError("--modes spread:K: the packing has no quartic band")
+        idx = band_spread(nt, modes.n_quartic, int(spread.group(1)))
     else:
         idx = parse_index_list(spec) if isinstance(spec, str) else np.asarray(spec, dtype=np.int64)
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)
@@ -202,9 +227,13 @@ def _dot(a, b):
 class Reference:
     """The reference packing and its pairs, for accurate overlap changes under displacements.
 
-    pairs: candidate pairs whose bounding spheres (radius A) come within `reach` (the largest
-    particle displacement that will be applied, default 0.3 b_s) of each other; contact: the
-    mask of the pairs in contact (s < 1) at the reference.
+    pairs: the candidate pairs, every pair that can touch under a displacement moving no
+    particle centre further than `reach` (default 0.3 b_s): bounding spheres (radius A, which a
+    rotation does not change) within 2 reach of each other, from the neighbour list of
+    core.neighbours; contact: the mask of the pairs in contact (s < 1) at the reference.  The
+    free network (contacts may form, paper App. A) needs every such pair, so the methods that
+    evaluate it first :meth:`cover` the displacement, extending the list when it moves a
+    particle further than `reach`.
     """
 
     def __init__(self, packing, reach=None, model=None):
@@ -221,8 +250,12 @@ class Reference:
         self.gm = mass_metric(packing.mass, packing.inertia, packing.dim)
         self.b_s = 2.0 * float(self.semi[:, 1].min())
         self.delta_unit = self.b_s * math.sqrt(float(np.mean(packing.mass)))
-        self.reach = 0.3 * self.b_s if reach is None else float(reach)
         self.Q = shape_matrices(self.mu, self.semi[:, 0], self.semi[:, 1])
+        self._candidates(0.3 * self.b_s if reach is None else float(reach))
+
+    def _candidates(self, reach):
+        """The candidate pairs for displacements up to `reach` and their reference values."""
+        self.reach = reach
         vl = VerletList(self.semi[:, 0], self.box, 2.0 * self.reach + 1e-12 * self.b_s)
         vl.update(self.pos)
         self.pairs = np.asarray(vl.pairs, dtype=np.int64).reshape(-1, 2)
@@ -241,6 +274,19 @@ class Reference:
         self.s0 = np.sqrt(self.F0)
         self.contact = self.s0 < 1.0
         self.overlap0 = 1.0 - self.s0
+
+    def cover(self, u):
+        """Make `pairs` hold every pair that can touch under the displacement u (N, d_f): when u
+        moves a particle centre further than `reach`, the candidate list is rebuilt with a
+        reach 1.25 times that.  The contacts are the same pairs before and after (index arrays
+        of `pairs` from before a rebuild are stale).  Returns whether it was rebuilt."""
+        d = self.dim
+        u = np.asarray(u, dtype=float).reshape(self.N, self.d_f)
+        need = float(np.sqrt(np.max(np.sum(u[:, :d] ** 2, axis=1)))) if self.N else 0.0
+        if need <= self.reach:
+            return False
+        self._candidates(1.25 * need)
+        return True
 
     # -- displacement of a mode
     def mode_displacement(self, e):
@@ -305,6 +351,7 @@ class Reference:
         if network == "fixed":
             sel = self.contact
         elif network == "free":
+            self.cover(u)
             sel = None
         else:
             raise InputError(f"network: 'fixed' or 'free', got {network!r}")
@@ -328,6 +375,7 @@ class Reference:
 
     def min_gap_new(self, u):
         """min over non-contact pairs of s' (first new contact when < 1)."""
+        self.cover(u)
         ds, s1, _, _ = self.delta_s(u, ~self.contact)
         return float(s1.min()) if len(s1) else math.inf
 
@@ -469,6 +517,8 @@ def _pair_forces(ref, u, network):
     """Energy-free generalised forces (N, d_f) in the chart at the reference: -dV/du."""
     d = ref.dim
     u = u.reshape(ref.N, ref.d_f)
+    if network != "fixed":
+        ref.cover(u)
     pos = (ref.pos + u[:, :d]) % ref.box
     mu = rotate_orientation(ref.mu, u[:, d:])
     system = System.__new__(System)
