@@ -21,8 +21,8 @@ from ..parallel import init, mpi_comm
 
 __all__ = ["PETSC_PREFIXES", "UsageError", "Parser", "split_petsc_args", "finite", "positive_int",
            "count_ranges", "file_kind", "same_file", "check_output", "check_outputs",
-           "check_output_dir", "launched_ranks", "output_lock", "petsc_message", "start_petsc",
-           "check_mpi_tmpdir"]
+           "check_output_dir", "check_parent", "launched_ranks", "output_lock", "petsc_message",
+           "start_petsc", "check_mpi_tmpdir"]
 
 PETSC_PREFIXES = ("-eps_", "-st_", "-tao_", "-mat_", "-ksp_", "-pc_", "-log_", "-options_",
                   "-malloc", "-info", "-help_petsc")
@@ -146,13 +146,7 @@ def check_output(path, force, inputs=(), option="--out", owned=False):
     path = os.fspath(path)
     if not path:
         raise UsageError(f"{option}: empty path")
-    parent = os.path.dirname(os.path.abspath(path)) or "."
-    if not os.path.isdir(parent):
-        what = "does not exist (a file of that name is there)" if os.path.exists(parent) \
-            else "does not exist"
-        raise UsageError(f"{option}: directory {parent} {what}")
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"{option}: directory {parent} is not writable")
+    check_parent(path, option)
     for src in inputs:
         if src is not None and same_file(path, src):
             raise UsageError(f"{option}: {path} is also an input ({src}); choose another output")
@@ -164,6 +158,17 @@ def check_output(path, force, inputs=(), option="--out", owned=False):
                          "only regular files; remove it or choose another path)")
     if not force and not owned:
         raise UsageError(f"{option}: {path} exists (use --force to overwrite)")
+
+
+def check_parent(path, option="--out"):
+    """UsageError unless the directory ``path`` would be written in exists and is writable."""
+    parent = os.path.dirname(os.path.abspath(path)) or "."
+    if not os.path.isdir(parent):
+        what = "does not exist (a file of that name is there)" if os.path.exists(parent) \
+            else "does not exist"
+        raise UsageError(f"{option}: directory {parent} {what}")
+    if not os.access(parent, os.W_OK):
+        raise UsageError(f"{option}: directory {parent} is not writable")
 
 
 def check_outputs(outputs, force, inputs=(), owned=False):
@@ -190,13 +195,7 @@ def check_output_dir(path, option="--out"):
         if not os.access(path, os.W_OK):
             raise UsageError(f"{option}: directory {path} is not writable")
         return
-    parent = os.path.dirname(os.path.abspath(path)) or "."
-    if not os.path.isdir(parent):
-        what = "does not exist (a file of that name is there)" if os.path.exists(parent) \
-            else "does not exist"
-        raise UsageError(f"{option}: directory {parent} {what}")
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"{option}: directory {parent} is not writable")
+    check_parent(path, option)
 
 
 def launched_ranks():

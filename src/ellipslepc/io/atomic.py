@@ -42,7 +42,7 @@ import numpy as np
 
 __all__ = ["IN_MEMORY_MAX", "temporary_name", "commit", "atomic_path", "write_bytes",
            "write_text", "h5_file", "nbytes", "space_check", "remove_stale", "replaceable",
-           "Staging", "staged"]
+           "fsync_dir", "Staging", "staged"]
 
 # Files up to this size are built in memory and written with plain file I/O: a full disk or
 # a file-size limit (ulimit -f) is then a clean OSError.  libhdf5 meeting a write error itself
@@ -76,8 +76,13 @@ def commit(tmp: str, path: str) -> None:
     _fsync(tmp)
     replaceable(path)
     os.replace(tmp, path)
-    try:  # make the rename durable too (POSIX); harmless where unsupported
-        fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+    fsync_dir(os.path.dirname(os.path.abspath(path)))
+
+
+def fsync_dir(directory: str) -> None:
+    """Make the renames in ``directory`` durable (POSIX); harmless where unsupported."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
         try:
             os.fsync(fd)
         finally:
@@ -239,14 +244,7 @@ class Staging:
         for stage, directory, _ in self.dirs:
             shutil.rmtree(stage, ignore_errors=True)
         for d in {os.path.dirname(os.path.abspath(p)) for _, p in moves}:
-            try:
-                fd = os.open(d, os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
-            except OSError:
-                pass
+            fsync_dir(d)
 
     def abort(self) -> None:
         for tmp, _ in self.files:
