@@ -382,8 +382,9 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
     ftol: absolute residual target; ftol_rel: relative to the mean contact force; vstop: stop
     when V/N <= vstop; dvtol > 0: stop when |V_{t+1} - V_t| / V_t <= dvtol between two
     successive steps (status "energy change below dvtol"; the paper's rule, Sec. II B, with
-    vstop = dvtol = V_tol: relax.driver's stop = "vtol").  dtmax defaults to DT_MAX * 2 B_min * sqrt(m_min / eps) (DT_MAX = 0.4:
-    0.4 / sqrt(k_max), k_max = eps / (2 B_min)^2 the stiffest contact).
+    vstop = dvtol = V_tol: relax.driver's stop = "vtol").  dtmax defaults to
+    DT_MAX * 2 B_min * sqrt(m_min / eps) (DT_MAX = 0.4: 0.4 / sqrt(k_max), k_max =
+    eps / (2 B_min)^2 the stiffest contact).
     params: FIRE's (N_min, f_inc, f_dec, alpha0, f_alpha), default Bitzek et al.'s.
     comm: an mpi4py communicator with more than one rank: every rank holds the whole
       configuration, evaluates the pair forces of its share of the candidate pairs (contiguous
