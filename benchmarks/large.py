@@ -10,6 +10,12 @@ the command's own; NUMBA_NUM_THREADS=1 unless set):
                                  position moved by X B_min and every angle by X rad (Gaussian,
                                  seed 1), then `ellipslepc relax` to the default target
   pack   --n N --dphi D          `ellipslepc pack --n N --alpha 1.5 --dphi D --seed 1`
+  onset  --n N [--seed S]        the onset cost ratio of the scale issue: `ellipslepc pack --n N
+                                 --alpha 1.5 --dphi 1e-4 --seed S` (the paper's protocol to onset
+                                 plus dphi), then its dphi packing with every centre moved by
+                                 --noise (default 0.1) B_min and every axis turned by --noise rad
+                                 (Gaussian, seed 1) and `ellipslepc relax` of that: both whole
+                                 processes, one after the other, and their wall-time ratio
   newton --packing FILE [--tile K]
                                  one Newton step's linear solve on the M of a relaxed packing
                                  (tiled K x K): MUMPS LDL^T against SuperLU (SuperLU skipped
@@ -46,6 +52,19 @@ def timed(cmd, env):
     return p.returncode, p.stdout, err, wall, cpu, rss
 
 
+def perturbed(pk, noise, seed=1):
+    """pk (2D) with every centre moved by a Gaussian of noise B_min and every axis turned by a
+    Gaussian of noise rad (numpy default_rng(seed))."""
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    b = float(pk.semi_axes[:, 1].min())
+    pk.position = np.mod(pk.position + noise * b * rng.standard_normal(pk.position.shape), pk.box)
+    th = np.arctan2(pk.orientation[:, 1], pk.orientation[:, 0])
+    th += noise * rng.standard_normal(pk.N)
+    pk.orientation = np.stack([np.cos(th), np.sin(th)], axis=1)
+    return pk
+
+
 def load():
     return os.getloadavg()[0]
 
@@ -60,7 +79,8 @@ def record(rec):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="./run bench large")
-    ap.add_argument("part", choices=("relax", "pack", "newton"))
+    ap.add_argument("part", choices=("relax", "pack", "newton", "onset"))
+    ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--n", type=int, default=10000)
     ap.add_argument("--dphi", type=float, default=1e-4)
     ap.add_argument("--ranks", type=int, default=1)
@@ -91,14 +111,7 @@ def main(argv=None):
             seed = seed_packing(2)
             k = max(1, int(round((a.n / seed.N) ** 0.5)))
             pk = tile_packing(seed, (k, k)) if k > 1 else seed
-            rng = np.random.default_rng(1)
-            b = float(pk.semi_axes[:, 1].min())
-            pk.position = np.mod(pk.position + a.noise * b * rng.standard_normal(pk.position.shape),
-                                 pk.box)
-            th = np.arctan2(pk.orientation[:, 1], pk.orientation[:, 0])
-            th += a.noise * rng.standard_normal(pk.N)
-            pk.orientation = np.stack([np.cos(th), np.sin(th)], axis=1)
-            write_packings(raw, {"/tiled": pk}, overwrite=True)
+            write_packings(raw, {"/tiled": perturbed(pk, a.noise)}, overwrite=True)
         elif not os.path.exists(raw):
             subprocess.run([sys.executable, "-m", "ellipslepc", "random", "--n", str(a.n),
                             "--alpha", "1.5", "--phi", "0.92", "--seed", "1", "--out", raw],
@@ -133,6 +146,30 @@ def main(argv=None):
                 rec[g] = dict(dphi=pk.dphi, residual_rel=pk.extra_attrs.get("residual"),
                               residual_abs=pk.extra_attrs.get("residual_abs"),
                               v_per_n=pk.energy / pk.N)
+        record(rec)
+    elif a.part == "onset":
+        from ellipslepc.io import read_packings, write_packings
+        packed = os.path.join(work, f"p{a.n}-s{a.seed}.h5")
+        rc, so, se, wall, cpu, rss = timed(
+            py + ["pack", "--n", str(a.n), "--alpha", "1.5", "--dphi", "1e-4", "--seed",
+                  str(a.seed), "--out", packed, "--force"], env)
+        steps = re.findall(r"step (\d+) (?:compress|decompress)", se)
+        rec = dict(part="onset", N=a.n, seed=a.seed, noise=a.noise, ranks=a.ranks,
+                   pack=dict(returncode=rc, wall_s=wall, cpu_s=cpu, peak_rss_mb=rss,
+                             protocol_steps=int(steps[-1]) + 1 if steps else None))
+        if rc == 0:
+            pks = {pk.dphi: pk for pk in read_packings(packed).values()}
+            rec["pack"].update(phi_J=pks[0.0].phi_J, z=pks[0.0].extra_attrs["z"],
+                               onset_residual_rel=pks[0.0].extra_attrs["residual"],
+                               residual_rel=pks[1e-4].extra_attrs["residual"])
+            raw = os.path.join(work, f"pert{a.n}-s{a.seed}.h5")
+            write_packings(raw, {"/perturbed": perturbed(pks[1e-4], a.noise)}, overwrite=True)
+            out = os.path.join(work, f"relaxed{a.n}-s{a.seed}.h5")
+            rc2, so2, se2, wall2, cpu2, rss2 = timed(py + ["relax", raw, "--out", out, "--force"],
+                                                     env)
+            rec["relax"] = dict(returncode=rc2, wall_s=wall2, cpu_s=cpu2, peak_rss_mb=rss2)
+            rec["ratio"] = wall / wall2
+        rec["load"] = [load0, load()]
         record(rec)
     else:
         import numpy as np

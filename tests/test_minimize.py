@@ -253,3 +253,56 @@ def test_jam_with_stop_vtol_makes_less_balanced_packings_at_larger_v_tol():
     assert res[1e-8] > 100 * res[1e-16], res
     pk = jam(12, 2, 1.05, dphis=[1e-7], seed=2).packings[1e-7]
     assert "stop" not in pk.extra_attrs and pk.extra_attrs["residual"] < res[1e-16]
+
+
+def _compressed(seed=4):
+    """A 2D N = 24 packing well above jamming, FIRE-relaxed to 1e-6, and its polished energy."""
+    pk, s = config(2, seed=seed)
+    fire_minimize(s, pk.mass, pk.inertia, ftol=1e-6)
+    start = (s.position.copy(), s.orientation.copy())
+    res, _ = newton_polish(s)
+    assert res < 1e-13
+    return s, start, s.energy()
+
+
+def test_newton_decrement_decides_only_above_the_true_minimum():
+    """vabove: "above" is returned only when the polished minimum really lies above vabove, and
+    sooner than the polish to the floor; just above the minimum it never fires."""
+    s, start, vmin = _compressed()
+    N = s.N
+    assert vmin / N > 1e-8                   # jammed: a positive-energy minimum
+    full = None
+    for frac, fires in ((0.5, True), (0.9, True), (1.01, False), (2.0, False)):
+        s.set_configuration(*start)
+        r = newton_polish(s, vabove=frac * vmin / N)
+        assert (r.status == "above") == fires, (frac, r.status)
+        if fires:
+            assert s.energy() >= vmin * (1 - 1e-12)   # stopped short of the minimum, above it
+            if full is not None:
+                assert r.iterations < full
+        else:
+            assert r.residual < 1e-13             # polished to the floor as without vabove
+            full = r.iterations
+    s.set_configuration(*start)
+    r = newton_polish(s)
+    assert r.status in ("floor", "ftol") and r.iterations >= 2
+
+
+def test_newton_stall_rule_stops_steps_that_change_nothing(monkeypatch):
+    """Steps that are accepted but barely lower the residual (here: a solver returning a tiny
+    steepest-descent step) end as "stalled" after STALL_WINDOW iterations when stall_above is
+    given, and run to maxit without it."""
+    import ellipslepc.relax.newton as mn
+    s, start, _ = _compressed()
+    monkeypatch.setattr(mn, "newton_solve", lambda A, b: 1e-9 * b / abs(A.diagonal()).max())
+    s.set_configuration(*start)
+    r = newton_polish(s, maxit=40, stall_above=0.0)
+    assert r.status == "stalled" and r.iterations == mn.STALL_WINDOW
+    s.set_configuration(*start)
+    r = newton_polish(s, maxit=40)
+    assert r.status == "maxit" and r.iterations == 40
+    # a real polish is never taken for a stall
+    monkeypatch.undo()
+    s.set_configuration(*start)
+    r = newton_polish(s, stall_above=0.0)
+    assert r.status != "stalled" and r.residual < 1e-13

@@ -296,9 +296,13 @@ def test_protocol_steps_decided_by_newton(monkeypatch):
     """With FIRE cut into tiny chunks, Newton decides the protocol steps: same semantics."""
     from ellipslepc.relax import driver, protocol
     monkeypatch.setattr(driver, "PROTOCOL_FIRE_CHUNK", 30)
+    monkeypatch.setattr(driver, "PROTOCOL_NEWTON_MAXIT", 1)   # decided short of the floor
     res = protocol.jam(24, 2, 1.5, dphis=(1e-4,), seed=4)
     onset = res.onset
     assert 1e-16 < onset.energy / onset.N < 2e-16
+    # the step that landed in the window was decided at FIRE's 1e-4 and then polished: the
+    # stored onset is balanced to the round-off floor like any other packing
+    assert onset.extra_attrs["residual_abs"] < 1e-13, onset.extra_attrs["residual_abs"]
     # the protocol toggled and halved: every recorded step obeys the switching rule
     for (phi0, vn0, d0, s0), (phi1, vn1, d1, s1) in zip(res.history, res.history[1:]):
         assert phi1 == pytest.approx(phi0 + d1 * s1, abs=1e-14)
@@ -413,3 +417,32 @@ def test_relax_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path):
         f = system_from_packing(pk).forces()
         assert np.abs(f.force).max() <= pk.extra_attrs["ftol"], g
         assert f.energy / pk.N == pytest.approx(a[g].energy / pk.N, rel=1e-2), g
+
+
+def test_early_jammed_decisions_keep_the_protocol(monkeypatch):
+    """Deciding jammed steps by Newton's decrement (jam early=True, the default) makes the same
+    decisions as polishing every step to the floor: the same phi sequence and phi_J, an onset in
+    the window at the floor, and ladder packings equal to the minimiser's tolerance."""
+    from ellipslepc.relax import driver, protocol
+    calls = []
+    above = driver._above
+    monkeypatch.setattr(driver, "_above", lambda *a: calls.append(1) or above(*a))
+    out = {}
+    for early in (False, True):
+        calls.clear()
+        out[early] = protocol.jam(32, 2, 1.5, dphis=(1e-6, 1e-4), seed=3, early=early)
+        assert (len(calls) > 0) == early
+    a, b = out[False], out[True]
+    assert [h[::2] for h in a.history] == [h[::2] for h in b.history]   # (phi, direction)
+    assert [h[3] for h in a.history] == [h[3] for h in b.history]       # step sizes
+    assert a.onset.phi_J == b.onset.phi_J
+    for res in (a, b):
+        assert 1e-16 < res.onset.energy / res.onset.N < 2e-16
+        assert res.onset.extra_attrs["residual_abs"] < 1e-13
+    for dphi in (1e-6, 1e-4):
+        p, q = a.packings[dphi], b.packings[dphi]
+        dx = p.position - q.position
+        dx -= p.box * np.rint(dx / p.box)
+        dx -= dx.mean(axis=0)
+        assert np.abs(dx).max() < 1e-6 * p.semi_axes[:, 1].min(), (dphi, np.abs(dx).max())
+        assert q.energy == pytest.approx(p.energy, rel=1e-6)

@@ -137,12 +137,18 @@ def test_overlap_method_against_decimal_reference_and_direct_difference(results)
     bs = r.attrs["b_s"]
     for k in (m.nontrivial[0], m.nontrivial[m.n_quartic + 3]):
         ue = ref.mode_displacement(m.vectors[:, col[k]])
+        # the size of the quadratic term at x, from x = 1e-5 where it dominates: at x = 1e-9 the
+        # linear term of the floor residual can cancel most of it (the lowest mode of one
+        # packing gave Delta V = -2.2e-28 from terms of +-6e-27), so |exact| is no scale there
+        c2 = abs(q.reference_energy_change(ref, 1e-5 * bs * ue)) / 1e-10
         for x in (1e-9, 1e-7, 1e-5, 1e-3):
             u = x * bs * ue
             exact = q.reference_energy_change(ref, u)
             dV, err, _, _ = ref.energy_change(u, "fixed")
             assert abs(dV - exact) <= err          # the error estimate bounds the error
-            assert abs(dV - exact) < 1e-5 * abs(exact)
+            # 1e-5 of it from x = 1e-7 on; at 1e-9 the method's own error estimate is 2e-4 of it
+            # (1.4e-30 against 6.5e-27), and the error was 1.8e-5 .. 1e-6 on two packings
+            assert abs(dV - exact) < (1e-5 if x >= 1e-7 else 1e-3) * max(abs(exact), c2 * x * x)
             direct = q.direct_energy_change(pk, u, "fixed")
             if x >= 1e-3:       # both accurate: they agree
                 assert abs(direct - dV) < 1e-8 * abs(dV)

@@ -207,7 +207,9 @@ def check(what: str, need_bytes: float, available: Optional[float] = None,
 
 #: pack / relax: bytes per degree of freedom (neighbour lists, FIRE state, the sparse Hessian
 #: and SuperLU's fill for Newton): 2D N = 2500 -> 5000: +59 MiB per 2500 particles = 8.3 kB
-#: per DOF.  Above minimize.NEWTON_MUMPS_MIN_N = 20000 DOFs Newton uses MUMPS (2D: ~130-180
+#: per DOF.  Newton uses MUMPS from relax.newton.NEWTON_MUMPS_MIN_N = 500 DOFs on (since
+#: 2026-12-16; SuperLU below); this fit, made when SuperLU ran up to 20000 DOFs, bounds MUMPS's
+#: smaller factor there, and above 20000 DOFs the MUMPS factor is added (2D: ~130-180
 #: factor entries per DOF; 3D: entries ~ n^1.54, the SLEPc model below).
 RELAX_PER_DOF = 8.3e3
 #: the intercept of that fit (TAO / PETSc set-up, the first neighbour list): 37 MiB
@@ -240,7 +242,8 @@ def _mumps_factor_bytes(n, dim):
 
 
 def estimate_relax(N, dim=2):
-    """relax / one jam of pack: per DOF, plus the MUMPS factor of Newton above 20000 DOFs."""
+    """relax / one jam of pack: per DOF, plus the MUMPS factor of Newton above 20000 DOFs (below,
+    the per-DOF fit covers it)."""
     n = _dof(N, dim)
     need = RELAX_BASE + SAFETY * (RELAX_PER_DOF * n + PACKING_PER_PARTICLE * int(N))
     if n >= 20000:

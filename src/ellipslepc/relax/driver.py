@@ -52,9 +52,11 @@ TAO_METHOD = {"cg": "bncg", "newton": "bnls"}   # TAO nonlinear CG; TAO line-sea
 #: protocol steps: FIRE runs in chunks of this many steps; after each chunk that did not decide
 #: the step, Newton's method on the contact network decides it (see relax)
 PROTOCOL_FIRE_CHUNK = 3000
+#: the Newton iterations after each such chunk
+PROTOCOL_NEWTON_MAXIT = 8
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
-          minimizer="auto", ktol=1e-20, comm=None, progress=None, stop="floor"):
+          minimizer="auto", ktol=1e-20, comm=None, progress=None, stop="floor", vabove=-1.0):
     """Minimise `system` in place with `minimizer` (docs/packing.md):
 
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
@@ -66,6 +68,10 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     returned at once, and FIRE runs in chunks of PROTOCOL_FIRE_CHUNK steps, each followed by
     Newton's method (which either finds the positive-energy minimum, or drives V/N below vstop
     when the overlaps can be removed), so that nearly jammed states need not be relaxed by FIRE.
+    vabove >= 0 (protocol steps, with vstop; minimizer auto): once FIRE has reached ftol_rel,
+    stop with status "energy above vabove" as soon as Newton's decrement shows that the minimum
+    lies above V/N = vabove (newton_polish): the step is decided as jammed without polishing to
+    the floor.
     comm: an mpi4py communicator; with more than one rank the FIRE pair forces and TAO's
     evaluations are split over the ranks (the Newton polish is replicated).  progress: called
     as progress(stage, step, V/N, residual, config) by FIRE ("fire"), Newton ("newton") and TAO;
@@ -117,7 +123,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
             total = r.steps
             if r.status != "maxsteps" or total >= maxsteps:
                 break
-            res, _ = newton_polish(system, ftol=ftol, vstop=vstop, maxit=8, progress=progress)
+            res, _ = newton_polish(system, ftol=ftol, vstop=vstop, maxit=PROTOCOL_NEWTON_MAXIT,
+                                   progress=progress)
             fr = system.forces()
             if fr.energy / N <= vstop:
                 r.status, r.converged, r.energy, r.residual = "energy below vstop", True, \
@@ -147,7 +154,11 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * floor(system))
         for cycle in range(4):
-            res, _ = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress)
+            nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
+                               vabove=vabove if vstop >= 0 else -1.0, stall_above=target)
+            res = nr.residual
+            if nr.status == "above":
+                return _above(r, system, system.forces(), res, t0)
             if res <= target or (vstop >= 0 and system.energy() / N <= vstop):
                 break
             # Newton stalled (a contact opening or closing in the step, or a saddle): let FIRE
@@ -162,6 +173,13 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
             r.status = "energy below vstop"
     r.wall_time = time.perf_counter() - t0
     return r
+
+def _above(r, system, fr, res, t0):
+    """The MinResult of a protocol step decided jammed by Newton's decrement (relax vabove)."""
+    r.status, r.converged, r.energy, r.residual = "energy above vabove", True, fr.energy, res
+    r.wall_time = time.perf_counter() - t0
+    return r
+
 
 def check_stop(stop, minimizer):
     """InputError (one line) unless `stop` is one of STOP_RULES and fits `minimizer`."""

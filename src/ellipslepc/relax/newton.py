@@ -1,7 +1,8 @@
 """Newton's method on the exact Hessian M, to the round-off floor of the residual.
 
 Contract: :func:`newton_polish` moves a :class:`~ellipslepc.mechanics.potential.System` in place
-(exp-map rotations, re-anchored every step) and returns (residual, iterations); each step solves
+(exp-map rotations, re-anchored every step) and returns a :class:`NewtonResult` (unpacks as
+(residual, iterations); ``.status`` says why it stopped); each step solves
 (M + mu I) du = F on this rank (:func:`newton_solve`: SuperLU below NEWTON_MUMPS_MIN_N unknowns,
 MUMPS LDL^T above) with a backtracking line search that is safe at the round-off floor.
 """
@@ -15,11 +16,28 @@ from ..mechanics.assembly import assemble
 from ..parallel import init
 from .fire import apply_displacement, residual
 
-# Above this many unknowns the Newton step is solved by MUMPS (an LDL^T of the symmetric,
-# possibly indefinite, M + mu I through PETSc) instead of SuperLU: at 2D N = 1e4 (n = 3e4)
-# MUMPS took 0.43 s against 1.44 s for spsolve, and 10.7 s (0.94 GB) at n = 2.7e5, where
-# SuperLU's fill makes spsolve impractical (docs/packing.md, "Large N").
-NEWTON_MUMPS_MIN_N = 20_000
+# From this many unknowns on the Newton step is solved by MUMPS (an LDL^T of the symmetric,
+# possibly indefinite, M + mu I through PETSc) instead of SuperLU (spsolve, COLAMD): measured on
+# relaxed 2D packings at alpha = 1.5 (docs/benchmarks.md, "Newton's linear solve"), SuperLU /
+# MUMPS per solve 0.7 / 1.2 ms at n = 192, 6.5 / 2.6 ms at n = 768, 48 / 10 ms at n = 3072,
+# 130 / 21 ms at n = 6144, 500 / 67 ms at n = 12,288; 10.7 s (0.94 GB) by MUMPS at n = 2.7e5,
+# where SuperLU's fill makes spsolve impractical (docs/packing.md, "Large N").
+NEWTON_MUMPS_MIN_N = 500
+
+
+class NewtonResult(tuple):
+    """(residual, iterations) of :func:`newton_polish`, with ``status``: "ftol" (residual <=
+    ftol or zero force), "vstop" (V/N <= vstop), "above" (the minimum is certainly above
+    vabove), "floor" (no step accepted: the round-off floor), "stalled" (see newton_polish),
+    "maxit"."""
+
+    def __new__(cls, residual, iterations, status):
+        t = super().__new__(cls, (residual, iterations))
+        t.status = status
+        return t
+
+    residual = property(lambda self: self[0])
+    iterations = property(lambda self: self[1])
 
 def newton_solve(A, b):
     """x with A x = b for the sparse symmetric Newton matrix A (serial, this rank only)."""
@@ -55,8 +73,19 @@ def newton_solve(A, b):
             if obj is not None:
                 obj.destroy()
 
+#: the stall rule of newton_polish: stop when the best residual of the last STALL_WINDOW
+#: accepted iterations is not STALL_FACTOR below the best one before them, while the residual is
+#: above the `stall_above` the caller gives (relax: 1e3 x the floor scale).  Near onset Newton
+#: converges only linearly along the soft directions, but there it still gains far more than a
+#: factor 2 in 10 iterations; a stall is a line search accepting steps that change nothing (a
+#: contact opening or closing within the step: 60 iterations at a residual of 8e-8 on a
+#: perturbed 2D N = 25,600 tiling, docs/benchmarks.md), which relax hands back to FIRE.
+STALL_WINDOW = 10
+STALL_FACTOR = 2.0
+
+
 def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, vstop=-1.0,
-                  progress=None):
+                  progress=None, vabove=-1.0, stall_above=-1.0):
     """Newton with the exact Hessian M and a backtracking line search, re-anchored each step.
 
     Each iteration solves (M + mu I) du = F at the current configuration (so the 3D exp-map
@@ -68,22 +97,41 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     Newton converges only linearly along them: the line search keeps it safe.
     Stops at residual <= ftol, when no step is accepted (the round-off floor), when
     V/N <= vstop (vstop >= 0: the protocol's "unjammed"), or after maxit.
+    vabove >= 0 (a V/N, the protocol's "jammed" side 2 V_tol): stop as soon as the Newton
+    decrement lambda^2 = F.du of a Newton step puts the minimum above it with a margin of four,
+    V - 2 lambda^2 >= vabove N (the quadratic model's minimum is V - lambda^2 / 2; the soft
+    directions near onset make du and so lambda^2 larger, never smaller), and only once the
+    previous step was a whole Newton step (t = 1: the quadratic regime, not a saddle or a state
+    FIRE would still leave); no step is taken then.
+    stall_above >= 0: stop with status "stalled" when the residual is above it and has not
+    improved STALL_FACTOR-fold over the last STALL_WINDOW iterations.
     progress: called as progress("newton", iteration, V/N, residual, (position, orientation))
     after each accepted iteration.
-    Returns (residual max_i max(|F_i|, |T_i|/B_i), iterations).
+    Returns a NewtonResult: (residual max_i max(|F_i|, |T_i|/B_i), iterations), .status.
     """
     res, fr = residual(system)
     it = 0
+    status = "maxit"
+    full_step = False             # the last step was a whole Newton step (the quadratic regime)
+    history = [res]               # residual after each accepted iteration
     for it in range(1, maxit + 1):
         F = fr.force.reshape(-1)
         gnorm = float(np.linalg.norm(F))
-        if res <= ftol or gnorm == 0.0 or (vstop >= 0 and fr.energy / system.N <= vstop):
+        if res <= ftol or gnorm == 0.0:
+            status = "ftol"
+            break
+        if vstop >= 0 and fr.energy / system.N <= vstop:
+            status = "vstop"
             break
         M = assemble(system, which=("M",))["M"]
         scale = max(float(np.abs(M.diagonal()).max()), 1e-300)
         du = newton_solve(M + shift_rel * scale * sp.identity(M.shape[0], format="csr"), F)
         if not np.all(np.isfinite(du)) or float(F @ du) <= 0.0:
             du = F / scale
+        elif (vabove >= 0 and full_step
+              and fr.energy - 2.0 * float(F @ du) >= vabove * system.N):
+            status = "above"
+            break
         V0 = fr.energy
         # round-off of V: each overlap 1 - s carries an absolute error ~ eps_mach
         ov = 1.0 - fr.s[fr.s < 1.0]
@@ -105,15 +153,25 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
                     ok = g1 < gnorm
                 if ok:
                     res, fr, accepted = r1, f1, True
+                    full_step = direction is du and t == 1.0
                     break
                 system.set_configuration(pos0, mu0)
                 t *= 0.5
             if accepted:
                 break
         if not accepted:
+            status = "floor"
             break
         if progress is not None:
             progress("newton", it, fr.energy / system.N, res,
                      (system.position, system.orientation))
+        history.append(res)
+        if (stall_above >= 0 and res > stall_above and len(history) > STALL_WINDOW
+                and min(history[-STALL_WINDOW:]) * STALL_FACTOR
+                > min(history[:-STALL_WINDOW])):
+            status = "stalled"
+            break
     res, fr = residual(system)
-    return res, it
+    if status == "maxit" and (res <= ftol or (vstop >= 0 and fr.energy / system.N <= vstop)):
+        status = "ftol" if res <= ftol else "vstop"
+    return NewtonResult(res, it, status)

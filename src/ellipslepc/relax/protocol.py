@@ -25,6 +25,7 @@ from ..io.packings import read_packings, write_packings
 from ..io.resume import load_state, save_state
 from ..mechanics.potential import System
 from .driver import SKIN, check_stop, relax, to_packing
+from .fire import floor
 
 V_TOL = 1e-16
 
@@ -48,13 +49,18 @@ def _system(pos, mu, semi, box, model):
 
 def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                progress: Optional[Callable] = None, minimizer="auto", comm=None,
-               checkpoint=None, checkpoint_every=60.0, stop="floor"):
+               checkpoint=None, checkpoint_every=60.0, stop="floor", early=True):
     """Compress/decompress pk (at its phi) until vtol < V/N < 2 vtol; returns (system, phi, log).
 
     minimizer: "cg" or "newton" run the protocol's minimisations with TAO too (the paper used CG
     throughout); anything else uses FIRE + Newton ("md" and "fire" only change the ladder).
     stop: "floor" (default) or "vtol": every step minimised by the paper's rule (FIRE until
     V/N <= vtol or |V_{t+1} - V_t| / V_t <= vtol; relax.driver.vtol_minimize).
+    early: decide a jammed step as soon as Newton's decrement puts its minimum above 2 vtol
+    (relax vabove; newton_polish) instead of polishing it to the round-off floor first: the
+    same decisions, so the same sequence of phi and the same phi_J; only the configuration a
+    step starts from differs, within the minimiser's tolerance (docs/packing.md, "Protocol
+    steps").  The onset packing itself is always polished to the floor.
     checkpoint: a .npz path; the protocol state (step k, phi, step size, direction, positions,
     orientations, semi-axes, history) is written there every `checkpoint_every` seconds and
     when the onset is found, and a call that finds it there carries on from it.  Every protocol
@@ -96,8 +102,15 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
         system = _system(pos, mu, semi, pk.box, model)
         r = relax(system, pk.mass, pk.inertia, vstop=vtol, ftol=1e-15 * semi[:, 1].min(),
                   minimizer=minimizer if minimizer in ("cg", "newton") else "auto", comm=comm,
-                  stop=stop)
+                  stop=stop, vabove=2 * vtol if early else -1.0)
         vn = r.energy / N
+        if (vtol < vn < 2 * vtol and stop == "floor" and minimizer not in ("cg", "newton")
+                and not r.residual <= max(1e-15 * semi[:, 1].min(), 10 * floor(system))):
+            # in the window but decided at FIRE's tolerance (a positive-energy minimum to 1e-4
+            # of the contact force, relax's chunked protocol step): the onset packing is stored,
+            # so polish it to the round-off floor, and decide on the polished V/N
+            r = relax(system, pk.mass, pk.inertia, ftol=1e-15 * semi[:, 1].min(), comm=comm)
+            vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
         history.append((phi, vn, direction, step))
         if progress is not None:
@@ -123,7 +136,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
 def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
         model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto",
         ktol=1e-20, comm=None, checkpoint=None, checkpoint_every=60.0,
-        stop="floor") -> JammingResult:
+        stop="floor", early=True) -> JammingResult:
     """Make the onset packing and one packing per asked dphi (paper Sec. II B).
 
     stop: how every minimisation ends (relax.driver.STOP_RULES): "floor" (default: to the
@@ -143,7 +156,7 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     system, _, history = find_onset(
         pk0, vtol=vtol, step0=step0, model=model, progress=progress, minimizer=minimizer,
         comm=comm, checkpoint=None if checkpoint is None else checkpoint + ".onset.ckpt",
-        checkpoint_every=checkpoint_every, stop=stop)
+        checkpoint_every=checkpoint_every, stop=stop, early=early)
     # phi_J is the packing fraction of the onset packing, computed from its sizes and box
     phi_J = packing_fraction(system.semi_axes, system.box, dim)
     extra = dict(alpha_nominal=float(alpha), protocol="compress-decompress", v_tol=vtol,
