@@ -155,7 +155,7 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         target = max(ftol, 1e3 * floor(system))
         for cycle in range(4):
             nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
-                               vabove=vabove if vstop >= 0 else -1.0, stall_above=target)
+                               vabove=vabove if vstop >= 0 else -1.0)
             res = nr.residual
             if nr.status == "above":
                 return _above(r, system, system.forces(), res, t0)

@@ -73,13 +73,14 @@ def newton_solve(A, b):
             if obj is not None:
                 obj.destroy()
 
-#: the stall rule of newton_polish: stop when the best residual of the last STALL_WINDOW
-#: accepted iterations is not STALL_FACTOR below the best one before them, while the residual is
-#: above the `stall_above` the caller gives (relax: 1e3 x the floor scale).  Near onset Newton
-#: converges only linearly along the soft directions, but there it still gains far more than a
-#: factor 2 in 10 iterations; a stall is a line search accepting steps that change nothing (a
-#: contact opening or closing within the step: 60 iterations at a residual of 8e-8 on a
-#: perturbed 2D N = 25,600 tiling, docs/benchmarks.md), which relax hands back to FIRE.
+#: the stall rule of newton_polish (off unless the caller gives stall_above): stop when the
+#: best residual of the last STALL_WINDOW accepted iterations is not STALL_FACTOR below the best
+#: one before them, while the residual is above stall_above.  A stall is a line search accepting
+#: steps that change nothing (a contact opening or closing within the step: 60 iterations at a
+#: residual of 8e-8 on a perturbed 2D N = 25,600 tiling, docs/benchmarks.md).  relax does not
+#: use it: near onset Newton also gains less than a factor 2 in 10 iterations while it still
+#: converges (2D N = 256, alpha = 1.5, seed 3: V/N = 1.4e-14 at a residual of 1.3e-10, just
+#: above 1e3 x the floor scale), and handing that back to FIRE made the run 1.7x slower.
 STALL_WINDOW = 10
 STALL_FACTOR = 2.0
 
@@ -104,7 +105,7 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     previous step was a whole Newton step (t = 1: the quadratic regime, not a saddle or a state
     FIRE would still leave); no step is taken then.
     stall_above >= 0: stop with status "stalled" when the residual is above it and has not
-    improved STALL_FACTOR-fold over the last STALL_WINDOW iterations.
+    improved STALL_FACTOR-fold over the last STALL_WINDOW iterations (off by default).
     progress: called as progress("newton", iteration, V/N, residual, (position, orientation))
     after each accepted iteration.
     Returns a NewtonResult: (residual max_i max(|F_i|, |T_i|/B_i), iterations), .status.
