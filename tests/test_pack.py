@@ -446,3 +446,14 @@ def test_early_jammed_decisions_keep_the_protocol(monkeypatch):
         dx -= dx.mean(axis=0)
         assert np.abs(dx).max() < 1e-6 * p.semi_axes[:, 1].min(), (dphi, np.abs(dx).max())
         assert q.energy == pytest.approx(p.energy, rel=1e-6)
+
+
+def test_onset_packing_reaches_the_floor_where_newton_stops_short():
+    """2D N = 256 seed 12: Newton stopped at 170x the floor scale on the onset step (V/N at its
+    own round-off); the onset's last polish (FIRE kicks + Newton) takes it to the floor."""
+    from ellipslepc.relax import jam
+    from ellipslepc.relax.fire import floor
+    res = jam(256, 2, 1.5, dphis=(), seed=12)
+    on = res.onset
+    assert 1e-16 < on.energy / on.N < 2e-16
+    assert on.extra_attrs["residual_abs"] <= 10 * floor(system_from_packing(on))

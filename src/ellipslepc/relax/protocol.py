@@ -25,9 +25,14 @@ from ..io.packings import read_packings, write_packings
 from ..io.resume import load_state, save_state
 from ..mechanics.potential import System
 from .driver import SKIN, check_stop, relax, to_packing
-from .fire import floor
+from .fire import fire_minimize, floor
+from .newton import newton_polish
 
 V_TOL = 1e-16
+
+#: the onset packing's last polish: at most ONSET_KICKS rounds of ONSET_KICK_STEPS FIRE steps
+#: and Newton while its residual is above 10x the floor scale (find_onset)
+ONSET_KICKS, ONSET_KICK_STEPS = 4, 500
 
 
 @dataclass
@@ -110,6 +115,17 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
             # of the contact force, relax's chunked protocol step): the onset packing is stored,
             # so polish it to the round-off floor, and decide on the polished V/N
             r = relax(system, pk.mass, pk.inertia, ftol=1e-15 * semi[:, 1].min(), comm=comm)
+            target = 10 * floor(system)
+            for _ in range(ONSET_KICKS):
+                if r.residual <= target:
+                    break
+                # Newton can stop (no step accepted) well above the floor at onset, where V/N
+                # is at its own round-off: 2D N = 256 seed 12 stopped at 170x the floor scale;
+                # a few hundred FIRE steps move it on, and Newton then reaches the floor
+                fire_minimize(system, pk.mass, pk.inertia, ftol=target, ftol_rel=0.0,
+                              maxsteps=ONSET_KICK_STEPS, comm=comm)
+                r.residual = newton_polish(system, ftol=1e-15 * semi[:, 1].min()).residual
+                r.energy = system.energy()
             vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
         history.append((phi, vn, direction, step))
