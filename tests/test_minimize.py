@@ -306,3 +306,29 @@ def test_newton_stall_rule_stops_steps_that_change_nothing(monkeypatch):
     s.set_configuration(*start)
     r = newton_polish(s, stall_above=0.0)
     assert r.status != "stalled" and r.residual < 1e-13
+
+
+def test_stalled_polish_kicks_fire_in_growing_bursts(monkeypatch):
+    """When the Newton polish stops above its target, relax runs FIRE for POLISH_KICKS[c] steps
+    before polishing again (uncapped only after the last), and still reaches the floor."""
+    from ellipslepc.relax import driver
+    from ellipslepc.relax.newton import NewtonResult
+    pk, s = config(2)
+    caps, polishes = [], []
+    real_fire, real_newton = driver.fire_minimize, driver.newton_polish
+
+    def fire(*a, **k):
+        if k.get("ftol_rel") == 0.0:
+            caps.append(k["maxsteps"])
+        return real_fire(*a, **k)
+
+    def newton(*a, **k):             # the first three polishes "stall" at once
+        polishes.append(1)
+        if len(polishes) <= len(driver.POLISH_KICKS):
+            return NewtonResult(1.0, 1, "floor")
+        return real_newton(*a, **k)
+    monkeypatch.setattr(driver, "fire_minimize", fire)
+    monkeypatch.setattr(driver, "newton_polish", newton)
+    r = driver.relax(s, pk.mass, pk.inertia)
+    assert caps == list(driver.POLISH_KICKS)
+    assert r.converged and r.residual < 1e-13

@@ -55,6 +55,12 @@ PROTOCOL_FIRE_CHUNK = 3000
 #: the Newton iterations after each such chunk
 PROTOCOL_NEWTON_MAXIT = 8
 
+#: when the Newton polish stops above its target, FIRE runs for at most these many steps before
+#: the next polish (then without a cap, three decades further, as before 2026-12-16): a few
+#: hundred steps usually unstick Newton, while FIRE run to 1e-3 of the residual near onset took
+#: 178,910 steps on one protocol step of 3D N = 128 (alpha = 1.05, seed 1, phi = 0.655071838)
+POLISH_KICKS = (500, 4000, 32000)
+
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
           minimizer="auto", ktol=1e-20, comm=None, progress=None, stop="floor", vabove=-1.0):
     """Minimise `system` in place with `minimizer` (docs/packing.md):
@@ -153,7 +159,7 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                           maxsteps=maxsteps, comm=comm, progress=progress)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * floor(system))
-        for cycle in range(4):
+        for cycle in range(len(POLISH_KICKS) + 1):
             nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
                                vabove=vabove if vstop >= 0 else -1.0)
             res = nr.residual
@@ -162,9 +168,11 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
             if res <= target or (vstop >= 0 and system.energy() / N <= vstop):
                 break
             # Newton stalled (a contact opening or closing in the step, or a saddle): let FIRE
-            # move on, three decades further, then polish again
+            # move on, three decades further or for POLISH_KICKS[cycle] steps, then polish again
+            kick = POLISH_KICKS[cycle] if cycle < len(POLISH_KICKS) else maxsteps
             more = fire_minimize(system, mass, inertia, ftol=max(1e-3 * res, ftol), ftol_rel=0.0,
-                                 maxsteps=maxsteps, comm=comm, vstop=vstop, progress=progress)
+                                 maxsteps=min(kick, maxsteps), comm=comm, vstop=vstop,
+                                 progress=progress)
             r.steps += more.steps
         r.residual = res
         r.energy = system.energy()
