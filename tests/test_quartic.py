@@ -220,3 +220,14 @@ def test_cli_roundtrip_and_bad_input(packs, tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1, err
         assert not bad.exists()
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_small_inverse_is_the_inverse(d):
+    """quartic._inv (adjugate, for the overlap differences) inverts stacks of SPD matrices."""
+    rng = np.random.default_rng(d)
+    A = rng.standard_normal((200, d, d))
+    C = A @ A.transpose(0, 2, 1) + 0.05 * np.eye(d)
+    G = q._inv(C)
+    assert np.abs(np.einsum("pij,pjk->pik", C, G) - np.eye(d)).max() < 1e-10
+    assert np.allclose(G, np.linalg.inv(C), rtol=1e-10, atol=1e-12 * np.abs(G).max())

@@ -216,6 +216,29 @@ def parse_index_list(text):
 # ------------------------------------------------------------------------------- geometry
 
 
+def _inv(C):
+    """Inverses of a stack (P, d, d) of symmetric positive-definite 2x2 or 3x3 matrices by the
+    adjugate (numpy's batched inv costs ~130 us per call of a few hundred 2x2 matrices, a third
+    of the quartic analysis of a 2D N = 240 packing: docs/benchmarks.md, "Quartic analysis")."""
+    if C.shape[-1] == 2:
+        a, b, c, d = C[:, 0, 0], C[:, 0, 1], C[:, 1, 0], C[:, 1, 1]
+        det = a * d - b * c
+        out = np.empty_like(C)
+        out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = d, -b, -c, a
+        return out / det[:, None, None]
+    if C.shape[-1] == 3:
+        adj = np.empty_like(C)
+        for i in range(3):
+            for j in range(3):
+                r = [k for k in range(3) if k != j]
+                c = [k for k in range(3) if k != i]
+                m = (C[:, r[0], c[0]] * C[:, r[1], c[1]] - C[:, r[0], c[1]] * C[:, r[1], c[0]])
+                adj[:, i, j] = m if (i + j) % 2 == 0 else -m
+        det = np.einsum("pk,pk->p", C[:, 0, :], adj[:, :, 0])
+        return adj / det[:, None, None]
+    return np.linalg.inv(C)
+
+
 def _mv(G, v):
     return np.einsum("pab,pb->pa", G, v)
 
@@ -320,8 +343,8 @@ class Reference:
         C1 = (1 - l1) * Qi + l1 * Qj           # reference shapes at lam1
         C1p = (1 - l1) * Qi1 + l1 * Qj1         # displaced shapes at lam1
         dC = (1 - l1) * dQ[i] + l1 * dQ[j]
-        G1 = np.linalg.inv(C1)
-        G1p = np.linalg.inv(C1p)
+        G1 = _inv(C1)
+        G1p = _inv(C1p)
         a1 = _mv(G1, r)                         # G(lam1) r
         a1p = _mv(G1p, r)                       # G'(lam1) r
         c1 = lam1 * (1 - lam1)
