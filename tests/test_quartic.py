@@ -231,3 +231,28 @@ def test_small_inverse_is_the_inverse(d):
     G = q._inv(C)
     assert np.abs(np.einsum("pij,pjk->pik", C, G) - np.eye(d)).max() < 1e-10
     assert np.allclose(G, np.linalg.inv(C), rtol=1e-10, atol=1e-12 * np.abs(G).max())
+
+
+@pytest.mark.parametrize("below", [True, False])
+def test_first_crossing_brackets_the_crossing_in_few_evaluations(below):
+    """_first_crossing returns the first grid crossing to 1e-6, past it (not before), with far
+    fewer evaluations than the bisection it replaced (about 20 per grid interval)."""
+    x0 = 3.7e-4
+    calls = []
+
+    def fun(x):                                 # 1 at x0, smooth in x; decreasing or not
+        calls.append(x)
+        return 1.0 + (1.0 if below else -1.0) * (1.0 - (x / x0) ** 2)
+    deltas = np.logspace(-9, -1, 17)
+    vals = np.array([fun(x) for x in deltas])
+    calls.clear()
+    hi = q._first_crossing(fun, deltas, vals, below=below)
+    assert x0 <= hi <= x0 * (1 + 1e-6)
+    v = fun(hi)
+    assert (v < 1.0) if below else (v >= 1.0)
+    assert len(calls) <= 12, len(calls)        # bisection: 21 for a factor sqrt(10) to 1e-6
+    # first grid point already past: halving from 0, still to 1e-6
+    calls.clear()
+    hi = q._first_crossing(fun, np.array([1e-3, 1e-2]), np.array([fun(1e-3), fun(1e-2)]),
+                           below=below)
+    assert x0 <= hi <= x0 * (1 + 1e-6)

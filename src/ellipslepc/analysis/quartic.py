@@ -671,25 +671,42 @@ def check_deltas(deltas, packing=None):
     return np.unique(d)
 
 
-def _first_crossing(fun, deltas, vals, target=1.0, below=True, iters=50):
-    """Refine the first delta at which fun(delta) crosses target (vals on the grid)."""
+def _first_crossing(fun, deltas, vals, target=1.0, below=True, iters=60):
+    """Refine the first delta at which fun(delta) crosses target (vals on the grid).
+
+    Returns hi with fun(hi) past the target and fun(lo) not, hi - lo <= 1e-6 hi (or the last
+    bracket after `iters` evaluations).  The bracket is narrowed by false position in log delta
+    with the Illinois correction (the gaps s are smooth in delta between contact events, so this
+    needs 4-8 evaluations where bisection needed about 20); halving while lo = 0."""
     hit = (vals < target) if below else (vals >= target)
     if not hit.any():
         return math.nan
     k = int(np.argmax(hit))
-    if k == 0:
-        lo, hi = 0.0, deltas[0]
-    else:
-        lo, hi = deltas[k - 1], deltas[k]
+    past = (lambda v: v < target) if below else (lambda v: v >= target)
+    hi, ghi = float(deltas[k]), float(vals[k]) - target
+    lo, glo = (0.0, math.nan) if k == 0 else (float(deltas[k - 1]), float(vals[k - 1]) - target)
+    side = 0
     for _ in range(iters):
-        mid = 0.5 * (lo + hi) if lo == 0.0 or hi / lo < 1.0 + 1e-9 else math.sqrt(lo * hi)
-        if mid <= lo or mid >= hi:
-            break
-        v = fun(mid)
-        if (v < target) if below else (v >= target):
-            hi = mid
+        if lo == 0.0 or not ghi != glo:
+            mid = 0.5 * (lo + hi)
         else:
-            lo = mid
+            xl, xh = math.log(lo), math.log(hi)
+            mid = math.exp((xl * ghi - xh * glo) / (ghi - glo))
+        if not lo < mid < hi:
+            mid = 0.5 * (lo + hi) if lo == 0.0 else math.sqrt(lo * hi)
+            if not lo < mid < hi:
+                break
+        v = fun(mid)
+        if past(v):
+            hi, ghi = mid, v - target
+            if side > 0:
+                glo *= 0.5
+            side = 1
+        else:
+            lo, glo = mid, v - target
+            if side < 0:
+                ghi *= 0.5
+            side = -1
         if hi - lo <= 1e-6 * hi:
             break
     return hi
