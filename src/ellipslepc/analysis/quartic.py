@@ -52,10 +52,12 @@ from dataclasses import dataclass, field
 from typing import Dict, Optional
 
 import numpy as np
+from numba import njit
 
 from .. import spectra
-from ..core.geometry import (GB, dof_per_particle, model_code, particle_frames, rotate_orientation,
-                             rotation_delta, shape_matrices, solve_lambda, tangent_basis)
+from ..core.geometry import (GB, dof_per_particle, lambda_star, model_code, particle_frames,
+                             rotate_orientation, rotation_delta, shape_matrices, solve_lambda,
+                             tangent_basis)
 from ..core.neighbours import VerletList
 from ..errors import InputError
 from ..io.results import (ResultsFormatError, check_digest, packing_digest, read_results,
@@ -216,35 +218,118 @@ def parse_index_list(text):
 # ------------------------------------------------------------------------------- geometry
 
 
-def _inv(C):
-    """Inverses of a stack (P, d, d) of symmetric positive-definite 2x2 or 3x3 matrices by the
-    adjugate (numpy's batched inv costs ~130 us per call of a few hundred 2x2 matrices, a third
-    of the quartic analysis of a 2D N = 240 packing: docs/benchmarks.md, "Quartic analysis")."""
-    if C.shape[-1] == 2:
-        a, b, c, d = C[:, 0, 0], C[:, 0, 1], C[:, 1, 0], C[:, 1, 1]
-        det = a * d - b * c
-        out = np.empty_like(C)
-        out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = d, -b, -c, a
-        return out / det[:, None, None]
-    if C.shape[-1] == 3:
-        adj = np.empty_like(C)
-        for i in range(3):
-            for j in range(3):
-                r = [k for k in range(3) if k != j]
-                c = [k for k in range(3) if k != i]
-                m = (C[:, r[0], c[0]] * C[:, r[1], c[1]] - C[:, r[0], c[1]] * C[:, r[1], c[0]])
-                adj[:, i, j] = m if (i + j) % 2 == 0 else -m
-        det = np.einsum("pk,pk->p", C[:, 0, :], adj[:, :, 0])
-        return adj / det[:, None, None]
-    return np.linalg.inv(C)
-
-
 def _mv(G, v):
     return np.einsum("pab,pb->pa", G, v)
 
 
 def _dot(a, b):
     return np.einsum("pa,pa->p", a, b)
+
+
+@njit(cache=True)
+def _inv_into(C, G, d):
+    """G = C^-1 of one symmetric positive-definite 2x2 or 3x3 matrix (the adjugate)."""
+    if d == 2:
+        det = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
+        G[0, 0], G[0, 1] = C[1, 1] / det, -C[0, 1] / det
+        G[1, 0], G[1, 1] = -C[1, 0] / det, C[0, 0] / det
+        return
+    G[0, 0] = C[1, 1] * C[2, 2] - C[1, 2] * C[2, 1]
+    G[0, 1] = C[0, 2] * C[2, 1] - C[0, 1] * C[2, 2]
+    G[0, 2] = C[0, 1] * C[1, 2] - C[0, 2] * C[1, 1]
+    G[1, 0] = C[1, 2] * C[2, 0] - C[1, 0] * C[2, 2]
+    G[1, 1] = C[0, 0] * C[2, 2] - C[0, 2] * C[2, 0]
+    G[1, 2] = C[0, 2] * C[1, 0] - C[0, 0] * C[1, 2]
+    G[2, 0] = C[1, 0] * C[2, 1] - C[1, 1] * C[2, 0]
+    G[2, 1] = C[0, 1] * C[2, 0] - C[0, 0] * C[2, 1]
+    G[2, 2] = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
+    det = C[0, 0] * G[0, 0] + C[0, 1] * G[1, 0] + C[0, 2] * G[2, 0]
+    for a in range(3):
+        for b in range(3):
+            G[a, b] /= det
+
+
+@njit(cache=True)
+def _delta_s_kernel(idx, pairs, r_all, u, Q, dQ, lam0_all, a0_all, F0_all, s0_all, model, eps,
+                    ds, s1, err):
+    """Reference.delta_s for the pairs idx, one pair at a time (the formulas of the module
+    docstring; see Reference.delta_s).  Writes ds, s1, err (len(idx))."""
+    d = r_all.shape[1]
+    W = np.empty((5, d, d))
+    V = np.empty((6 + 2 * (d - 1), d))
+    Qp = np.empty((2, d, d))
+    C1 = np.empty((d, d))
+    C1p = np.empty((d, d))
+    dC = np.empty((d, d))
+    G1 = np.empty((d, d))
+    G1p = np.empty((d, d))
+    r = np.empty(d)
+    dr = np.empty(d)
+    r1 = np.empty(d)
+    a1 = np.empty(d)
+    a1p = np.empty(d)
+    for m in range(idx.shape[0]):
+        k = idx[m]
+        i, j = pairs[k, 0], pairs[k, 1]
+        for p in range(d):
+            r[p] = r_all[k, p]
+            dr[p] = u[j, p] - u[i, p]
+            r1[p] = r[p] + dr[p]
+            V[5, p] = r1[p]
+            for q in range(d):
+                Qp[0, p, q] = Q[i, p, q] + dQ[i, p, q]
+                Qp[1, p, q] = Q[j, p, q] + dQ[j, p, q]
+        l0 = lam0_all[k]
+        if model == GB:
+            l1 = l0
+        else:
+            l1, _, _, _ = lambda_star(0, 1, Qp, W, V, l0, model, d)
+        for p in range(d):
+            for q in range(d):
+                C1[p, q] = (1 - l1) * Q[i, p, q] + l1 * Q[j, p, q]
+                C1p[p, q] = (1 - l1) * Qp[0, p, q] + l1 * Qp[1, p, q]
+                dC[p, q] = (1 - l1) * dQ[i, p, q] + l1 * dQ[j, p, q]
+        _inv_into(C1, G1, d)
+        _inv_into(C1p, G1p, d)
+        for p in range(d):
+            x = 0.0
+            y = 0.0
+            for q in range(d):
+                x += G1[p, q] * r[q]
+                y += G1p[p, q] * r[q]
+            a1[p] = x
+            a1p[p] = y
+        c1 = l1 * (1 - l1)
+        t1 = 0.0
+        t2 = 0.0
+        q1 = 0.0
+        t4 = 0.0
+        for p in range(d):
+            g = 0.0
+            h = 0.0
+            w = 0.0
+            for q in range(d):
+                g += G1p[p, q] * (r[q] + r1[q])
+                h += dC[p, q] * a1[q]
+                w += (Q[j, p, q] - Q[i, p, q]) * a0_all[k, q]
+            t1 += dr[p] * g
+            t2 += a1p[p] * h
+            q1 += r[p] * a1[p]
+            t4 += a1[p] * w
+        phi = c1 * (t1 - t2)
+        dlam = l1 - l0
+        c0 = l0 * (1 - l0)
+        t3 = (1 - l0 - l1) * q1
+        t4 = c0 * t4
+        dF = phi + dlam * (t3 - t4)
+        s0 = s0_all[k]
+        sv = np.sqrt(max(F0_all[k] + dF, 0.0))
+        dsv = dF / (s0 + sv)
+        errF = 2.0 * eps * (c1 * (abs(t1) + abs(t2)) + abs(dlam) * (abs(t3) + abs(t4))
+                            + abs(dF))
+        ds[m] = dsv
+        s1[m] = sv
+        err[m] = errF / (s0 + sv) + 2.0 * eps * abs(dsv)
 
 
 class Reference:
@@ -322,51 +407,18 @@ class Reference:
         ds = s(u') - s(u) computed from differences only (module docstring); err is a bound of
         its absolute round-off error."""
         d = self.dim
-        u = np.asarray(u, dtype=float).reshape(self.N, self.d_f)
+        u = np.ascontiguousarray(np.asarray(u, dtype=float).reshape(self.N, self.d_f))
         idx = np.arange(len(self.pairs)) if sel is None else np.arange(len(self.pairs))[sel]
-        i, j = self.pairs[idx, 0], self.pairs[idx, 1]
-        r = self.r[idx]
-        dr = u[j, :d] - u[i, :d]
-        r1 = r + dr
         dmu = rotation_delta(self.mu, u[:, d:])
         g = (self.semi[:, 0] ** 2 - self.semi[:, 1] ** 2)[:, None, None]
         dQ = g * (dmu[:, :, None] * self.mu[:, None, :] + self.mu[:, :, None] * dmu[:, None, :]
                   + dmu[:, :, None] * dmu[:, None, :])
-        Qi, Qj = self.Q[i], self.Q[j]
-        Qi1, Qj1 = Qi + dQ[i], Qj + dQ[j]
-        lam0 = self.lam0[idx]
-        if self.model == GB:
-            lam1 = lam0.copy()
-        else:
-            lam1 = solve_lambda(r1, Qi1, Qj1, lam=lam0.copy())
-        l1 = lam1[:, None, None]
-        C1 = (1 - l1) * Qi + l1 * Qj           # reference shapes at lam1
-        C1p = (1 - l1) * Qi1 + l1 * Qj1         # displaced shapes at lam1
-        dC = (1 - l1) * dQ[i] + l1 * dQ[j]
-        G1 = _inv(C1)
-        G1p = _inv(C1p)
-        a1 = _mv(G1, r)                         # G(lam1) r
-        a1p = _mv(G1p, r)                       # G'(lam1) r
-        c1 = lam1 * (1 - lam1)
-        t1 = _dot(dr, _mv(G1p, r + r1))
-        t2 = _dot(a1p, _mv(dC, a1))
-        phi = c1 * (t1 - t2)
-        dlam = lam1 - lam0
-        D = Qj - Qi
-        q1 = _dot(r, a1)
-        c0 = lam0 * (1 - lam0)
-        t3 = (1 - lam0 - lam1) * q1
-        t4 = c0 * _dot(a1, _mv(D, self.a0[idx]))
-        dF = phi + dlam * (t3 - t4)
-        s0 = self.s0[idx]
-        F1 = self.F0[idx] + dF
-        s1 = np.sqrt(np.maximum(F1, 0.0))
-        ds = dF / (s0 + s1)
-        # round-off bound: a few ulps of every product (the brackets lose relative accuracy only
-        # through their own terms), plus the error of r'^T G' r' - r^T G r from G' itself
-        errF = 2.0 * EPS * (c1 * (np.abs(t1) + np.abs(t2)) + np.abs(dlam) * (np.abs(t3) + np.abs(t4))
-                            + np.abs(dF))
-        err = errF / (s0 + s1) + 2.0 * EPS * np.abs(ds)
+        # the per-pair formulas (and their round-off bound: a few ulps of every product, the
+        # brackets losing relative accuracy only through their own terms) in one compiled loop
+        ds, s1, err = np.empty(len(idx)), np.empty(len(idx)), np.empty(len(idx))
+        _delta_s_kernel(idx.astype(np.int64), self.pairs, self.r, u, self.Q,
+                        np.ascontiguousarray(dQ), self.lam0, self.a0, self.F0, self.s0,
+                        int(self.model), EPS, ds, s1, err)
         return ds, s1, err, idx
 
     def energy_change(self, u, network="fixed", eps=1.0):
