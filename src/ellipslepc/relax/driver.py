@@ -175,6 +175,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                                  maxsteps=min(kick, maxsteps), comm=comm, vstop=vstop,
                                  progress=progress)
             r.steps += more.steps
+        else:
+            res = residual(system)[0]       # every polish failed: the state after the last FIRE
         r.residual = res
         r.energy = system.energy()
         r.converged = res <= target or (vstop >= 0 and r.energy / N <= vstop)
