@@ -72,9 +72,10 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     the contact force; cg / newton: TAO bncg / bnls; md: damped MD to K/N < ktol or to the
     round-off floor of K (relax.fire.md_minimize: status "round-off floor", not converged).
     vstop >= 0 (protocol steps): also stop once V/N <= vstop; a configuration without any
-    overlap (V = 0 exactly) is returned at once, and FIRE runs in chunks of PROTOCOL_FIRE_CHUNK steps, each followed by
-    Newton's method (which either finds the positive-energy minimum, or drives V/N below vstop
-    when the overlaps can be removed), so that nearly jammed states need not be relaxed by FIRE.
+    overlap (V = 0 exactly) is returned at once, and FIRE runs in chunks of PROTOCOL_FIRE_CHUNK
+    steps, each followed by Newton's method (which either finds the positive-energy minimum, or
+    drives V/N below vstop when the overlaps can be removed), so that nearly jammed states need
+    not be relaxed by FIRE.
     vabove >= 0 (protocol steps, with vstop; minimizer auto): once FIRE has reached ftol_rel,
     stop with status "energy above vabove" as soon as Newton's decrement shows that the minimum
     lies above V/N = vabove (newton_polish): the step is decided as jammed without polishing to
