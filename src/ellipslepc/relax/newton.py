@@ -127,7 +127,8 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
         M = assemble(system, which=("M",))["M"]
         scale = max(float(np.abs(M.diagonal()).max()), 1e-300)
         du = newton_solve(M + shift_rel * scale * sp.identity(M.shape[0], format="csr"), F)
-        if not np.all(np.isfinite(du)) or float(F @ du) <= 0.0:
+        newton_dir = bool(np.all(np.isfinite(du))) and float(F @ du) > 0.0
+        if not newton_dir:
             du = F / scale
         elif (vabove >= 0 and full_step
               and fr.energy - 2.0 * float(F @ du) >= vabove * system.N):
@@ -154,7 +155,7 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
                     ok = g1 < gnorm
                 if ok:
                     res, fr, accepted = r1, f1, True
-                    full_step = direction is du and t == 1.0
+                    full_step = newton_dir and direction is du and t == 1.0
                     break
                 system.set_configuration(pos0, mu0)
                 t *= 0.5
