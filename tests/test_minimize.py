@@ -272,7 +272,7 @@ def test_newton_decrement_decides_only_above_the_true_minimum():
     N = s.N
     assert vmin / N > 1e-8                   # jammed: a positive-energy minimum
     full = None
-    for frac, fires in ((0.5, True), (0.9, True), (1.01, False), (2.0, False)):
+    for frac, fires in ((1.01, False), (2.0, False), (0.5, True), (0.9, True)):
         s.set_configuration(*start)
         r = newton_polish(s, vabove=frac * vmin / N)
         assert (r.status == "above") == fires, (frac, r.status)
