@@ -224,18 +224,13 @@ def test_cli_roundtrip_and_bad_input(packs, tmp_path, capsys):
 
 @pytest.mark.parametrize("d", [2, 3])
 def test_small_inverse_is_the_inverse(d):
-    """geometry._inv_w (adjugate; the overlap differences of quartic use it) inverts SPD
-    matrices."""
-    from ellipslepc.core.geometry import _inv_w
+    """quartic._inv_into (adjugate, for the overlap differences) inverts SPD matrices."""
     rng = np.random.default_rng(d)
     A = rng.standard_normal((200, d, d))
     C = A @ A.transpose(0, 2, 1) + 0.05 * np.eye(d)
     G = np.empty_like(C)
-    W = np.empty((2, d, d))
     for k in range(len(C)):
-        W[0] = C[k]
-        _inv_w(W, 0, 1, d)
-        G[k] = W[1]
+        q._inv_into(C[k], G[k], d)
     assert np.abs(np.einsum("pij,pjk->pik", C, G) - np.eye(d)).max() < 1e-10
     assert np.allclose(G, np.linalg.inv(C), rtol=1e-10, atol=1e-12 * np.abs(G).max())
 

@@ -55,7 +55,7 @@ import numpy as np
 from numba import njit
 
 from .. import spectra
-from ..core.geometry import (GB, _inv_w, dof_per_particle, lambda_star, model_code, particle_frames,
+from ..core.geometry import (GB, dof_per_particle, lambda_star, model_code, particle_frames,
                              rotate_orientation, rotation_delta, shape_matrices, solve_lambda,
                              tangent_basis)
 from ..core.neighbours import VerletList
@@ -227,6 +227,29 @@ def _dot(a, b):
 
 
 @njit(cache=True)
+def _inv_into(C, G, d):
+    """G = C^-1 of one symmetric positive-definite 2x2 or 3x3 matrix (the adjugate)."""
+    if d == 2:
+        det = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
+        G[0, 0], G[0, 1] = C[1, 1] / det, -C[0, 1] / det
+        G[1, 0], G[1, 1] = -C[1, 0] / det, C[0, 0] / det
+        return
+    G[0, 0] = C[1, 1] * C[2, 2] - C[1, 2] * C[2, 1]
+    G[0, 1] = C[0, 2] * C[2, 1] - C[0, 1] * C[2, 2]
+    G[0, 2] = C[0, 1] * C[1, 2] - C[0, 2] * C[1, 1]
+    G[1, 0] = C[1, 2] * C[2, 0] - C[1, 0] * C[2, 2]
+    G[1, 1] = C[0, 0] * C[2, 2] - C[0, 2] * C[2, 0]
+    G[1, 2] = C[0, 2] * C[1, 0] - C[0, 0] * C[1, 2]
+    G[2, 0] = C[1, 0] * C[2, 1] - C[1, 1] * C[2, 0]
+    G[2, 1] = C[0, 1] * C[2, 0] - C[0, 0] * C[2, 1]
+    G[2, 2] = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
+    det = C[0, 0] * G[0, 0] + C[0, 1] * G[1, 0] + C[0, 2] * G[2, 0]
+    for a in range(3):
+        for b in range(3):
+            G[a, b] /= det
+
+
+@njit(cache=True)
 def _delta_s_kernel(idx, pairs, r_all, u, Q, dQ, lam0_all, a0_all, F0_all, s0_all, model, eps,
                     ds, s1, err):
     """Reference.delta_s for the pairs idx, one pair at a time (the formulas of the module
@@ -235,9 +258,11 @@ def _delta_s_kernel(idx, pairs, r_all, u, Q, dQ, lam0_all, a0_all, F0_all, s0_al
     W = np.empty((5, d, d))
     V = np.empty((6 + 2 * (d - 1), d))
     Qp = np.empty((2, d, d))
-    Wk = np.empty((4, d, d))       # C1, C1p, then their inverses G1, G1p (geometry._inv_w)
-    C1, C1p, G1, G1p = Wk[0], Wk[1], Wk[2], Wk[3]
+    C1 = np.empty((d, d))
+    C1p = np.empty((d, d))
     dC = np.empty((d, d))
+    G1 = np.empty((d, d))
+    G1p = np.empty((d, d))
     r = np.empty(d)
     dr = np.empty(d)
     r1 = np.empty(d)
@@ -264,8 +289,8 @@ def _delta_s_kernel(idx, pairs, r_all, u, Q, dQ, lam0_all, a0_all, F0_all, s0_al
                 C1[p, q] = (1 - l1) * Q[i, p, q] + l1 * Q[j, p, q]
                 C1p[p, q] = (1 - l1) * Qp[0, p, q] + l1 * Qp[1, p, q]
                 dC[p, q] = (1 - l1) * dQ[i, p, q] + l1 * dQ[j, p, q]
-        _inv_w(Wk, 0, 2, d)
-        _inv_w(Wk, 1, 3, d)
+        _inv_into(C1, G1, d)
+        _inv_into(C1p, G1p, d)
         for p in range(d):
             x = 0.0
             y = 0.0
