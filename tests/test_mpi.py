@@ -22,6 +22,18 @@ def test_petsc_aij_on_two_ranks_equals_serial_csr():
 
 
 @pytest.mark.skipif(MPIRUN is None, reason="mpirun not installed")
+def test_shared_fire_and_distributed_newton_on_two_ranks():
+    """FIRE with the pair forces shared over 2 ranks: bitwise the serial trajectory.  Newton
+    with forces, rows of M and MUMPS split over 2 ranks: the same step on every rank, the same
+    minimum as the serial polish (up to a uniform translation and the rattlers) at the floor."""
+    script = os.path.join(ROOT, "tests", "mpi_check_relax.py")
+    p = subprocess.run([MPIRUN, "-n", "2", sys.executable, script], env=mpi_env(),
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "MPI-RELAX ranks=2 ok" in p.stdout, p.stdout + p.stderr
+
+
+@pytest.mark.skipif(MPIRUN is None, reason="mpirun not installed")
 def test_default_scene_on_two_ranks(tmp_path):
     """`./run` runs this: packings made on 2 ranks, table printed, N_z = N_iso - N_c."""
     p = subprocess.run([MPIRUN, "-n", "2", sys.executable, "-m", "ellipslepc"], env=mpi_env(),

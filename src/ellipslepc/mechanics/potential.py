@@ -214,7 +214,8 @@ def split_forces(system, mpicomm):
     Rank r evaluates the r-th contiguous block of the candidate-pair list, accumulates the
     energy, forces and virial of its pairs, and the parts are summed with Allreduce (the s of
     all pairs too), so every rank returns the same complete ForceResult.  Every rank must hold
-    the same configuration.  Each rank's warm-start lambdas are updated for its own pairs only.
+    the same configuration.  Each rank's warm-start lambdas (system.lam) are updated for its own
+    pairs only; the ForceResult's lam holds every pair's, each from the rank that evaluated it.
     """
     from mpi4py import MPI
     size, rank = mpicomm.Get_size(), mpicomm.Get_rank()
@@ -228,16 +229,18 @@ def split_forces(system, mpicomm):
           system.model, 1, 1.0, s, grad)
     V, f, vir = _accumulate(system.position, system.box, system.pairs[k0:k1], s[k0:k1],
                                 grad[k0:k1], system.eps, N, df, d)
-    buf = np.concatenate([f.reshape(-1), vir.reshape(-1), [V], s])
+    lam = np.zeros(P)
+    lam[k0:k1] = system.lam[k0:k1]
+    buf = np.concatenate([f.reshape(-1), vir.reshape(-1), [V], s, lam])
     mpicomm.Allreduce(MPI.IN_PLACE, buf, op=MPI.SUM)
     nf = N * df
     f = buf[:nf].reshape(N, df)
     vir = buf[nf:nf + d * d].reshape(d, d)
     V = float(buf[nf + d * d])
-    s = buf[nf + d * d + 1:]
+    s = buf[nf + d * d + 1:nf + d * d + 1 + P]
+    lam = buf[nf + d * d + 1 + P:]
     stress = vir / float(np.prod(system.box))
-    return ForceResult(V, f, float(np.trace(stress)) / d, stress, s, system.pairs,
-                           system.lam.copy())
+    return ForceResult(V, f, float(np.trace(stress)) / d, stress, s, system.pairs, lam)
 
 
 def pair_values(system, pairs, lam):

@@ -80,8 +80,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     stop with status "energy above vabove" as soon as Newton's decrement shows that the minimum
     lies above V/N = vabove (newton_polish): the step is decided as jammed without polishing to
     the floor.
-    comm: an mpi4py communicator; with more than one rank the FIRE pair forces and TAO's
-    evaluations are split over the ranks (the Newton polish is replicated).  progress: called
+    comm: an mpi4py communicator; with more than one rank the FIRE pair forces, TAO's
+    evaluations and the Newton polish (forces, rows of M, MUMPS) are split over the ranks.  progress: called
     as progress(stage, step, V/N, residual, config) by FIRE ("fire"), Newton ("newton") and TAO;
     config is (position, orientation) of the live state, or None.
     lbfgs: like auto outside the protocol, with TAO's limited-memory quasi-Newton (lmvm,
@@ -132,7 +132,7 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
             if r.status != "maxsteps" or total >= maxsteps:
                 break
             res, _ = newton_polish(system, ftol=ftol, vstop=vstop, maxit=PROTOCOL_NEWTON_MAXIT,
-                                   progress=progress)
+                                   progress=progress, comm=comm)
             fr = system.forces()
             if fr.energy / N <= vstop:
                 r.status, r.converged, r.energy, r.residual = "energy below vstop", True, \
@@ -163,7 +163,7 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         target = max(ftol, 1e3 * floor(system))
         for cycle in range(len(POLISH_KICKS) + 1):
             nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
-                               vabove=vabove if vstop >= 0 else -1.0)
+                               vabove=vabove if vstop >= 0 else -1.0, comm=comm)
             res = nr.residual
             if nr.status == "above":
                 return _above(r, system, system.forces(), res, t0)

@@ -10,8 +10,10 @@ steps, and at least every CHUNK_SECONDS of compiled work (so that SIGINT/SIGTERM
 handles only between calls, end a run within a fraction of a second; a return that is not a
 rebuild leaves the state untouched, so the result is bitwise the same).  With an MPI
 communicator of several ranks (``fire_minimize(comm=...)``) the step loop runs in Python around the
-same compiled parts: each rank evaluates its block of the pair list, the forces are summed with an
-Allreduce, and every rank integrates the whole (replicated) configuration.
+same compiled parts: each rank owns the particles of one slab of the box and evaluates the pairs
+that touch them (:class:`_Share`), the forces of the owned particles are gathered on every rank
+(an Allgatherv), and every rank integrates the whole (replicated) configuration.  The forces are
+bitwise those of one rank, so the trajectory does not depend on the number of ranks.
 
 Stopping rules (whichever comes first):
   * residual = max_i max(|F_i|, |T_i| / B_i) <= max(ftol, ftol_rel * mean contact force);
@@ -32,12 +34,14 @@ from ..core import geometry as geo
 from ..core.packing import default_inertia
 from ..mechanics.assembly import assemble
 from ..mechanics.potential import pair_force
-from ..parallel import block_range
 
 CONVERGED, UNJAMMED, MAXSTEPS, REBUILD, ENERGY_CHANGE, FLOOR = 0, 1, 2, 3, 4, 5
 STATUS = {CONVERGED: "converged", UNJAMMED: "energy below vstop", MAXSTEPS: "maxsteps",
           REBUILD: "rebuild", ENERGY_CHANGE: "energy change below dvtol",
           FLOOR: "round-off floor"}
+
+#: the `count` of the force kernel when every pair counts (one rank: all of them)
+ALL = np.empty(0, dtype=np.uint8)
 
 # FIRE parameters (Bitzek 2006 defaults)
 N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99
@@ -53,16 +57,19 @@ def _make_fire(d, dr):
         geo.frames_into(mu, semi, Q, dQ, np.empty((1, dr, dr, d, d)), d, False)
 
     @njit(cache=True)
-    def forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf, k0, k1):
-        """V, generalised forces F (N, d_f), number of contacts and sum of |contact force|,
-        from the pairs k0..k1 (an MPI rank's share; 0..P for all)."""
+    def forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V, wf, count):
+        """V, generalised forces F (N, d_f), number of contacts and sum of |contact force|, from
+        every pair of `pairs`, in its order.  count: empty (every pair counts), or per pair
+        whether its V, contact and force magnitude enter the three sums (an MPI rank's share,
+        see _Share); F always gets every pair's forces."""
         for k in range(F.shape[0]):
             for m in range(df):
                 F[k, m] = 0.0
         E = 0.0
         nc = 0
         fsum = 0.0
-        for k in range(k0, k1):
+        every = count.shape[0] == 0
+        for k in range(pairs.shape[0]):
             i = pairs[k, 0]
             j = pairs[k, 1]
             geo.load_separation(pos, box, i, j, V, d)
@@ -71,6 +78,8 @@ def _make_fire(d, dr):
             lam[k] = lk
             if s < 1.0:
                 e, w = pair_force(F, i, j, s, eps, grad, 0, df)
+                if not (every or count[k] != 0):
+                    continue
                 E += e
                 nc += 1
                 fx = 0.0
@@ -229,7 +238,7 @@ def _make_fire(d, dr):
             else:
                 frames(mu, semi, Q, dQ)
                 E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h,
-                                     W, V, wf, 0, pairs.shape[0])
+                                     W, V, wf, ALL)
             res = max_residual(F, semi)
             stop = stop_rule(res, E, st[8], nc, fsum, N, ftol, ftol_rel, vstop, dvtol, st[3],
                              maxsteps)
@@ -269,7 +278,7 @@ def _make_fire(d, dr):
         else:
             frames(mu, semi, Q, dQ)
             E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V,
-                                 wf, 0, pairs.shape[0])
+                                 wf, ALL)
         status = MAXSTEPS
         damp = 1.0 / (1.0 + 0.5 * dt * gamma)
         while steps < maxsteps:
@@ -279,7 +288,7 @@ def _make_fire(d, dr):
             move(pos, mu, vel, dt, e1, e2, wbuf, om, ax)
             frames(mu, semi, Q, dQ)
             E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h, W, V,
-                                 wf, 0, pairs.shape[0])
+                                 wf, ALL)
             K = 0.0
             for k in range(N):
                 for m in range(df):
@@ -387,10 +396,10 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
     eps / (2 B_min)^2 the stiffest contact).
     params: FIRE's (N_min, f_inc, f_dec, alpha0, f_alpha), default Bitzek et al.'s.
     comm: an mpi4py communicator with more than one rank: every rank holds the whole
-      configuration, evaluates the pair forces of its share of the candidate pairs (contiguous
-      blocks of the pair list), and the forces are summed with an Allreduce each step; the
-      integration is replicated, so every rank keeps the same configuration.  Call
-      collectively with the same system on every rank.
+      configuration, evaluates the pair forces of the particles of its slab of the box (_Share),
+      and the forces are gathered each step; the integration is replicated, so every rank keeps
+      the same configuration, bitwise that of one rank.  Call collectively with the same system
+      on every rank.
     progress: called as progress("fire", steps, V/N, residual, (position, orientation)) every
       PROGRESS_STEPS steps (the arrays are FIRE's live state: copy them to keep them).
     """
@@ -447,27 +456,72 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
                      system.n_builds - builds0, time.perf_counter() - t0)
 
 
+class _Share:
+    """One rank's share of the pair forces under MPI (owner computes).
+
+    The box is cut into `size` slabs along x; a rank owns the particles whose centre lies in
+    its slab (at the time of the share, made after every Verlet rebuild) and evaluates every
+    candidate pair that touches one of them (pairs across a slab boundary are evaluated by both
+    ranks: the ghosts), in the order of the pair list.  Each owned particle thus receives its
+    pair forces in the same order as in a one-rank run, so that after the gather every rank
+    holds forces bitwise equal to the serial ones: FIRE's trajectory does not depend on the
+    rank count.  V, the contact count and the force sum count each pair once (on the rank that
+    owns its first particle) and are summed by an Allreduce.
+    """
+
+    def __init__(self, system, comm):
+        size, rank = comm.Get_size(), comm.Get_rank()
+        x = system.position[:, 0]
+        owner = np.minimum((x * (size / system.box[0])).astype(np.int64), size - 1)
+        pairs = system.pairs
+        o0, o1 = owner[pairs[:, 0]], owner[pairs[:, 1]]
+        self.index = np.flatnonzero((o0 == rank) | (o1 == rank))
+        self.pairs = np.ascontiguousarray(pairs[self.index])
+        self.lam = system.lam[self.index].copy()
+        self.count = (o0[self.index] == rank).astype(np.uint8)
+        self.own = np.flatnonzero(owner == rank)
+        self.order = np.argsort(owner, kind="stable")      # particles in gathered order
+        self.sizes = np.bincount(owner, minlength=size) * system.d_f
+        self.comm = comm
+        self._buf = np.empty((system.N, system.d_f))
+
+    def gather(self, F_local, F):
+        """F (N, d_f) on every rank from each rank's rows of its own particles."""
+        send = np.ascontiguousarray(F_local[self.own])
+        self.comm.Allgatherv(send, [self._buf, self.sizes])
+        F[self.order] = self._buf
+
+    def store_lam(self, system):
+        """system.lam of every pair, each from the rank that counts it (the serial values)."""
+        from mpi4py import MPI
+        lam = np.zeros(len(system.pairs))
+        c = self.count != 0
+        lam[self.index[c]] = self.lam[c]
+        self.comm.Allreduce(MPI.IN_PLACE, lam, op=MPI.SUM)
+        system.lam[:] = lam
+
+
 def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, dvtol, dtmax, F,
               prm, comm, progress=None):
-    """FIRE with the pair forces split over the ranks of `comm` (see fire_minimize)."""
+    """FIRE with the pair forces shared out over the ranks of `comm` (see fire_minimize, _Share)."""
     from mpi4py import MPI
     P_ = _PARTS[system.dim]
     frames, forces, step = P_["frames"], P_["forces"], P_["fire_step"]
     N = system.N
     Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = P_["workspace"](N)
-    size, rank = comm.Get_size(), comm.Get_rank()
     semi, box = system.semi_axes, system.box
     half2 = (0.5 * system.skin) ** 2
     red = np.empty(3)
     status = MAXSTEPS
     E = res = 0.0
     nc = 0
-    k0, k1 = block_range(len(system.pairs), size, rank)
+    F_local = np.empty_like(F)
+    share = _Share(system, comm)
     while True:
         frames(mu, semi, Q, dQ)
-        e, n_c, fsum = forces(pos, box, Q, dQ, d2Q, system.pairs, system.lam, system.model,
-                              system.eps, F, grad, h, W, V, wf, k0, k1)
-        comm.Allreduce(MPI.IN_PLACE, F, op=MPI.SUM)
+        e, n_c, fsum = forces(pos, box, Q, dQ, d2Q, share.pairs, share.lam, system.model,
+                              system.eps, F_local, grad, h, W, V, wf, share.count)
+        share.gather(F_local, F)
         red[:] = (e, n_c, fsum)
         comm.Allreduce(MPI.IN_PLACE, red, op=MPI.SUM)
         E, nc, fsum = float(red[0]), int(round(red[1])), float(red[2])
@@ -481,10 +535,12 @@ def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, d
             progress("fire", int(st[3]), E / N, res, (pos, mu))
         step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
         if P_["moved_far"](pos, system.verlet.position_at_build, box, half2):
+            share.store_lam(system)
             system.set_configuration(pos % box, mu)     # identical on every rank
             pos = system.position.copy()
             mu = system.orientation.copy()
-            k0, k1 = block_range(len(system.pairs), size, rank)
+            share = _Share(system, comm)
+    share.store_lam(system)
     system.set_configuration(pos % box, mu)
     return status, E, res, nc
 

@@ -3,8 +3,15 @@
 Contract: :func:`newton_polish` moves a :class:`~ellipslepc.mechanics.potential.System` in place
 (exp-map rotations, re-anchored every step) and returns a :class:`NewtonResult` (unpacks as
 (residual, iterations); ``.status`` says why it stopped); each step solves
-(M + mu I) du = F on this rank (:func:`newton_solve`: SuperLU below NEWTON_MUMPS_MIN_N unknowns,
-MUMPS LDL^T above) with a backtracking line search that is safe at the round-off floor.
+(M + mu I) du = F (:func:`newton_solve`: SuperLU below NEWTON_MUMPS_MIN_N unknowns, MUMPS LDL^T
+above) with a backtracking line search that is safe at the round-off floor.
+
+Under MPI (``comm`` of several ranks, called collectively, every rank holding the same
+configuration) from NEWTON_MUMPS_MIN_N unknowns on, the work is split: the pair kernel of every
+force evaluation (:func:`~ellipslepc.mechanics.potential.split_forces`), the rows of M (each rank
+its particles', :func:`~ellipslepc.mechanics.assembly.particle_rows`) and MUMPS's factorisation
+of the distributed matrix; every rank then receives the whole step du, so the configuration
+stays replicated and identical on every rank.  Below that size every rank runs the serial polish.
 """
 from __future__ import annotations
 
@@ -12,9 +19,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..mechanics.assembly import assemble
+from ..mechanics.assembly import assemble, particle_rows
+from ..mechanics.potential import split_forces
 from ..parallel import init
-from .fire import apply_displacement, residual
+from .fire import apply_displacement, force_residual, residual
 
 # From this many unknowns on the Newton step is solved by MUMPS (an LDL^T of the symmetric,
 # possibly indefinite, M + mu I through PETSc) instead of SuperLU (spsolve, COLAMD): measured on
@@ -39,17 +47,34 @@ class NewtonResult(tuple):
     residual = property(lambda self: self[0])
     iterations = property(lambda self: self[1])
 
-def newton_solve(A, b):
-    """x with A x = b for the sparse symmetric Newton matrix A (serial, this rank only)."""
-    n = A.shape[0]
-    if n < NEWTON_MUMPS_MIN_N:
+def _distributed(comm):
+    return comm is not None and comm.Get_size() > 1
+
+
+def newton_solve(A, b, comm=None):
+    """x with A x = b for the sparse symmetric Newton matrix A.
+
+    Without `comm` (or with one rank) A is the whole matrix, solved on this rank alone: SuperLU
+    below NEWTON_MUMPS_MIN_N unknowns, MUMPS above.  With an mpi4py `comm` of several ranks
+    (collective) A holds this rank's contiguous block of rows (global column indices), b the same
+    rows of the right-hand side; MUMPS factorises the distributed matrix and every rank returns
+    the whole x.  NaNs where the factorisation or the solve fails (the caller then falls back to
+    steepest descent).
+    """
+    n = A.shape[1]
+    parallel = _distributed(comm)
+    if not parallel and n < NEWTON_MUMPS_MIN_N:
         return spla.spsolve(A.tocsc(), b)
     PETSc = init()
     A = A.tocsr()
-    mat = PETSc.Mat().createAIJ(size=A.shape, comm=PETSc.COMM_SELF,
+    A.sort_indices()
+    nloc = A.shape[0]
+    mat = PETSc.Mat().createAIJ(size=((nloc, n), (nloc, n)),
+                                comm=PETSc.Comm(comm) if parallel else PETSc.COMM_SELF,
                                 csr=(A.indptr.astype(PETSc.IntType),
                                      A.indices.astype(PETSc.IntType), A.data))
-    ksp = PETSc.KSP().create(PETSc.COMM_SELF)
+    mat.assemble()
+    ksp = PETSc.KSP().create(mat.getComm())
     pc = x = rhs = None
     try:
         ksp.setOperators(mat)
@@ -61,17 +86,46 @@ def newton_solve(A, b):
         rhs.setArray(np.ascontiguousarray(b, dtype=float))
         try:
             ksp.solve(rhs, x)
+            failed = ksp.getConvergedReason() < 0
         except PETSc.Error:
+            failed = True
+        if parallel:
+            from mpi4py import MPI
+            failed = comm.allreduce(failed, op=MPI.LOR)
+        if failed:
             return np.full(n, np.nan)
-        if ksp.getConvergedReason() < 0:
-            return np.full(n, np.nan)           # the caller falls back to steepest descent
-        return x.getArray().copy()
+        local = x.getArray().copy()
+        if not parallel:
+            return local
+        out = np.empty(n)
+        comm.Allgatherv(local, [out, comm.allgather(nloc)])
+        return out
     finally:
         # destroy every handle: a PC left to the garbage collector kept its MUMPS factor
         # (+46 MB per call at n = 3e4, 4.6 GB peak RSS for a 2D N = 1e4 relax)
         for obj in (pc, x, rhs, ksp, mat):
             if obj is not None:
                 obj.destroy()
+
+
+def _newton_matrix(system, fr, shift_rel, comm):
+    """(M + mu I, mu = shift_rel max|diag M|) for newton_polish: the whole matrix, or under a
+    distributed `comm` this rank's particle rows (from the contacts of `fr`), and F's same rows."""
+    F = fr.force.reshape(-1)
+    if not _distributed(comm):
+        M = assemble(system, which=("M",))["M"]
+        scale = max(float(np.abs(M.diagonal()).max()), 1e-300)
+        return M + shift_rel * scale * sp.identity(M.shape[0], format="csr"), F, scale
+    from mpi4py import MPI
+    df = system.d_f
+    lo, hi = particle_rows(system.N, comm.Get_size(), comm.Get_rank())
+    c = fr.s < 1.0
+    M = assemble(system, which=("M",), rows=(lo, hi), contacts=(fr.pairs[c], fr.lam[c]))["M"]
+    diag = M[:, lo * df:hi * df].diagonal()
+    scale = max(comm.allreduce(float(np.abs(diag).max(initial=0.0)), op=MPI.MAX), 1e-300)
+    eye = sp.eye(M.shape[0], M.shape[1], k=lo * df, format="csr")
+    return M + shift_rel * scale * eye, F[lo * df:hi * df], scale
+
 
 #: the stall rule of newton_polish (off unless the caller gives stall_above): stop when the
 #: best residual of the last STALL_WINDOW accepted iterations is not STALL_FACTOR below the best
@@ -86,7 +140,7 @@ STALL_FACTOR = 2.0
 
 
 def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, vstop=-1.0,
-                  progress=None, vabove=-1.0, stall_above=-1.0):
+                  progress=None, vabove=-1.0, stall_above=-1.0, comm=None):
     """Newton with the exact Hessian M and a backtracking line search, re-anchored each step.
 
     Each iteration solves (M + mu I) du = F at the current configuration (so the 3D exp-map
@@ -108,9 +162,19 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     improved STALL_FACTOR-fold over the last STALL_WINDOW iterations (off by default).
     progress: called as progress("newton", iteration, V/N, residual, (position, orientation))
     after each accepted iteration.
+    comm: an mpi4py communicator whose ranks all hold this configuration (collective): from
+    NEWTON_MUMPS_MIN_N unknowns on, forces, M and its factorisation are split over its ranks.
     Returns a NewtonResult: (residual max_i max(|F_i|, |T_i|/B_i), iterations), .status.
     """
-    res, fr = residual(system)
+    if system.N * system.d_f < NEWTON_MUMPS_MIN_N:
+        comm = None                   # small: every rank runs the same serial polish
+    if _distributed(comm):
+        def residual_(system):
+            f = split_forces(system, comm)
+            return force_residual(f.force, system.semi_axes, system.dim), f
+    else:
+        residual_ = residual
+    res, fr = residual_(system)
     it = 0
     status = "maxit"
     full_step = False             # the last step was a whole Newton step (the quadratic regime)
@@ -124,9 +188,8 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
         if vstop >= 0 and fr.energy / system.N <= vstop:
             status = "vstop"
             break
-        M = assemble(system, which=("M",))["M"]
-        scale = max(float(np.abs(M.diagonal()).max()), 1e-300)
-        du = newton_solve(M + shift_rel * scale * sp.identity(M.shape[0], format="csr"), F)
+        A, b, scale = _newton_matrix(system, fr, shift_rel, comm)
+        du = newton_solve(A, b, comm)
         newton_dir = bool(np.all(np.isfinite(du))) and float(F @ du) > 0.0
         if not newton_dir:
             du = F / scale
@@ -147,7 +210,7 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
             t = 1.0
             for _ in range(max_halvings):
                 apply_displacement(system, t * direction)
-                r1, f1 = residual(system)
+                r1, f1 = residual_(system)
                 g1 = float(np.linalg.norm(f1.force))
                 if t * slope > noise:
                     ok = f1.energy <= V0 - 1e-4 * t * slope
@@ -173,7 +236,7 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
                 > min(history[:-STALL_WINDOW])):
             status = "stalled"
             break
-    res, fr = residual(system)
+    res, fr = residual_(system)
     if status == "maxit" and (res <= ftol or (vstop >= 0 and fr.energy / system.N <= vstop)):
         status = "ftol" if res <= ftol else "vstop"
     return NewtonResult(res, it, status)

@@ -124,7 +124,8 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                 # a few hundred FIRE steps move it on, and Newton then reaches the floor
                 fire_minimize(system, pk.mass, pk.inertia, ftol=target, ftol_rel=0.0,
                               maxsteps=ONSET_KICK_STEPS, comm=comm)
-                r.residual = newton_polish(system, ftol=1e-15 * semi[:, 1].min()).residual
+                r.residual = newton_polish(system, ftol=1e-15 * semi[:, 1].min(),
+                                           comm=comm).residual
                 r.energy = system.energy()
             vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
