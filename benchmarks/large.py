@@ -1,14 +1,18 @@
 """./run bench large: the large-N packing runs of issue 3 (docs/packing.md, "Large N").
 
 Parts (each runs the CLI in a child process under /usr/bin/time -v, so peak RSS and CPU time are
-the command's own; NUMBA_NUM_THREADS=1 unless set):
+the command's own; NUMBA_NUM_THREADS, OPENBLAS_NUM_THREADS, OMP_NUM_THREADS = 1 unless set):
 
-  relax  --n N [--ranks R] [--minimizer M] [--start random|tiled] [--noise X]
-                                 random 2D start at phi = 0.92 (alpha = 1.5, seed 1), or
+  relax  --n N [--ranks R] [--minimizer M] [--start random|tiled|tile256] [--noise X]
+         [--ftol F]              random 2D start at phi = 0.92 (alpha = 1.5, seed 1), or
                                  (--start tiled) the jammed 2D N = 1024 seed of the spectral
                                  bench tiled k x k (k = round(sqrt(N / 1024))) with every
                                  position moved by X B_min and every angle by X rad (Gaussian,
-                                 seed 1), then `ellipslepc relax` to the default target
+                                 seed 1), or (--start tile256, the scale issue's 1-vs-2-rank
+                                 scene) jam(256, 2, 1.5, dphis=(1e-3,), seed=1) tiled k x k
+                                 (k = round(sqrt(N / 256))) and perturbed likewise (--noise
+                                 0.02 in the issue), then `ellipslepc relax` to the default
+                                 target or to --ftol
   pack   --n N --dphi D          `ellipslepc pack --n N --alpha 1.5 --dphi D --seed 1`
   onset  --n N [--seed S]        the onset cost ratio of the scale issue: `ellipslepc pack --n N
                                  --alpha 1.5 --dphi 1e-4 --seed S` (the paper's protocol to onset
@@ -88,11 +92,13 @@ def main(argv=None):
     ap.add_argument("--tile", type=int, default=1)
     ap.add_argument("--workdir", default=None, help="keep the files here (default: a temp dir)")
     ap.add_argument("--minimizer", default="auto")
-    ap.add_argument("--start", choices=("random", "tiled"), default="random")
+    ap.add_argument("--start", choices=("random", "tiled", "tile256"), default="random")
+    ap.add_argument("--ftol", type=float, default=None)
     ap.add_argument("--noise", type=float, default=0.1)
     a = ap.parse_args(argv)
     env = dict(os.environ)
-    env.setdefault("NUMBA_NUM_THREADS", "1")
+    for var in ("NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+        env.setdefault(var, "1")       # one thread per rank (MUMPS's BLAS included)
     env.setdefault("OMPI_MCA_mpi_yield_when_idle", "1")
     py = [sys.executable, "-m", "ellipslepc"]
     if a.ranks > 1:
@@ -101,8 +107,16 @@ def main(argv=None):
     os.makedirs(work, exist_ok=True)
     load0 = load()
     if a.part == "relax":
-        raw = os.path.join(work, f"r{a.n}-{a.start}.h5")
-        if a.start == "tiled" and not os.path.exists(raw):
+        raw = os.path.join(work, f"r{a.n}-{a.start}-{a.noise:g}.h5")
+        if a.start == "tile256" and not os.path.exists(raw):
+            from ellipslepc.core.packing import tile_packing
+            from ellipslepc.io import write_packings
+            from ellipslepc.relax import jam
+            seed = jam(256, 2, 1.5, dphis=(1e-3,), seed=1).packings[1e-3]
+            k = max(1, int(round((a.n / 256) ** 0.5)))
+            write_packings(raw, {"/tiled": perturbed(tile_packing(seed, (k, k)), a.noise)},
+                           overwrite=True)
+        elif a.start == "tiled" and not os.path.exists(raw):
             import numpy as np
             sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
             from spectral import seed_packing
@@ -117,11 +131,15 @@ def main(argv=None):
                             "--alpha", "1.5", "--phi", "0.92", "--seed", "1", "--out", raw],
                            env=env, check=True)
         out = os.path.join(work, f"o{a.n}.h5")
+        ftol = [] if a.ftol is None else ["--ftol", repr(a.ftol)]
         rc, so, se, wall, cpu, rss = timed(py + ["relax", raw, "--out", out, "--force",
-                                                 "--minimizer", a.minimizer], env)
+                                                 "--minimizer", a.minimizer] + ftol, env)
         m = re.search(r"V/N = ([0-9.e+-]+), residual ([0-9.e+-]+) \(relative ([0-9.e+-]+)\), "
                       r"(\d+) steps", so)
+        with open(os.path.join(work, f"relax-{a.n}-{a.ranks}.log"), "w") as fh:
+            fh.write(so + se)                   # the progress lines, for where the time went
         record(dict(part="relax", N=a.n, start=a.start, noise=a.noise, minimizer=a.minimizer,
+                    ftol=a.ftol,
                     ranks=a.ranks, returncode=rc, wall_s=wall, cpu_s=cpu,
                     peak_rss_mb=rss, load=[load0, load()],
                     v_per_n=float(m.group(1)) if m else None,

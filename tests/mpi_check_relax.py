@@ -54,6 +54,19 @@ for dim, N in ((2, 200), (3, 120)):
     ok &= err < 1e-10
     same = comm.allgather(x_dist.tobytes())
     ok &= all(s == same[0] for s in same)      # every rank holds the same step
+    # the inertia (negative pivots) of an indefinite M: distributed equals serial equals dense
+    rough = System(pos, mu, sa, box)
+    fire_minimize(rough, maxsteps=50)
+    Mr = assemble(rough, which=("M",))["M"]
+    Ar = Mr + 1e-12 * np.abs(Mr.diagonal()).max() * __import__("scipy.sparse").sparse.identity(
+        Mr.shape[0], format="csr")
+    neg_dense = int(np.sum(np.linalg.eigvalsh(Ar.toarray()) < 0.0))
+    neg_serial = newton._solve(Ar, b)[1]
+    neg_dist = newton._solve(Ar[lo * df:hi * df], b[lo * df:hi * df], comm)[1]
+    ok &= neg_dense > 0 and neg_serial == neg_dense == neg_dist
+    if rank == 0:
+        print(f"dim={dim} N={N}: negative eigenvalues dense {neg_dense}, MUMPS serial "
+              f"{neg_serial}, distributed {neg_dist}")
 
     serial = System(p0, m0, sa, box)
     rs = newton.newton_polish(serial)

@@ -294,18 +294,61 @@ def test_newton_stall_rule_stops_steps_that_change_nothing(monkeypatch):
     given, and run to maxit without it."""
     import ellipslepc.relax.newton as mn
     s, start, _ = _compressed()
-    monkeypatch.setattr(mn, "newton_solve", lambda A, b: 1e-9 * b / abs(A.diagonal()).max())
+    monkeypatch.setattr(mn, "_solve",
+                        lambda A, b, comm=None: (1e-9 * b / abs(A.diagonal()).max(), -1))
     s.set_configuration(*start)
     r = newton_polish(s, maxit=40, stall_above=0.0)
     assert r.status == "stalled" and r.iterations == mn.STALL_WINDOW
     s.set_configuration(*start)
     r = newton_polish(s, maxit=40)
     assert r.status == "maxit" and r.iterations == 40
-    # a real polish is never taken for a stall
-    monkeypatch.undo()
+    # such steps lower V by less than its round-off: floor_stall calls that the floor
     s.set_configuration(*start)
-    r = newton_polish(s, stall_above=0.0)
-    assert r.status != "stalled" and r.residual < 1e-13
+    r = newton_polish(s, maxit=40, floor_stall=True)
+    assert r.status == "floor" and mn.STALL_WINDOW <= r.iterations < 40
+    # a real polish is never taken for a stall, nor stopped above the floor
+    monkeypatch.undo()
+    for kw in (dict(stall_above=0.0), dict(floor_stall=True)):
+        s.set_configuration(*start)
+        r = newton_polish(s, **kw)
+        assert r.status != "stalled" and r.residual < 1e-13
+
+
+def _negative_eigenvalues(s):
+    """Eigenvalues of M + 1e-12 max|diag M| I below zero (dense), and that matrix (CSR)."""
+    import scipy.sparse as sp
+    from ellipslepc.mechanics.assembly import assemble
+    M = assemble(s, which=("M",))["M"]
+    A = M + 1e-12 * abs(M.diagonal()).max() * sp.identity(M.shape[0], format="csr")
+    return int(np.sum(np.linalg.eigvalsh(A.toarray()) < 0.0)), A
+
+
+def test_convexified_newton_leaves_a_saddle_that_plain_newton_converges_onto():
+    """From a random overlapping start M has ~130 negative eigenvalues.  MUMPS's LDL^T counts
+    them exactly (its negative pivots); plain Newton ends near a saddle (negative eigenvalues
+    left, residual far above the floor), convexify (M + tau I until no negative pivot) reaches
+    a minimum at the floor, with no negative eigenvalue left."""
+    import sys, os
+    sys.path.insert(0, os.path.dirname(__file__))
+    from conftest import random_configuration
+    import ellipslepc.relax.newton as mn
+    from ellipslepc.mechanics.potential import System
+    from ellipslepc.relax import floor
+    rng = np.random.default_rng(1)
+    pos, mu, sa, box = random_configuration(rng, 200, 2, alpha=1.4, phi=1.0)
+    s = System(pos, mu, sa, box)
+    fire_minimize(s, maxsteps=50)
+    start = (s.position.copy(), s.orientation.copy())
+    neg, A = _negative_eigenvalues(s)
+    assert A.shape[0] >= mn.NEWTON_MUMPS_MIN_N          # the MUMPS path, with its inertia
+    assert neg > 50
+    assert mn._solve(A, np.ones(A.shape[0]))[1] == neg
+    plain = newton_polish(s, maxit=200)
+    assert _negative_eigenvalues(s)[0] > 0 and plain.residual > 1e-6
+    s.set_configuration(*start)
+    cvx = newton_polish(s, maxit=200, convexify=True)
+    assert cvx.residual <= 1e3 * floor(s), cvx
+    assert _negative_eigenvalues(s)[0] == 0
 
 
 def test_stalled_polish_kicks_fire_in_growing_bursts(monkeypatch):

@@ -68,7 +68,10 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
     floor (FIRE alone slows down badly near onset, along the flat quartic directions; Newton
     converges in a few iterations from 1e-4); where Newton stops above its target, FIRE runs
-    POLISH_KICKS[c] steps (then uncapped) before the next polish; fire: FIRE alone to 1e-9 of
+    POLISH_KICKS[c] steps (then uncapped) before the next polish.  Outside the protocol
+    (vstop < 0) the polish is convexified (M + tau I where M has negative eigenvalues: down
+    from a saddle, not onto it) and stops at the round-off floor once ten steps in a row
+    changed V by less than its round-off (newton_polish convexify, floor_stall); fire: FIRE alone to 1e-9 of
     the contact force; cg / newton: TAO bncg / bnls; md: damped MD to K/N < ktol or to the
     round-off floor of K (relax.fire.md_minimize: status "round-off floor", not converged).
     vstop >= 0 (protocol steps): also stop once V/N <= vstop; a configuration without any
@@ -163,7 +166,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         target = max(ftol, 1e3 * floor(system))
         for cycle in range(len(POLISH_KICKS) + 1):
             nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
-                               vabove=vabove if vstop >= 0 else -1.0, comm=comm)
+                               vabove=vabove if vstop >= 0 else -1.0, comm=comm,
+                               convexify=vstop < 0, floor_stall=vstop < 0)
             res = nr.residual
             if nr.status == "above":
                 return _above(r, system, system.forces(), res, t0)

@@ -61,10 +61,16 @@ def newton_solve(A, b, comm=None):
     the whole x.  NaNs where the factorisation or the solve fails (the caller then falls back to
     steepest descent).
     """
+    return _solve(A, b, comm)[0]
+
+
+def _solve(A, b, comm=None):
+    """(newton_solve's x, the number of negative eigenvalues of A or -1 where unknown): MUMPS's
+    LDL^T counts its negative pivots (INFOG(12), Sylvester's law of inertia); SuperLU does not."""
     n = A.shape[1]
     parallel = _distributed(comm)
     if not parallel and n < NEWTON_MUMPS_MIN_N:
-        return spla.spsolve(A.tocsc(), b)
+        return spla.spsolve(A.tocsc(), b), -1
     PETSc = init()
     A = A.tocsr()
     A.sort_indices()
@@ -82,24 +88,30 @@ def newton_solve(A, b, comm=None):
         pc = ksp.getPC()
         pc.setType("cholesky")                  # MUMPS LDL^T (SYM = 2): indefinite is fine
         pc.setFactorSolverType("mumps")
+        if parallel:
+            # no ScaLAPACK root node: with it INFOG(12) misses the root's negative pivots
+            pc.setFactorSetUpSolverType()
+            pc.getFactorMatrix().setMumpsIcntl(13, 1)
         x, rhs = mat.createVecs()
         rhs.setArray(np.ascontiguousarray(b, dtype=float))
+        neg = -1
         try:
             ksp.solve(rhs, x)
             failed = ksp.getConvergedReason() < 0
+            neg = int(pc.getFactorMatrix().getMumpsInfog(12))
         except PETSc.Error:
             failed = True
         if parallel:
             from mpi4py import MPI
             failed = comm.allreduce(failed, op=MPI.LOR)
         if failed:
-            return np.full(n, np.nan)
+            return np.full(n, np.nan), -1
         local = x.getArray().copy()
         if not parallel:
-            return local
+            return local, neg
         out = np.empty(n)
         comm.Allgatherv(local, [out, comm.allgather(nloc)])
-        return out
+        return out, neg
     finally:
         # destroy every handle: a PC left to the garbage collector kept its MUMPS factor
         # (+46 MB per call at n = 3e4, 4.6 GB peak RSS for a 2D N = 1e4 relax)
@@ -108,14 +120,13 @@ def newton_solve(A, b, comm=None):
                 obj.destroy()
 
 
-def _newton_matrix(system, fr, shift_rel, comm):
-    """(M + mu I, mu = shift_rel max|diag M|) for newton_polish: the whole matrix, or under a
-    distributed `comm` this rank's particle rows (from the contacts of `fr`), and F's same rows."""
+def _newton_matrix(system, fr, comm):
+    """(M, F, max|diag M|, first row) for newton_polish: the whole M and F, or under a
+    distributed `comm` this rank's particle rows of M (from the contacts of `fr`) and of F."""
     F = fr.force.reshape(-1)
     if not _distributed(comm):
         M = assemble(system, which=("M",))["M"]
-        scale = max(float(np.abs(M.diagonal()).max()), 1e-300)
-        return M + shift_rel * scale * sp.identity(M.shape[0], format="csr"), F, scale
+        return M, F, max(float(np.abs(M.diagonal()).max()), 1e-300), 0
     from mpi4py import MPI
     df = system.d_f
     lo, hi = particle_rows(system.N, comm.Get_size(), comm.Get_rank())
@@ -123,8 +134,17 @@ def _newton_matrix(system, fr, shift_rel, comm):
     M = assemble(system, which=("M",), rows=(lo, hi), contacts=(fr.pairs[c], fr.lam[c]))["M"]
     diag = M[:, lo * df:hi * df].diagonal()
     scale = max(comm.allreduce(float(np.abs(diag).max(initial=0.0)), op=MPI.MAX), 1e-300)
-    eye = sp.eye(M.shape[0], M.shape[1], k=lo * df, format="csr")
-    return M + shift_rel * scale * eye, F[lo * df:hi * df], scale
+    return M, F[lo * df:hi * df], scale, lo * df
+
+
+def _shifted(M, row0, mu):
+    """M + mu I for the rows of M that start at global row row0."""
+    return M + mu * sp.eye(M.shape[0], M.shape[1], k=row0, format="csr")
+
+
+#: convexify (newton_polish): the first extra shift, relative to max|diag M|, tried when M
+#: has negative eigenvalues, its growth per refactorisation and its largest value
+CONVEX_SHIFT0, CONVEX_GROWTH, CONVEX_SHIFT_MAX = 1e-9, 10.0, 1e2
 
 
 #: the stall rule of newton_polish (off unless the caller gives stall_above): stop when the
@@ -140,7 +160,8 @@ STALL_FACTOR = 2.0
 
 
 def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, vstop=-1.0,
-                  progress=None, vabove=-1.0, stall_above=-1.0, comm=None):
+                  progress=None, vabove=-1.0, stall_above=-1.0, comm=None, convexify=False,
+                  floor_stall=False):
     """Newton with the exact Hessian M and a backtracking line search, re-anchored each step.
 
     Each iteration solves (M + mu I) du = F at the current configuration (so the 3D exp-map
@@ -160,10 +181,21 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     FIRE would still leave); no step is taken then.
     stall_above >= 0: stop with status "stalled" when the residual is above it and has not
     improved STALL_FACTOR-fold over the last STALL_WINDOW iterations (off by default).
+    floor_stall: stop with status "floor" when the residual has not improved STALL_FACTOR-fold
+    over the last STALL_WINDOW iterations, each of them a step whose predicted energy decrease
+    was below the round-off of V (accepted because ||F|| fell a little): the round-off floor,
+    where a perturbed 2D N = 25,600 tiling spent 36 iterations going from 1.8e-12 to 1.4e-12.
     progress: called as progress("newton", iteration, V/N, residual, (position, orientation))
     after each accepted iteration.
     comm: an mpi4py communicator whose ranks all hold this configuration (collective): from
     NEWTON_MUMPS_MIN_N unknowns on, forces, M and its factorisation are split over its ranks.
+    convexify: where M has negative eigenvalues (the LDL^T's negative pivots; MUMPS only, so
+    from NEWTON_MUMPS_MIN_N unknowns on) solve with M + tau I instead, tau the first of
+    CONVEX_SHIFT0, x CONVEX_GROWTH, ... (relative to max|diag M|) that leaves none, so that the
+    step leads down from a saddle instead of onto it (Nocedal & Wright, Sec. 3.4); the next
+    iteration starts from tau / CONVEX_GROWTH.  Without it Newton can converge to a saddle: a
+    perturbed 2D N = 4096 tiling sat at a residual of 1e-8 with 5 negative eigenvalues for 60
+    iterations (docs/benchmarks.md).
     Returns a NewtonResult: (residual max_i max(|F_i|, |T_i|/B_i), iterations), .status.
     """
     if system.N * system.d_f < NEWTON_MUMPS_MIN_N:
@@ -175,6 +207,8 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     else:
         residual_ = residual
     res, fr = residual_(system)
+    tau = 0.0                     # convexify's extra shift (relative to max|diag M|)
+    noisy = 0                     # accepted steps in a row whose energy change was round-off
     it = 0
     status = "maxit"
     full_step = False             # the last step was a whole Newton step (the quadratic regime)
@@ -188,8 +222,13 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
         if vstop >= 0 and fr.energy / system.N <= vstop:
             status = "vstop"
             break
-        A, b, scale = _newton_matrix(system, fr, shift_rel, comm)
-        du = newton_solve(A, b, comm)
+        M, b, scale, row0 = _newton_matrix(system, fr, comm)
+        du, neg = _solve(_shifted(M, row0, (shift_rel + tau) * scale), b, comm)
+        while convexify and neg > 0 and tau < CONVEX_SHIFT_MAX:
+            tau = max(tau * CONVEX_GROWTH, CONVEX_SHIFT0)
+            du, neg = _solve(_shifted(M, row0, (shift_rel + tau) * scale), b, comm)
+        shifted = tau > 0.0
+        tau = tau / CONVEX_GROWTH if tau > CONVEX_SHIFT0 else 0.0
         newton_dir = bool(np.all(np.isfinite(du))) and float(F @ du) > 0.0
         if not newton_dir:
             du = F / scale
@@ -218,7 +257,8 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
                     ok = g1 < gnorm
                 if ok:
                     res, fr, accepted = r1, f1, True
-                    full_step = newton_dir and direction is du and t == 1.0
+                    full_step = newton_dir and direction is du and t == 1.0 and not shifted
+                    noisy = noisy + 1 if t * slope <= noise else 0
                     break
                 system.set_configuration(pos0, mu0)
                 t *= 0.5
@@ -231,11 +271,14 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
             progress("newton", it, fr.energy / system.N, res,
                      (system.position, system.orientation))
         history.append(res)
-        if (stall_above >= 0 and res > stall_above and len(history) > STALL_WINDOW
-                and min(history[-STALL_WINDOW:]) * STALL_FACTOR
-                > min(history[:-STALL_WINDOW])):
-            status = "stalled"
-            break
+        if (len(history) > STALL_WINDOW
+                and min(history[-STALL_WINDOW:]) * STALL_FACTOR > min(history[:-STALL_WINDOW])):
+            if stall_above >= 0 and res > stall_above:
+                status = "stalled"
+                break
+            if floor_stall and noisy >= STALL_WINDOW:
+                status = "floor"
+                break
     res, fr = residual_(system)
     if status == "maxit" and (res <= ftol or (vstop >= 0 and fr.energy / system.N <= vstop)):
         status = "ftol" if res <= ftol else "vstop"
