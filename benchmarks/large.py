@@ -20,6 +20,12 @@ the command's own; NUMBA_NUM_THREADS, OPENBLAS_NUM_THREADS, OMP_NUM_THREADS = 1 
                                  --noise (default 0.1) B_min and every axis turned by --noise rad
                                  (Gaussian, seed 1) and `ellipslepc relax` of that: both whole
                                  processes, one after the other, and their wall-time ratio
+  fire   --n N [--ranks R] [--steps S]
+                                 FIRE alone for S steps (default 1000) from the tile256 start of
+                                 `relax` (--noise 0.02 there), on R ranks: the wall time per
+                                 step of the shared pair forces (timed inside the ranks, the
+                                 start-up excluded), and whether the configuration after S steps
+                                 is bitwise the one-rank one (a digest)
   newton --packing FILE [--tile K]
                                  one Newton step's linear solve on the M of a relaxed packing
                                  (tiled K x K): MUMPS LDL^T against SuperLU (SuperLU skipped
@@ -69,6 +75,41 @@ def perturbed(pk, noise, seed=1):
     return pk
 
 
+def tile256_start(path, n, noise):
+    """The scale issue's start: jam(256, 2, 1.5, dphis=(1e-3,), seed=1) tiled k x k
+    (k = round(sqrt(n / 256))), then perturbed(noise)."""
+    from ellipslepc.core.packing import tile_packing
+    from ellipslepc.io import write_packings
+    from ellipslepc.relax import jam
+    seed = jam(256, 2, 1.5, dphis=(1e-3,), seed=1).packings[1e-3]
+    k = max(1, int(round((n / 256) ** 0.5)))
+    write_packings(path, {"/tiled": perturbed(tile_packing(seed, (k, k)), noise)},
+                   overwrite=True)
+
+
+def fire_child(path, steps):
+    """Inside the ranks (part fire): FIRE for `steps` steps, timed after the start-up."""
+    import hashlib
+    from ellipslepc.io import read_packings
+    from ellipslepc.mechanics.potential import system_from_packing
+    from ellipslepc.parallel import mpi_comm
+    from ellipslepc.relax import fire_minimize
+    comm = mpi_comm()
+    pk = next(iter(read_packings(path).values()))
+    system = system_from_packing(pk)
+    fire_minimize(system, pk.mass, pk.inertia, maxsteps=2, comm=comm)   # compile, warm up
+    system = system_from_packing(pk)
+    if comm is not None:
+        comm.Barrier()
+    t0 = time.perf_counter()
+    r = fire_minimize(system, pk.mass, pk.inertia, ftol=0.0, maxsteps=steps, comm=comm)
+    dt = time.perf_counter() - t0
+    if comm is None or comm.Get_rank() == 0:
+        h = hashlib.sha1(system.position.tobytes() + system.orientation.tobytes()).hexdigest()
+        print(f"FIRE {r.steps} steps in {dt:.3f} s, digest {h[:16]}")
+    return 0
+
+
 def load():
     return os.getloadavg()[0]
 
@@ -83,7 +124,8 @@ def record(rec):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="./run bench large")
-    ap.add_argument("part", choices=("relax", "pack", "newton", "onset"))
+    ap.add_argument("part", choices=("relax", "pack", "newton", "onset", "fire"))
+    ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--n", type=int, default=10000)
     ap.add_argument("--dphi", type=float, default=1e-4)
@@ -106,17 +148,24 @@ def main(argv=None):
     work = a.workdir or tempfile.mkdtemp(prefix="bench-large-")
     os.makedirs(work, exist_ok=True)
     load0 = load()
-    if a.part == "relax":
+    if a.part == "fire":
+        raw = os.path.join(work, f"r{a.n}-tile256-{a.noise:g}.h5")
+        if not os.path.exists(raw):
+            tile256_start(raw, a.n, a.noise)
+        cmd = py[:-2] + [os.path.abspath(__file__), "_fire", raw, str(a.steps)]
+        rc, so, se, wall, cpu, rss = timed(cmd, env)
+        m = re.search(r"FIRE (\d+) steps in ([0-9.]+) s, digest (\w+)", so)
+        record(dict(part="fire", N=a.n, ranks=a.ranks, steps=int(m.group(1)) if m else None,
+                    fire_s=float(m.group(2)) if m else None,
+                    ms_per_step=1e3 * float(m.group(2)) / int(m.group(1)) if m else None,
+                    digest=m.group(3) if m else None, returncode=rc, wall_s=wall, cpu_s=cpu,
+                    peak_rss_mb=rss, load=[load0, load()]))
+    elif a.part == "relax":
         raw = os.path.join(work, f"r{a.n}-{a.start}-{a.noise:g}.h5")
         if a.start == "tile256" and not os.path.exists(raw):
-            from ellipslepc.core.packing import tile_packing
-            from ellipslepc.io import write_packings
-            from ellipslepc.relax import jam
-            seed = jam(256, 2, 1.5, dphis=(1e-3,), seed=1).packings[1e-3]
-            k = max(1, int(round((a.n / 256) ** 0.5)))
-            write_packings(raw, {"/tiled": perturbed(tile_packing(seed, (k, k)), a.noise)},
-                           overwrite=True)
+            tile256_start(raw, a.n, a.noise)
         elif a.start == "tiled" and not os.path.exists(raw):
+
             import numpy as np
             sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
             from spectral import seed_packing
@@ -224,4 +273,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["_fire"]:
+        sys.exit(fire_child(sys.argv[2], int(sys.argv[3])))
     sys.exit(main())
