@@ -69,9 +69,9 @@ for dim, N in ((2, 200), (3, 120)):
               f"{neg_serial}, distributed {neg_dist}")
 
     serial = System(p0, m0, sa, box)
-    rs = newton.newton_polish(serial)
+    rs = newton.newton_polish(serial, convexify=True)     # one MUMPS analysis kept over the polish
     dist = System(p0, m0, sa, box)
-    rd = newton.newton_polish(dist, comm=comm)
+    rd = newton.newton_polish(dist, comm=comm, convexify=True)
     pos_all = comm.allgather(dist.position.tobytes())
     ok &= all(s == pos_all[0] for s in pos_all)  # replicated configuration stays identical
     # the same minimum up to what the polish leaves free: a uniform translation (M's exact zero

@@ -295,7 +295,8 @@ def test_newton_stall_rule_stops_steps_that_change_nothing(monkeypatch):
     import ellipslepc.relax.newton as mn
     s, start, _ = _compressed()
     monkeypatch.setattr(mn, "_solve",
-                        lambda A, b, comm=None: (1e-9 * b / abs(A.diagonal()).max(), -1))
+                        lambda A, b, comm=None, factor=None: (1e-9 * b / abs(A.diagonal()).max(),
+                                                              -1))
     s.set_configuration(*start)
     r = newton_polish(s, maxit=40, stall_above=0.0)
     assert r.status == "stalled" and r.iterations == mn.STALL_WINDOW
@@ -321,6 +322,34 @@ def _negative_eigenvalues(s):
     M = assemble(s, which=("M",))["M"]
     A = M + 1e-12 * abs(M.diagonal()).max() * sp.identity(M.shape[0], format="csr")
     return int(np.sum(np.linalg.eigvalsh(A.toarray()) < 0.0)), A
+
+
+def test_kept_factorisation_refactorises_to_the_fresh_solutions(monkeypatch):
+    """One _Factorisation over several matrices (newton_polish convexify): the same pattern
+    reuses MUMPS's analysis, a new pattern starts afresh; every solution and inertia equals a
+    fresh factorisation's (and the dense count of negative eigenvalues)."""
+    import scipy.sparse as sp
+    import ellipslepc.relax.newton as mn
+    monkeypatch.setattr(mn, "NEWTON_MUMPS_MIN_N", 0)
+    pk, s = config(2)
+    neg0, A = _negative_eigenvalues(s)
+    b = np.sin(np.arange(A.shape[0]) + 0.5)
+    scale = abs(A.diagonal()).max()
+    pruned = A.tolil()
+    pruned[0, A.shape[0] - 1] = pruned[A.shape[0] - 1, 0] = 1e-3 * scale   # another pattern
+    mats = [A, mn._shifted(A, 0, 1e-3 * scale), mn._shifted(A, 0, 1.0 * scale),
+            pruned.tocsr(), mn._shifted(pruned.tocsr(), 0, 1e-2 * scale)]
+    kept = mn._Factorisation()
+    try:
+        for B in mats:
+            x, neg = mn._solve(B, b, factor=kept)
+            y, neg_fresh = mn._solve(B, b)
+            assert neg == neg_fresh == int(np.sum(np.linalg.eigvalsh(B.toarray()) < 0.0))
+            assert np.abs(x - y).max() <= 1e-10 * np.abs(y).max()
+            assert np.abs(B @ x - b).max() <= 1e-12 * scale * np.abs(x).max()
+    finally:
+        kept.destroy()
+    assert neg0 == mn._solve(A, b)[1]
 
 
 def test_convexified_newton_leaves_a_saddle_that_plain_newton_converges_onto():

@@ -64,60 +64,98 @@ def newton_solve(A, b, comm=None):
     return _solve(A, b, comm)[0]
 
 
-def _solve(A, b, comm=None):
+def _solve(A, b, comm=None, factor=None):
     """(newton_solve's x, the number of negative eigenvalues of A or -1 where unknown): MUMPS's
-    LDL^T counts its negative pivots (INFOG(12), Sylvester's law of inertia); SuperLU does not."""
-    n = A.shape[1]
-    parallel = _distributed(comm)
-    if not parallel and n < NEWTON_MUMPS_MIN_N:
+    LDL^T counts its negative pivots (INFOG(12), Sylvester's law of inertia); SuperLU does not.
+    factor: a _Factorisation to solve with (kept by the caller between calls), else a new one."""
+    if not _distributed(comm) and A.shape[1] < NEWTON_MUMPS_MIN_N:
         return spla.spsolve(A.tocsc(), b), -1
-    PETSc = init()
-    A = A.tocsr()
-    A.sort_indices()
-    nloc = A.shape[0]
-    mat = PETSc.Mat().createAIJ(size=((nloc, n), (nloc, n)),
-                                comm=PETSc.Comm(comm) if parallel else PETSc.COMM_SELF,
-                                csr=(A.indptr.astype(PETSc.IntType),
-                                     A.indices.astype(PETSc.IntType), A.data))
-    mat.assemble()
-    ksp = PETSc.KSP().create(mat.getComm())
-    pc = x = rhs = None
+    if factor is not None:
+        return factor.solve(A, b)
+    factor = _Factorisation(comm)
     try:
-        ksp.setOperators(mat)
-        ksp.setType("preonly")
-        pc = ksp.getPC()
-        pc.setType("cholesky")                  # MUMPS LDL^T (SYM = 2): indefinite is fine
-        pc.setFactorSolverType("mumps")
-        if parallel:
-            # no ScaLAPACK root node: with it INFOG(12) misses the root's negative pivots
-            pc.setFactorSetUpSolverType()
-            pc.getFactorMatrix().setMumpsIcntl(13, 1)
-        x, rhs = mat.createVecs()
-        rhs.setArray(np.ascontiguousarray(b, dtype=float))
-        neg = -1
+        return factor.solve(A, b)
+    finally:
+        factor.destroy()
+
+
+class _Factorisation:
+    """MUMPS LDL^T (SYM = 2: symmetric indefinite is fine) of a matrix given by this rank's
+    contiguous block of rows, kept between calls: a matrix with the same sparsity pattern on
+    every rank reuses MUMPS's analysis (ordering, symbolic factorisation) and is only
+    refactorised (35 % cheaper at n = 76,800, docs/benchmarks.md); another pattern starts
+    afresh.  Call destroy() when done (collective under MPI)."""
+
+    def __init__(self, comm=None):
+        self.comm = comm if _distributed(comm) else None
+        self.mat = self.ksp = self.x = self.rhs = None
+        self.pattern = None
+
+    def _same_pattern(self, A):
+        same = (self.pattern is not None and np.array_equal(A.indptr, self.pattern[0])
+                and np.array_equal(A.indices, self.pattern[1]))
+        if self.comm is not None:
+            from mpi4py import MPI
+            same = self.comm.allreduce(bool(same), op=MPI.LAND)
+        return same
+
+    def solve(self, A, b):
+        PETSc = init()
+        A = A.tocsr()
+        A.sort_indices()
+        n, nloc = A.shape[1], A.shape[0]
+        csr = (A.indptr.astype(PETSc.IntType), A.indices.astype(PETSc.IntType), A.data)
+        neg, failed = -1, False
         try:
-            ksp.solve(rhs, x)
-            failed = ksp.getConvergedReason() < 0
-            neg = int(pc.getFactorMatrix().getMumpsInfog(12))
+            if self._same_pattern(A):
+                self.mat.setValuesCSR(*csr)
+                self.mat.assemble()
+                self.ksp.setOperators(self.mat)     # numeric refactorisation only
+            else:
+                self.destroy()
+                self.pattern = (A.indptr.copy(), A.indices.copy())
+                self.mat = PETSc.Mat().createAIJ(
+                    size=((nloc, n), (nloc, n)), csr=csr,
+                    comm=PETSc.Comm(self.comm) if self.comm is not None else PETSc.COMM_SELF)
+                self.mat.assemble()
+                self.ksp = PETSc.KSP().create(self.mat.getComm())
+                self.ksp.setOperators(self.mat)
+                self.ksp.setType("preonly")
+                pc = self.ksp.getPC()
+                pc.setType("cholesky")
+                pc.setFactorSolverType("mumps")
+                if self.comm is not None:
+                    # no ScaLAPACK root node: with it INFOG(12) misses the root's negative pivots
+                    pc.setFactorSetUpSolverType()
+                    pc.getFactorMatrix().setMumpsIcntl(13, 1)
+                self.x, self.rhs = self.mat.createVecs()
+            self.rhs.setArray(np.ascontiguousarray(b, dtype=float))
+            self.ksp.solve(self.rhs, self.x)
+            failed = self.ksp.getConvergedReason() < 0
+            neg = int(self.ksp.getPC().getFactorMatrix().getMumpsInfog(12))
         except PETSc.Error:
             failed = True
-        if parallel:
+        if self.comm is not None:
             from mpi4py import MPI
-            failed = comm.allreduce(failed, op=MPI.LOR)
+            failed = self.comm.allreduce(failed, op=MPI.LOR)
         if failed:
+            self.destroy()                      # the next call starts afresh
             return np.full(n, np.nan), -1
-        local = x.getArray().copy()
-        if not parallel:
+        local = self.x.getArray().copy()
+        if self.comm is None:
             return local, neg
         out = np.empty(n)
-        comm.Allgatherv(local, [out, comm.allgather(nloc)])
+        self.comm.Allgatherv(local, [out, self.comm.allgather(nloc)])
         return out, neg
-    finally:
+
+    def destroy(self):
         # destroy every handle: a PC left to the garbage collector kept its MUMPS factor
         # (+46 MB per call at n = 3e4, 4.6 GB peak RSS for a 2D N = 1e4 relax)
-        for obj in (pc, x, rhs, ksp, mat):
+        for obj in (self.x, self.rhs, self.ksp, self.mat):
             if obj is not None:
                 obj.destroy()
+        self.mat = self.ksp = self.x = self.rhs = None
+        self.pattern = None
 
 
 def _newton_matrix(system, fr, comm):
@@ -213,72 +251,79 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     status = "maxit"
     full_step = False             # the last step was a whole Newton step (the quadratic regime)
     history = [res]               # residual after each accepted iteration
-    for it in range(1, maxit + 1):
-        F = fr.force.reshape(-1)
-        gnorm = float(np.linalg.norm(F))
-        if res <= ftol or gnorm == 0.0:
-            status = "ftol"
-            break
-        if vstop >= 0 and fr.energy / system.N <= vstop:
-            status = "vstop"
-            break
-        M, b, scale, row0 = _newton_matrix(system, fr, comm)
-        du, neg = _solve(_shifted(M, row0, (shift_rel + tau) * scale), b, comm)
-        while convexify and neg > 0 and tau < CONVEX_SHIFT_MAX:
-            tau = max(tau * CONVEX_GROWTH, CONVEX_SHIFT0)
-            du, neg = _solve(_shifted(M, row0, (shift_rel + tau) * scale), b, comm)
-        shifted = tau > 0.0
-        tau = tau / CONVEX_GROWTH if tau > CONVEX_SHIFT0 else 0.0
-        newton_dir = bool(np.all(np.isfinite(du))) and float(F @ du) > 0.0
-        if not newton_dir:
-            du = F / scale
-        elif (vabove >= 0 and full_step
-              and fr.energy - 2.0 * float(F @ du) >= vabove * system.N):
-            status = "above"
-            break
-        V0 = fr.energy
-        # round-off of V: each overlap 1 - s carries an absolute error ~ eps_mach
-        ov = 1.0 - fr.s[fr.s < 1.0]
-        noise = 1e2 * np.finfo(float).eps * system.eps * (float(ov.sum()) + 1e-300)
-        pos0, mu0 = system.position.copy(), system.orientation.copy()
-        accepted = False
-        # Newton direction, then steepest descent (soft quartic directions at onset); Armijo on
-        # the energy while the predicted decrease is above its round-off, else ||F|| decides
-        for direction in (du, F / scale):
-            slope = float(F @ direction)
-            t = 1.0
-            for _ in range(max_halvings):
-                apply_displacement(system, t * direction)
-                r1, f1 = residual_(system)
-                g1 = float(np.linalg.norm(f1.force))
-                if t * slope > noise:
-                    ok = f1.energy <= V0 - 1e-4 * t * slope
-                else:
-                    ok = g1 < gnorm
-                if ok:
-                    res, fr, accepted = r1, f1, True
-                    full_step = newton_dir and direction is du and t == 1.0 and not shifted
-                    noisy = noisy + 1 if t * slope <= noise else 0
+    # convexify refactorises M + tau I, and M itself changes little from step to step near the
+    # floor: one factorisation kept over the polish reuses MUMPS's analysis where it can
+    factor = _Factorisation(comm) if convexify else None
+    try:
+        for it in range(1, maxit + 1):
+            F = fr.force.reshape(-1)
+            gnorm = float(np.linalg.norm(F))
+            if res <= ftol or gnorm == 0.0:
+                status = "ftol"
+                break
+            if vstop >= 0 and fr.energy / system.N <= vstop:
+                status = "vstop"
+                break
+            M, b, scale, row0 = _newton_matrix(system, fr, comm)
+            du, neg = _solve(_shifted(M, row0, (shift_rel + tau) * scale), b, comm, factor)
+            while convexify and neg > 0 and tau < CONVEX_SHIFT_MAX:
+                tau = max(tau * CONVEX_GROWTH, CONVEX_SHIFT0)
+                du, neg = _solve(_shifted(M, row0, (shift_rel + tau) * scale), b, comm, factor)
+            shifted = tau > 0.0
+            tau = tau / CONVEX_GROWTH if tau > CONVEX_SHIFT0 else 0.0
+            newton_dir = bool(np.all(np.isfinite(du))) and float(F @ du) > 0.0
+            if not newton_dir:
+                du = F / scale
+            elif (vabove >= 0 and full_step
+                  and fr.energy - 2.0 * float(F @ du) >= vabove * system.N):
+                status = "above"
+                break
+            V0 = fr.energy
+            # round-off of V: each overlap 1 - s carries an absolute error ~ eps_mach
+            ov = 1.0 - fr.s[fr.s < 1.0]
+            noise = 1e2 * np.finfo(float).eps * system.eps * (float(ov.sum()) + 1e-300)
+            pos0, mu0 = system.position.copy(), system.orientation.copy()
+            accepted = False
+            # Newton direction, then steepest descent (soft quartic directions at onset); Armijo on
+            # the energy while the predicted decrease is above its round-off, else ||F|| decides
+            for direction in (du, F / scale):
+                slope = float(F @ direction)
+                t = 1.0
+                for _ in range(max_halvings):
+                    apply_displacement(system, t * direction)
+                    r1, f1 = residual_(system)
+                    g1 = float(np.linalg.norm(f1.force))
+                    if t * slope > noise:
+                        ok = f1.energy <= V0 - 1e-4 * t * slope
+                    else:
+                        ok = g1 < gnorm
+                    if ok:
+                        res, fr, accepted = r1, f1, True
+                        full_step = newton_dir and direction is du and t == 1.0 and not shifted
+                        noisy = noisy + 1 if t * slope <= noise else 0
+                        break
+                    system.set_configuration(pos0, mu0)
+                    t *= 0.5
+                if accepted:
                     break
-                system.set_configuration(pos0, mu0)
-                t *= 0.5
-            if accepted:
-                break
-        if not accepted:
-            status = "floor"
-            break
-        if progress is not None:
-            progress("newton", it, fr.energy / system.N, res,
-                     (system.position, system.orientation))
-        history.append(res)
-        if (len(history) > STALL_WINDOW
-                and min(history[-STALL_WINDOW:]) * STALL_FACTOR > min(history[:-STALL_WINDOW])):
-            if stall_above >= 0 and res > stall_above:
-                status = "stalled"
-                break
-            if floor_stall and noisy >= STALL_WINDOW:
+            if not accepted:
                 status = "floor"
                 break
+            if progress is not None:
+                progress("newton", it, fr.energy / system.N, res,
+                         (system.position, system.orientation))
+            history.append(res)
+            if (len(history) > STALL_WINDOW
+                    and min(history[-STALL_WINDOW:]) * STALL_FACTOR > min(history[:-STALL_WINDOW])):
+                if stall_above >= 0 and res > stall_above:
+                    status = "stalled"
+                    break
+                if floor_stall and noisy >= STALL_WINDOW:
+                    status = "floor"
+                    break
+    finally:
+        if factor is not None:
+            factor.destroy()
     res, fr = residual_(system)
     if status == "maxit" and (res <= ftol or (vstop >= 0 and fr.energy / system.N <= vstop)):
         status = "ftol" if res <= ftol else "vstop"
