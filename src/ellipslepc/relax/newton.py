@@ -233,7 +233,9 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     step leads down from a saddle instead of onto it (Nocedal & Wright, Sec. 3.4); the next
     iteration starts from tau / CONVEX_GROWTH.  Without it Newton can converge to a saddle: a
     perturbed 2D N = 4096 tiling sat at a residual of 1e-8 with 5 negative eigenvalues for 60
-    iterations (docs/benchmarks.md).
+    iterations (docs/benchmarks.md).  One MUMPS factorisation is kept over such a polish:
+    where the pattern of M + tau I is unchanged (every shift of an iteration, and the steps
+    whose contacts do not change) MUMPS's analysis is reused.
     Returns a NewtonResult: (residual max_i max(|F_i|, |T_i|/B_i), iterations), .status.
     """
     if system.N * system.d_f < NEWTON_MUMPS_MIN_N:
