@@ -274,7 +274,9 @@ def test_relax_on_two_ranks_equals_serial(tmp_path):
 
 @pytest.mark.mpi
 def test_one_seed_on_two_ranks_makes_a_valid_packing(tmp_path):
-    """A single seed under mpirun -n 2: both ranks work on it; the result obeys the protocol."""
+    """A single seed under mpirun -n 2: both ranks work on it; the result obeys the protocol
+    and is bitwise the one-rank one (FIRE's shared forces are the one-rank forces, and the
+    protocol's Newton steps are replicated)."""
     out = tmp_path / "one.h5"
     p = subprocess.run(["mpirun", "-n", "2", sys.executable, "-m", "ellipslepc", "pack", "--dim",
                         "2", "--n", "16", "--alpha", "1.3", "--dphi", "1e-4", "--seed", "2",
@@ -283,7 +285,14 @@ def test_one_seed_on_two_ranks_makes_a_valid_packing(tmp_path):
     assert p.returncode == 0, p.stdout + p.stderr
     packs = read_packings(str(out))
     assert len(packs) == 2
+    serial = tmp_path / "serial.h5"
+    assert main(["pack", "--dim", "2", "--n", "16", "--alpha", "1.3", "--dphi", "1e-4",
+                 "--seed", "2", "--out", str(serial), "--quiet"]) == 0
+    ref = read_packings(str(serial))
+    assert sorted(ref) == sorted(packs)
     for g, pk in packs.items():
+        assert pk.phi_J == ref[g].phi_J and pk.energy == ref[g].energy, g
+        assert np.array_equal(pk.position, ref[g].position), g
         if pk.dphi == 0:
             assert 1e-16 < pk.energy / pk.N < 2e-16
         else:

@@ -83,8 +83,10 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     stop with status "energy above vabove" as soon as Newton's decrement shows that the minimum
     lies above V/N = vabove (newton_polish): the step is decided as jammed without polishing to
     the floor.
-    comm: an mpi4py communicator; with more than one rank the FIRE pair forces, TAO's
-    evaluations and the Newton polish (forces, rows of M, MUMPS) are split over the ranks.  progress: called
+    comm: an mpi4py communicator; with more than one rank the FIRE pair forces (bitwise the
+    one-rank ones), TAO's evaluations and, outside the protocol (vstop < 0), the Newton polish
+    (forces, rows of M, MUMPS) are split over the ranks.  A protocol step's polish is
+    replicated, so that the protocol takes the one-rank path on any number of ranks.  progress: called
     as progress(stage, step, V/N, residual, config) by FIRE ("fire"), Newton ("newton") and TAO;
     config is (position, orientation) of the live state, or None.
     lbfgs: like auto outside the protocol, with TAO's limited-memory quasi-Newton (lmvm,
@@ -134,8 +136,10 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
             total = r.steps
             if r.status != "maxsteps" or total >= maxsteps:
                 break
+            # the protocol's decisions stay those of one rank: this polish is replicated (and
+            # FIRE's shared forces are bitwise the one-rank ones)
             res, _ = newton_polish(system, ftol=ftol, vstop=vstop, maxit=PROTOCOL_NEWTON_MAXIT,
-                                   progress=progress, comm=comm)
+                                   progress=progress)
             fr = system.forces()
             if fr.energy / N <= vstop:
                 r.status, r.converged, r.energy, r.residual = "energy below vstop", True, \
@@ -166,7 +170,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         target = max(ftol, 1e3 * floor(system))
         for cycle in range(len(POLISH_KICKS) + 1):
             nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
-                               vabove=vabove if vstop >= 0 else -1.0, comm=comm,
+                               vabove=vabove if vstop >= 0 else -1.0,
+                               comm=comm if vstop < 0 else None,
                                convexify=vstop < 0, floor_stall=vstop < 0)
             res = nr.residual
             if nr.status == "above":
