@@ -456,6 +456,22 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
                      system.n_builds - builds0, time.perf_counter() - t0)
 
 
+@njit(cache=True)
+def _take_rows(src, idx, out):
+    """out[k] = src[idx[k]] (the owned rows, contiguous for the gather)."""
+    for k in range(idx.shape[0]):
+        for m in range(src.shape[1]):
+            out[k, m] = src[idx[k], m]
+
+
+@njit(cache=True)
+def _put_rows(src, idx, out):
+    """out[idx[k]] = src[k] (the gathered rows back in particle order)."""
+    for k in range(idx.shape[0]):
+        for m in range(src.shape[1]):
+            out[idx[k], m] = src[k, m]
+
+
 class _Share:
     """One rank's share of the pair forces under MPI (owner computes).
 
@@ -484,12 +500,13 @@ class _Share:
         self.sizes = np.bincount(owner, minlength=size) * system.d_f
         self.comm = comm
         self._buf = np.empty((system.N, system.d_f))
+        self._send = np.empty((len(self.own), system.d_f))
 
     def gather(self, F_local, F):
         """F (N, d_f) on every rank from each rank's rows of its own particles."""
-        send = np.ascontiguousarray(F_local[self.own])
-        self.comm.Allgatherv(send, [self._buf, self.sizes])
-        F[self.order] = self._buf
+        _take_rows(F_local, self.own, self._send)
+        self.comm.Allgatherv(self._send, [self._buf, self.sizes])
+        _put_rows(self._buf, self.order, F)
 
     def store_lam(self, system):
         """system.lam of every pair, each from the rank that counts it (the serial values)."""
