@@ -277,6 +277,10 @@ def test_quick_study_end_to_end_on_two_ranks(tmp_path):
                        cwd=str(tmp_path))
     assert p.returncode == 0, p.stdout + p.stderr[-3000:]
     assert "task 1/" in p.stderr and "V/N=" in p.stderr       # progress on stderr
+    # the ranks take the tasks as they come (claim files): each task ran once, both ranks ran
+    done = re.findall(r"\[rank (\d)\] task (\d+)/\d+ \S+: done in", p.stderr)
+    assert done and len(done) == len({k for _, k in done}), done
+    assert {r for r, _ in done} == {"0", "1"}
     figdir = out.parent / "figures"
     for name in FIGURES:
         for ext in ("png", "pdf"):

@@ -221,7 +221,21 @@ def _merge(out, shards, root_attrs):
 
 #: the files a study keeps in OUT.parts/: one shard per finished task (io.resume.PartsDir
 #: refuses anything else there)
-SHARD_NAMES = (r"task[0-9]{5,}[.]h5",)
+SHARD_NAMES = (r"task[0-9]{5,}[.]h5", r"task[0-9]{5,}[.]claim")
+
+
+def _claim(parts, task, run_id):
+    """Claim `task` for this rank of the run `run_id` (O_EXCL: one rank wins); False when a
+    rank of this run has it.  A claim left by an earlier, interrupted run is taken over (rank
+    0 removes those before the ranks start, see _run_tasks)."""
+    path = os.path.join(parts, f"task{task.index:05d}.claim")
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as fh:
+        fh.write(run_id)
+    return True
 
 
 def parts_dir(out):
@@ -310,13 +324,28 @@ def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quie
     failed = []
     ran = 0
     mine = tasks if slice_ is None else [t for t in tasks if t.index % slice_[1] == slice_[0]]
-    todo = mine[rank::size]
-    for t in todo:
+    # several ranks take the tasks as they come (a claim file each), so that one slow task
+    # (a 2D N = 240 alpha = 4 onset took over an hour where most take a minute) does not hold
+    # up the tasks behind it; one rank takes them all in order
+    shared = size > 1 and not partial
+    run_id = ""
+    if shared:
+        if rank == 0:
+            import uuid
+            run_id = uuid.uuid4().hex
+            for task in mine:               # claims of an interrupted run (this slice's only)
+                claim = os.path.join(parts, f"task{task.index:05d}.claim")
+                if os.path.exists(claim):
+                    os.unlink(claim)
+        run_id = comm.bcast(run_id, root=0)
+    for t in mine:
         shard = shard_path(parts, t)
         if os.path.exists(shard) and _shard_ok(shard):
             continue
         if partial or (max_tasks is not None and ran >= max_tasks):
             break
+        if shared and not _claim(parts, t, run_id):
+            continue
         say(f"task {t.index + 1}/{len(tasks)} {t.name}: {t.variant.label}")
         last = [0.0]
 
