@@ -339,7 +339,7 @@ def test_kept_factorisation_refactorises_to_the_fresh_solutions(monkeypatch):
     pruned[0, A.shape[0] - 1] = pruned[A.shape[0] - 1, 0] = 1e-3 * scale   # another pattern
     mats = [A, mn._shifted(A, 0, 1e-3 * scale), mn._shifted(A, 0, 1.0 * scale),
             pruned.tocsr(), mn._shifted(pruned.tocsr(), 0, 1e-2 * scale)]
-    kept = mn._Factorisation()
+    kept = mn._Factorisation(ordering=mn.CONVEX_ORDERING)
     try:
         for B in mats:
             x, neg = mn._solve(B, b, factor=kept)

@@ -86,8 +86,11 @@ class _Factorisation:
     refactorised (35 % cheaper at n = 76,800, docs/benchmarks.md); another pattern starts
     afresh.  Call destroy() when done (collective under MPI)."""
 
-    def __init__(self, comm=None):
+    def __init__(self, comm=None, ordering=None):
         self.comm = comm if _distributed(comm) else None
+        # MUMPS's ICNTL(7) by default (through the options database: MatMumpsSetIcntl before the
+        # analysis does not reach ICNTL(7) in PETSc 3.18); -newton_mat_mumps_icntl_7 overrides
+        self.ordering = ordering
         self.mat = self.ksp = self.x = self.rhs = None
         self.pattern = None
 
@@ -119,6 +122,11 @@ class _Factorisation:
                     comm=PETSc.Comm(self.comm) if self.comm is not None else PETSc.COMM_SELF)
                 self.mat.assemble()
                 self.ksp = PETSc.KSP().create(self.mat.getComm())
+                if self.ordering is not None:
+                    self.ksp.setOptionsPrefix(OPTIONS_PREFIX)
+                    opts = PETSc.Options()
+                    if not opts.hasName(f"{OPTIONS_PREFIX}mat_mumps_icntl_7"):
+                        opts.setValue(f"{OPTIONS_PREFIX}mat_mumps_icntl_7", int(self.ordering))
                 self.ksp.setOperators(self.mat)
                 self.ksp.setType("preonly")
                 pc = self.ksp.getPC()
@@ -183,6 +191,12 @@ def _shifted(M, row0, mu):
 #: convexify (newton_polish): the first extra shift, relative to max|diag M|, tried when M
 #: has negative eigenvalues, its growth per refactorisation and its largest value
 CONVEX_SHIFT0, CONVEX_GROWTH, CONVEX_SHIFT_MAX = 1e-9, 10.0, 1e2
+#: MUMPS's ordering (ICNTL(7)) of the polish's kept factorisation: AMF, measured the fastest or
+#: as fast as any on relaxed 2D packings (one rank, docs/benchmarks.md): 0.043 s against 0.063
+#: s by default at n = 12,288, 0.131 against 0.161 at 27,648, 0.428 against 0.544 at 76,800
+CONVEX_ORDERING = 2
+#: options prefix of that factorisation: -newton_mat_mumps_icntl_* reach it
+OPTIONS_PREFIX = "newton_"
 
 
 #: the stall rule of newton_polish (off unless the caller gives stall_above): stop when the
@@ -255,7 +269,7 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     history = [res]               # residual after each accepted iteration
     # convexify refactorises M + tau I, and M itself changes little from step to step near the
     # floor: one factorisation kept over the polish reuses MUMPS's analysis where it can
-    factor = _Factorisation(comm) if convexify else None
+    factor = _Factorisation(comm, ordering=CONVEX_ORDERING) if convexify else None
     try:
         for it in range(1, maxit + 1):
             F = fr.force.reshape(-1)
