@@ -83,7 +83,7 @@ class _Factorisation:
     """MUMPS LDL^T (SYM = 2: symmetric indefinite is fine) of a matrix given by this rank's
     contiguous block of rows, kept between calls: a matrix with the same sparsity pattern on
     every rank reuses MUMPS's analysis (ordering, symbolic factorisation) and is only
-    refactorised (35 % cheaper at n = 76,800, docs/benchmarks.md); another pattern starts
+    refactorised (about 35 % cheaper at n = 76,800, docs/benchmarks.md); another pattern starts
     afresh.  Call destroy() when done (collective under MPI)."""
 
     def __init__(self, comm=None, ordering=None):
@@ -191,9 +191,10 @@ def _shifted(M, row0, mu):
 #: convexify (newton_polish): the first extra shift, relative to max|diag M|, tried when M
 #: has negative eigenvalues, its growth per refactorisation and its largest value
 CONVEX_SHIFT0, CONVEX_GROWTH, CONVEX_SHIFT_MAX = 1e-9, 10.0, 1e2
-#: MUMPS's ordering (ICNTL(7)) of the polish's kept factorisation: AMF, measured the fastest or
-#: as fast as any on relaxed 2D packings (one rank, docs/benchmarks.md): 0.043 s against 0.063
-#: s by default at n = 12,288, 0.131 against 0.161 at 27,648, 0.428 against 0.544 at 76,800
+#: MUMPS's ordering (ICNTL(7)) of the polish's kept factorisation: AMF, never slower than the
+#: default (PORD here) on relaxed 2D packings (one rank, docs/benchmarks.md): 0.043 s against
+#: 0.063 s at n = 12,288, 0.131 against 0.161 at 27,648 (where AMD took 0.117), 0.428 against
+#: 0.544 at 76,800 (the fastest there)
 CONVEX_ORDERING = 2
 #: options prefix of that factorisation: -newton_mat_mumps_icntl_* reach it
 OPTIONS_PREFIX = "newton_"
@@ -201,9 +202,9 @@ OPTIONS_PREFIX = "newton_"
 
 #: the stall rule of newton_polish (off unless the caller gives stall_above): stop when the
 #: best residual of the last STALL_WINDOW accepted iterations is not STALL_FACTOR below the best
-#: one before them, while the residual is above stall_above.  A stall is a line search accepting
-#: steps that change nothing (a contact opening or closing within the step: 60 iterations at a
-#: residual of 8e-8 on a perturbed 2D N = 25,600 tiling, docs/benchmarks.md).  relax does not
+#: one before them, while the residual is above stall_above.  It was written for 60 iterations
+#: at a residual of 8e-8 on a perturbed 2D N = 25,600 tiling (docs/benchmarks.md), which turned
+#: out to be Newton converging onto a saddle: convexify is the cure for that.  relax does not
 #: use it: near onset Newton also gains less than a factor 2 in 10 iterations while it still
 #: converges (2D N = 256, alpha = 1.5, seed 3: V/N = 1.4e-14 at a residual of 1.3e-10, just
 #: above 1e3 x the floor scale), and handing that back to FIRE made the run 1.7x slower.

@@ -113,8 +113,9 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                 and not r.residual <= max(1e-15 * semi[:, 1].min(), 10 * floor(system))):
             # in the window but decided at FIRE's tolerance (a positive-energy minimum to 1e-4
             # of the contact force, relax's chunked protocol step): the onset packing is stored,
-            # so polish it to the round-off floor, and decide on the polished V/N
-            r = relax(system, pk.mass, pk.inertia, ftol=1e-15 * semi[:, 1].min(), comm=comm)
+            # so polish it to the round-off floor, and decide on the polished V/N (replicated
+            # on every rank, as the protocol steps: the decision is the one-rank decision)
+            r = relax(system, pk.mass, pk.inertia, ftol=1e-15 * semi[:, 1].min())
             target = 10 * floor(system)
             for _ in range(ONSET_KICKS):
                 if r.residual <= target:
@@ -124,8 +125,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                 # a few hundred FIRE steps move it on, and Newton then reaches the floor
                 fire_minimize(system, pk.mass, pk.inertia, ftol=target, ftol_rel=0.0,
                               maxsteps=ONSET_KICK_STEPS, comm=comm)
-                r.residual = newton_polish(system, ftol=1e-15 * semi[:, 1].min(),
-                                           comm=comm).residual
+                r.residual = newton_polish(system, ftol=1e-15 * semi[:, 1].min()).residual
                 r.energy = system.energy()
             vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
