@@ -26,6 +26,12 @@ the command's own; NUMBA_NUM_THREADS, OPENBLAS_NUM_THREADS, OMP_NUM_THREADS = 1 
                                  step of the shared pair forces (timed inside the ranks, the
                                  start-up excluded), and whether the configuration after S steps
                                  is bitwise the one-rank one (a digest)
+  protocol --dim D --n N [--alpha A] [--seed S]
+                                 jam(N, D, A, dphis=the paper's ladder, seed=S) in one process
+                                 (the 3D ladder 1e-7 .. 1e-4 of studies/paper-3d.toml, the 2D one
+                                 1e-8 .. 1e-2 of paper-2d.toml; A defaults to 1.05), with FIRE and
+                                 Newton counted and timed: where the protocol's time goes, and
+                                 its cost per particle (issue 15 item 4: 3D against 2D)
   newton --packing FILE [--tile K]
                                  one Newton step's linear solve on the M of a relaxed packing
                                  (tiled K x K): MUMPS LDL^T against SuperLU (SuperLU skipped
@@ -110,6 +116,64 @@ def fire_child(path, steps):
     return 0
 
 
+DPHI_LADDER = {2: (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2), 3: (1e-7, 1e-6, 1e-5, 1e-4)}
+
+
+def protocol_child(dim, n, alpha, seed):
+    """Inside the process (part protocol): jam with FIRE and Newton wrapped to count and time."""
+    import ellipslepc.relax.driver as drv
+    import ellipslepc.relax.protocol as prot
+    from ellipslepc.relax import jam
+    tally = {"fire_calls": 0, "fire_steps": 0, "fire_s": 0.0, "rebuilds": 0,
+             "newton_calls": 0, "newton_its": 0, "newton_s": 0.0}
+
+    def wrap_fire(f):
+        def g(*args, **kw):
+            t0 = time.perf_counter()
+            r = f(*args, **kw)
+            tally["fire_s"] += time.perf_counter() - t0
+            tally["fire_calls"] += 1
+            tally["fire_steps"] += r.steps
+            tally["rebuilds"] += r.rebuilds
+            return r
+        return g
+
+    def wrap_newton(f):
+        def g(*args, **kw):
+            t0 = time.perf_counter()
+            r = f(*args, **kw)
+            tally["newton_s"] += time.perf_counter() - t0
+            tally["newton_calls"] += 1
+            tally["newton_its"] += int(getattr(r, "iterations", 0))
+            return r
+        return g
+
+    for mod in (drv, prot):
+        mod.fire_minimize = wrap_fire(mod.fire_minimize)
+        mod.newton_polish = wrap_newton(mod.newton_polish)
+    find_onset = prot.find_onset
+
+    def timed_onset(*args, **kw):
+        t0 = time.perf_counter()
+        out = find_onset(*args, **kw)
+        tally["onset_s"] = time.perf_counter() - t0
+        tally["onset_fire_steps"] = tally["fire_steps"]
+        return out
+    prot.find_onset = timed_onset
+    jam(32, dim, alpha, dphis=(1e-6,), seed=seed)         # compile outside the timing
+    for k in tally:
+        tally[k] = 0 if isinstance(tally[k], int) else 0.0
+    t0 = time.perf_counter()
+    res = jam(n, dim, alpha, dphis=DPHI_LADDER[dim], seed=seed)
+    wall = time.perf_counter() - t0
+    onset = res.onset
+    tally.update(wall_s=wall, protocol_steps=res.steps, phi_J=onset.phi_J,
+                 z=float(onset.extra_attrs.get("z", float("nan"))),
+                 us_per_particle_step=1e6 * tally["fire_s"] / max(tally["fire_steps"], 1) / n)
+    print("PROTOCOL " + json.dumps(tally))
+    return 0
+
+
 def load():
     return os.getloadavg()[0]
 
@@ -124,7 +188,9 @@ def record(rec):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="./run bench large")
-    ap.add_argument("part", choices=("relax", "pack", "newton", "onset", "fire"))
+    ap.add_argument("part", choices=("relax", "pack", "newton", "onset", "fire", "protocol"))
+    ap.add_argument("--dim", type=int, default=2)
+    ap.add_argument("--alpha", type=float, default=1.05)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--n", type=int, default=10000)
@@ -160,6 +226,18 @@ def main(argv=None):
                     ms_per_step=1e3 * float(m.group(2)) / int(m.group(1)) if m else None,
                     digest=m.group(3) if m else None, returncode=rc, wall_s=wall, cpu_s=cpu,
                     peak_rss_mb=rss, load=[load0, load()]))
+    elif a.part == "protocol":
+        cmd = [sys.executable, os.path.abspath(__file__), "_protocol", str(a.dim), str(a.n),
+               repr(a.alpha), str(a.seed)]
+        rc, so, se, wall, cpu, rss = timed(cmd, env)
+        m = re.search(r"PROTOCOL (\{.*\})", so)
+        rec = dict(part="protocol", dim=a.dim, N=a.n, alpha=a.alpha, seed=a.seed,
+                   dphis=list(DPHI_LADDER[a.dim]), returncode=rc, process_wall_s=wall,
+                   cpu_s=cpu, peak_rss_mb=rss)
+        if m:
+            rec.update(json.loads(m.group(1)))
+        rec["load"] = [load0, load()]
+        record(rec)
     elif a.part == "relax":
         raw = os.path.join(work, f"r{a.n}-{a.start}-{a.noise:g}.h5")
         if a.start == "tile256" and not os.path.exists(raw):
@@ -275,4 +353,7 @@ def main(argv=None):
 if __name__ == "__main__":
     if sys.argv[1:2] == ["_fire"]:
         sys.exit(fire_child(sys.argv[2], int(sys.argv[3])))
+    if sys.argv[1:2] == ["_protocol"]:
+        sys.exit(protocol_child(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]),
+                                int(sys.argv[5])))
     sys.exit(main())
