@@ -265,6 +265,45 @@ def test_resume_after_stop_does_not_redo_tasks(tmp_path, capsys):
         assert "eigenvalues" in r.data and "dos" in r.data
 
 
+def test_pooled_studies_fit_their_packings_together(tmp_path, capsys):
+    """figures A B pools a study and its extension with later seeds: the report counts and
+    lists the packings of both; a file given twice, shared packings or another analysis are
+    refused with one line (exit 2) before anything is written."""
+    import h5py
+    a_toml = _cfg(tmp_path, TINY, "a.toml")
+    b_toml = _cfg(tmp_path, TINY.replace("samples = 1", "samples = 1\nseed0 = 2"), "b.toml")
+    a, b = str(tmp_path / "a.h5"), str(tmp_path / "b.h5")
+    for cfg, out in ((a_toml, a), (b_toml, b)):
+        assert main(["study", cfg, "--out", out, "--no-figures", "--quiet"]) == 0
+    ra, rb = study.read_study(a), study.read_study(b)
+    pooled = study.read_studies([a, b])
+    assert len(pooled.records) == len(ra.records) + len(rb.records) == 8
+    assert {r.attrs["seed"] for r in pooled.records} == {1, 2}
+    assert int(pooled.root["n_done"]) == 4 and int(pooled.root["partial"]) == 0
+    figdir = tmp_path / "figs"
+    rep = tmp_path / "pooled.md"
+    assert main(["figures", a, b, "--out", str(figdir), "--report", str(rep), "--only",
+                 "fig05", "--quiet"]) == 0
+    text = rep.read_text()
+    assert "Results files (pooled): `a.h5`, `b.h5`; 8 packings from 4 of 4 tasks" in text
+    assert "seeds 1-1" in text and "seeds 2-2" in text
+    capsys.readouterr()
+    # refused: the same file twice, packings in both files, another [spectra]
+    shutil.copy(a, tmp_path / "a2.h5")
+    c = str(tmp_path / "c.h5")
+    shutil.copy(b, c)
+    with h5py.File(c, "r+") as f:
+        f.attrs["config"] = str(f.attrs["config"]) + "\n[spectra]\nbins = 7\n"
+    for args, msg in (([a, a], "given twice"), ([a, str(tmp_path / "a2.h5")], "in both"),
+                      ([a, c], "[spectra] differs")):
+        before = sorted(os.listdir(tmp_path))
+        assert main(["figures", *args, "--out", str(tmp_path / "f2"), "--report",
+                     str(tmp_path / "r2.md"), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and len(err.strip().splitlines()) == 1, err
+        assert sorted(os.listdir(tmp_path)) == before
+
+
 @pytest.mark.skipif(MPIRUN is None, reason="mpirun not installed")
 def test_quick_study_end_to_end_on_two_ranks(tmp_path):
     """studies/quick.toml on 2 ranks: every figure (PNG + PDF), a report whose numbers come

@@ -9,7 +9,7 @@ from .. import memory
 from ..io.results import declared_file_bytes
 from ..studies.config import FitsConfig, StudyError
 from ..studies.figures import FIGURES
-from ..studies.runner import read_study
+from ..studies.runner import read_studies
 from ..studies.scene import figure_files, write_figures_report
 from .args import UsageError, check_output_dir, check_outputs, file_kind, output_lock
 
@@ -17,7 +17,10 @@ HELP = "draw Figs. 5-20 (PNG, PDF), fit the scaling laws and write the report of
 
 
 def add_arguments(p):
-    p.add_argument("results", help="study results file (ellipslepc study)")
+    p.add_argument("results", nargs="+",
+                   help="study results file (ellipslepc study); several: their packings are "
+                        "pooled (a study and its extension with more seeds), the first one's "
+                        "configuration gives the fits and figures")
     p.add_argument("--out", default=None,
                    help="figure directory (default: figures/ next to the results)")
     p.add_argument("--report", default=None,
@@ -42,10 +45,14 @@ def side_outputs(figdir, report, only=None, option="--out"):
 
 
 def run(a, petsc_args):
-    kind = file_kind(a.results)
-    if kind is not None and kind != "a symbolic link":
-        raise UsageError(f"ellipslepc figures: {a.results} is {kind}, not a results file")
-    figdir = a.out or os.path.join(os.path.dirname(os.path.abspath(a.results)), "figures")
+    for path in a.results:
+        kind = file_kind(path)
+        if kind is not None and kind != "a symbolic link":
+            raise UsageError(f"ellipslepc figures: {path} is {kind}, not a results file")
+    if len(set(map(os.path.realpath, a.results))) < len(a.results):
+        raise UsageError("ellipslepc figures: a results file is given twice")
+    first = a.results[0]
+    figdir = a.out or os.path.join(os.path.dirname(os.path.abspath(first)), "figures")
     parent = os.path.dirname(os.path.abspath(figdir))
     rep = a.report or os.path.join(parent, "report.md")
     only = None
@@ -59,7 +66,7 @@ def run(a, petsc_args):
     def check():
         try:
             check_output_dir(figdir, "--out")
-            check_outputs(side_outputs(figdir, rep, only), a.force, inputs=[a.results])
+            check_outputs(side_outputs(figdir, rep, only), a.force, inputs=list(a.results))
         except UsageError as e:
             raise UsageError(f"ellipslepc figures: {e}") from None
 
@@ -69,15 +76,18 @@ def run(a, petsc_args):
 
 
 def _draw(a, figdir, rep, only):
-    if os.path.isfile(a.results):
-        memory.check(f"figures of {a.results}", memory.estimate_figures(a.results))
-        memory.check_declared(f"figures of {a.results}", 2.0 * declared_file_bytes(a.results))
+    files = [p for p in a.results if os.path.isfile(p)]
+    what = f"figures of {', '.join(a.results)}"
+    if files:
+        memory.check(what, sum(memory.estimate_figures(p) for p in files))
+        memory.check_declared(what, 2.0 * sum(declared_file_bytes(p) for p in files))
     try:
-        res = read_study(a.results)
+        res = read_studies(a.results)
     except StudyError as e:
         raise UsageError(f"ellipslepc figures: {e}") from None
     if not res.records:
-        raise UsageError(f"ellipslepc figures: {a.results}: no packings in the results file")
+        raise UsageError(f"ellipslepc figures: {', '.join(a.results)}: no packings in the "
+                         "results file")
     if a.fit_alpha_max is not None or a.fit_alpha_min is not None:
         try:
             f = res.config.fits

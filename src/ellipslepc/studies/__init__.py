@@ -5,8 +5,8 @@ the Markdown report (:mod:`.report`), the extended-XYZ export of packings and mo
 """
 from .config import (FitsConfig, QuarticConfig, Series, SpectraConfig, StudyConfig, StudyError,
                      Task, Variant, config_digest, expand_tasks, load_config, parse_config)
-from .runner import Results, read_study, run_study, run_task
+from .runner import Results, pool_studies, read_studies, read_study, run_study, run_task
 
 __all__ = ["FitsConfig", "QuarticConfig", "Series", "SpectraConfig", "StudyConfig", "StudyError",
            "Task", "Variant", "config_digest", "expand_tasks", "load_config", "parse_config",
-           "Results", "read_study", "run_study", "run_task"]
+           "Results", "pool_studies", "read_studies", "read_study", "run_study", "run_task"]

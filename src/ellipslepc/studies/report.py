@@ -91,7 +91,10 @@ def rattler_section(res):
 
 
 def missing_packings(res):
-    """'task: dphi ...' for every packing of the study's configuration absent from the file."""
+    """'task: dphi ...' for every packing of the study's configuration absent from the file
+    (of each pooled study's configuration from its own file)."""
+    if res.sources:
+        return [m for r in res.sources for m in missing_packings(r)]
     try:
         tasks = expand_tasks(res.config)
     except Exception:
@@ -159,13 +162,16 @@ def write_report(res, drawn, path, figdir):
     name = root.get("name", "study")
     partial = bool(int(root.get("partial", 0)))
     L.append(f"# Study `{name}`: results\n")
-    L.append(f"Results file: `{os.path.basename(res.path)}`; {len(res.records)} packings from "
+    files = [os.path.basename(r.path) for r in res.sources] or [os.path.basename(res.path)]
+    L.append(("Results file: " if len(files) == 1 else "Results files (pooled): ")
+             + ", ".join(f"`{x}`" for x in files) + f"; {len(res.records)} packings from "
              f"{root.get('n_done')} of {root.get('n_tasks')} tasks"
              + (" (**partial**: the study was still running; later tasks are missing)"
                 if partial else "") + ". ")
     wall = root.get("wall_time")
     if wall is not None:
-        L.append(f"Wall time of the last run/merge: {float(wall):.0f} s. ")
+        L.append(f"Wall time of the last run/merge: {float(wall):.0f} s"
+                 + (" (summed over the pooled files). " if res.sources else ". "))
     missing = missing_packings(res)
     if missing:
         L.append(f"Packings the configuration asks for but the file lacks (minimisation did not "
@@ -175,11 +181,11 @@ def write_report(res, drawn, path, figdir):
              "every number below is computed from this results file. Units: omega in "
              "sqrt(eps/(m b_s^2)), delta in b_s sqrt(m).\n")
     try:
-        cfg = res.config
-        L.append("Configuration: " + ", ".join(
+        cfgs = [r.config for r in res.sources] or [res.config]
+        L.append("Configuration: " + "; then ".join(", ".join(
             f"{s.name}: dims {s.dims}, N {s.N}, alpha {s.alpha}, dphi {s.dphi}, "
-            f"{s.samples} sample(s), {len(s.variants)} variant(s)" for s in cfg.series)
-            + ".\n")
+            f"{s.samples} sample(s) (seeds {s.seed0}-{s.seed0 + s.samples - 1}), "
+            f"{len(s.variants)} variant(s)" for s in cfg.series) for cfg in cfgs) + ".\n")
     except Exception:
         pass
     # ---------------------------------------------------------------- counting summary

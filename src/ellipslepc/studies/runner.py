@@ -422,6 +422,8 @@ class Results:
     root: Dict[str, object]
     records: List[Record]
     fit_range: Optional[tuple] = None     # (alpha_min, alpha_max) overriding the config
+    #: pooled results (pool_studies): the Results of every file, the first one's config rules
+    sources: List["Results"] = field(default_factory=list)
 
     @property
     def config(self) -> StudyConfig:
@@ -474,3 +476,44 @@ def read_study(path) -> Results:
             data = {k: grp[k][()] for k in grp.keys()}
             recs.append(Record(g, at, data))
     return Results(path, root, recs)
+
+
+#: what has to agree for packings of several results files to be pooled: the analysis
+POOLED_ALIKE = ("spectra", "quartic")
+
+
+def pool_studies(results: List[Results]) -> Results:
+    """One Results of the packings of several studies, e.g. a study and an extension of it with
+    more seeds (a series with a later seed0): figures and report then fit them together.  The
+    first file's configuration gives the fits, figures and name; every file must have analysed
+    its packings alike (POOLED_ALIKE sections equal) and no packing may come twice (the same
+    group name: the same series, N, alpha, variant and seed).  StudyError otherwise."""
+    if len(results) == 1:
+        return results[0]
+    first = results[0]
+    cfg0 = first.config.as_dict()
+    seen = {}
+    for res in results:
+        cfg = res.config.as_dict()
+        for key in POOLED_ALIKE:
+            if cfg[key] != cfg0[key]:
+                raise StudyError(f"{res.path}: its [{key}] differs from {first.path}'s: "
+                                 "only packings analysed alike can be pooled")
+        for r in res.records:
+            if r.group in seen:
+                raise StudyError(f"{r.group} is in both {seen[r.group]} and {res.path}: "
+                                 "pooled studies must not share packings (give the extension "
+                                 "a later seed0)")
+            seen[r.group] = res.path
+    root = dict(first.root)
+    root["n_done"] = sum(int(r.root.get("n_done", 0)) for r in results)
+    root["n_tasks"] = sum(int(r.root.get("n_tasks", 0)) for r in results)
+    root["partial"] = int(any(int(r.root.get("partial", 0)) for r in results))
+    root["wall_time"] = sum(float(r.root.get("wall_time", 0.0)) for r in results)
+    return Results(first.path, root, [rec for r in results for rec in r.records],
+                   first.fit_range, list(results))
+
+
+def read_studies(paths) -> Results:
+    """read_study of every path, pooled (pool_studies) when there are several."""
+    return pool_studies([read_study(p) for p in paths])
