@@ -89,7 +89,8 @@ def test_missing_config_and_bad_results(tmp_path, capsys):
 
 
 def test_shipped_studies_parse():
-    for name in ("quick", "paper-2d", "paper-3d", "paper-2d-n64", "paper-3d-n64"):
+    for name in ("quick", "paper-2d", "paper-3d", "paper-2d-n64", "paper-3d-n64",
+                 "paper-2d-more-seeds"):
         cfg, _ = study_config.load_config(os.path.join(ROOT, "studies", f"{name}.toml"))
         tasks = study_config.expand_tasks(cfg)
         assert len(tasks) == len({t.name for t in tasks})
@@ -384,6 +385,22 @@ def test_quaternion_maps_x_onto_axis():
 
 
 # ------------------------------------------------------------------------------- issue 14
+
+def test_paper_2d_extension_pools_with_paper_2d():
+    """paper-2d-more-seeds.toml adds seeds 11-20 where alpha - 1 <= 5e-3: the same analysis as
+    paper-2d.toml (so figures can pool them) and no task of paper-2d's."""
+    ext, _ = study_config.load_config(os.path.join(ROOT, "studies", "paper-2d-more-seeds.toml"))
+    base, _ = study_config.load_config(os.path.join(ROOT, "studies", "paper-2d.toml"))
+    for key in study.POOLED_ALIKE:
+        assert ext.as_dict()[key] == base.as_dict()[key]
+    main_ = base.series[0]
+    small = [a for a in main_.alpha if a - 1 <= 5e-3 + 1e-12]
+    assert sorted(ext.series[0].alpha) == sorted(small)
+    seeds = {t.seed for t in study_config.expand_tasks(ext)}
+    assert seeds == set(range(main_.seed0 + main_.samples, main_.seed0 + main_.samples + 10))
+    names = {t.name for t in study_config.expand_tasks(base)}
+    assert not names & {t.name for t in study_config.expand_tasks(ext)}
+
 
 def test_quartic_modes_band_and_fit_ranges_in_the_schema():
     cfg = study_config.parse_config(TINY + "[quartic]\nmodes = 'band'\n")
