@@ -466,3 +466,76 @@ def test_onset_packing_reaches_the_floor_where_newton_stops_short():
     on = res.onset
     assert 1e-16 < on.energy / on.N < 2e-16
     assert on.extra_attrs["residual_abs"] <= 10 * floor(system_from_packing(on))
+
+
+@pytest.mark.parametrize("dim, N, alpha", [(2, 32, 1.5), (3, 32, 1.2)])
+def test_pressure_estimate_of_phi_J(dim, N, alpha):
+    """estimate_phi_J (V ~ (phi - phi_J)^2, dV/dphi = P Vol / phi) from one jammed minimum at
+    dphi = 1e-5 above onset finds that onset to a few percent of dphi: the harmonic law and the
+    virial relation hold on real packings."""
+    from ellipslepc.relax import jam
+    from ellipslepc.relax.protocol import estimate_phi_J
+    res = jam(N, dim, alpha, dphis=(1e-6, 1e-5), seed=2)
+    for dphi in (1e-6, 1e-5):
+        pk = res.packings[dphi]
+        fr = system_from_packing(pk).forces()
+        est = estimate_phi_J(pk.phi, fr.energy / N, N, fr.pressure, float(np.prod(pk.box)))
+        assert abs(est - res.onset.phi_J) < 0.05 * dphi, (dphi, est - res.onset.phi_J)
+
+
+def test_pressure_protocol_reaches_the_window_inside_its_bracket(tmp_path):
+    """protocol = "pressure": the paper's compression up to the first jammed step, then every
+    step strictly inside (highest unjammed, lowest jammed phi so far); the onset keeps the
+    guarantees (window, force balance at the floor), the packings say which protocol made them,
+    and `pack --protocol pressure` writes them."""
+    from ellipslepc.relax import jam
+    vtol = 1e-16
+    for seed in (1, 3):
+        res = jam(32, 2, 1.5, dphis=(1e-4,), seed=seed, protocol="pressure")
+        h = res.history
+        first = next(k for k, x in enumerate(h) if x[1] > 2 * vtol)
+        assert all(x[2] == 1 and x[3] == 1e-3 for x in h[:first + 1])
+        lo = max(x[0] for x in h[:first] if x[1] < vtol)
+        hi = h[first][0]
+        for phi, vn, _, _ in h[first + 1:]:
+            assert lo < phi < hi
+            if vn > 2 * vtol:
+                hi = phi
+            elif vn < vtol:
+                lo = phi
+        assert vtol < res.onset.energy / 32 < 2 * vtol
+        assert res.onset.extra_attrs["residual_abs"] < 1e-13
+        assert res.onset.extra_attrs["protocol"] == "pressure-guided"
+        assert res.packings[1e-4].phi - res.onset.phi_J == pytest.approx(1e-4, rel=1e-9)
+    out = tmp_path / "p.h5"
+    assert main(["pack", "--n", "16", "--alpha", "1.3", "--dphi", "1e-4", "--protocol",
+                 "pressure", "--out", str(out), "--quiet"]) == 0
+    pks = read_packings(str(out))
+    assert {p.extra_attrs["protocol"] for p in pks.values()} == {"pressure-guided"}
+    assert main(["pack", "--n", "16", "--protocol", "bisect", "--out",
+                 str(tmp_path / "q.h5"), "--quiet"]) == 2
+    assert not os.path.exists(tmp_path / "q.h5")
+
+
+def test_pressure_protocol_resumes_bitwise_from_its_checkpoint(tmp_path):
+    """The pressure protocol's bracket is part of the onset checkpoint: a run stopped after its
+    first jammed step carries on to the same onset, bit for bit."""
+    from ellipslepc.relax import jam
+    kw = dict(N=16, dim=2, alpha=1.3, dphis=(1e-4,), seed=3, protocol="pressure")
+    ref = jam(**kw)
+    first = next(k for k, x in enumerate(ref.history) if x[1] > 2e-16)
+    assert ref.steps > first + 1, "onset found at the first jammed step: nothing to resume"
+
+    class Stop(Exception):
+        pass
+
+    def cb(k, *a):
+        if k == first + 1:
+            raise Stop
+    ck = str(tmp_path / "ck")
+    with pytest.raises(Stop):
+        jam(**kw, progress=cb, checkpoint=ck, checkpoint_every=0.0)
+    res = jam(**kw, checkpoint=ck, checkpoint_every=0.0)
+    assert np.array_equal(np.array(res.history, float), np.array(ref.history, float))
+    assert np.array_equal(res.onset.position, ref.onset.position)
+    assert res.onset.phi_J == ref.onset.phi_J

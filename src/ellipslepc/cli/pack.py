@@ -11,6 +11,7 @@ from ..errors import SolveError, UsageError
 from ..io import atomic
 from ..parallel import mpi_comm
 from ..relax.driver import PROTOCOL_MINIMIZERS
+from ..relax.protocol import PROTOCOLS
 from ..relax.sweep import parse_seeds, parts_dir, run_sweep
 from .args import check_output, count_ranges, finite, output_lock, positive_int
 
@@ -37,6 +38,11 @@ def add_arguments(p):
     p.add_argument("--ktol", type=finite("--ktol"), default=1e-20,
                    help="kinetic-energy tolerance K/N of --minimizer md")
     p.add_argument("--vtol", type=finite("--vtol"), default=1e-16)
+    p.add_argument("--protocol", choices=PROTOCOLS, default="paper",
+                   help="onset protocol: paper (default: compress/decompress, the step halved "
+                        "at each reversal, Sec. II B) or pressure (after the first jammed step, "
+                        "each step placed from the last jammed minimum's pressure; its own "
+                        "ensemble, docs/packing.md)")
     p.add_argument("--ratio", type=finite("--ratio"), default=None,
                    help="size ratio of the bidisperse mix (default 1.4 in 2D, 1 in 3D)")
     p.add_argument("--large-fraction", type=finite("--large-fraction"), default=1 / 3,
@@ -85,6 +91,8 @@ def cmd_pack(a):
     params = dict(dim=a.dim, n=a.n, alpha=a.alpha, dphi=sorted(set(a.dphi)), seeds=seeds,
                   contact=a.contact, minimizer=a.minimizer, vtol=a.vtol, ratio=ratio,
                   large_fraction=a.large_fraction, ktol=a.ktol)
+    if a.protocol != "paper":      # (so that a run started before --protocol still resumes)
+        params["protocol"] = a.protocol
     pdir = parts_dir(a.out)
 
     def check():
@@ -115,7 +123,8 @@ def _sweep(a, comm, rank, seeds, ratio, params, pdir, resuming):
     try:
         n = run_sweep(a.out, seeds, a.n, a.dim, a.alpha, sorted(set(a.dphi)), comm=comm,
                       quiet=a.quiet, model=a.contact, vtol=a.vtol, ratio=ratio,
-                      large_fraction=a.large_fraction, minimizer=a.minimizer, ktol=a.ktol)
+                      large_fraction=a.large_fraction, minimizer=a.minimizer, ktol=a.ktol,
+                      protocol=a.protocol)
     except SolveError as e:
         if rank == 0:
             print(f"ellipslepc pack: {e}", file=sys.stderr)

@@ -20,7 +20,7 @@ from typing import Callable, Dict, List, Optional
 import numpy as np
 
 from ..core.packing import Packing, packing_fraction, random_packing
-from ..errors import SolveError
+from ..errors import InputError, SolveError
 from ..io.packings import read_packings, write_packings
 from ..io.resume import load_state, save_state
 from ..mechanics.potential import System
@@ -52,10 +52,67 @@ def _system(pos, mu, semi, box, model):
     return System(pos, mu, semi, box, model=model, skin=SKIN * float(np.min(semi[:, 1])))
 
 
+#: the onset protocols (find_onset, jam): "paper" is the paper's compress/decompress with a halved
+#: step at each reversal (Sec. II B); "pressure" places each step after the first jammed one
+#: from the pressure of the last jammed minimum (PROTOCOLS_ATTR: the packings' "protocol")
+PROTOCOLS = ("paper", "pressure")
+PROTOCOLS_ATTR = {"paper": "compress-decompress", "pressure": "pressure-guided"}
+#: the pressure protocol aims at this V/N (in units of V_tol): the middle of the window (1, 2)
+GUIDED_TARGET = 1.5
+#: ... but lowers V/N by at most this factor per step: a jammed step well above the window is
+#: decided at once by Newton's decrement (relax vabove), while one jump from V/N = 1.2e-7 to the
+#: window took 86,918 FIRE steps on 2D N = 256 (alpha = 1.5, seed 1; the paper's 26 halvings
+#: from there took 64,000 in all)
+GUIDED_MAX_DROP = 1e4
+
+
+def estimate_phi_J(phi, vn, n, pressure, volume):
+    """phi_J estimated from one jammed minimum at phi with V/N = vn (n particles) and virial
+    pressure P (System.forces().pressure).  For harmonic contacts V = A N (phi - phi_J)^2 near
+    jamming, and at a minimum dV/dphi = P Vol / phi: scaling every semi-axis by 1 + e moves each
+    contact's s to s / (1 + e), so dV/de = sum eps (1 - s) s = d P Vol, while dphi/de = d phi.
+    So phi - phi_J = 2 V / (dV/dphi) = 2 V phi / (P Vol).  NaN without contacts."""
+    if not (pressure > 0 and vn > 0 and volume > 0):
+        return float("nan")
+    return phi - 2.0 * vn * n * phi / (pressure * volume)
+
+
+def guided_phi(phi, vn, n, pressure, volume, vtol):
+    """The pressure protocol's next phi from one jammed minimum (estimate_phi_J): where
+    V/N = max(GUIDED_TARGET vtol, vn / GUIDED_MAX_DROP) on V ~ (phi - phi_J)^2, i.e.
+    phi_J + (phi - phi_J) sqrt(target / vn)."""
+    phi_J = estimate_phi_J(phi, vn, n, pressure, volume)
+    target = max(GUIDED_TARGET * vtol, vn / GUIDED_MAX_DROP)
+    return phi_J + (phi - phi_J) * np.sqrt(target / vn)
+
+
+def _next_guided(lo, hi, phi_t, vn_hi, vtol, unjammed_in_a_row):
+    """The pressure protocol's next phi inside the bracket (lo unjammed, hi jammed): the pressure
+    estimate phi_t of the last jammed minimum where it lies inside; after an unjammed step the
+    false position on sqrt(V/N), which is 0 at lo and sqrt(vn_hi) at hi; bisection after two
+    unjammed steps in a row (false position can creep along one side)."""
+    width = hi - lo
+    if unjammed_in_a_row == 0 and lo < phi_t < hi:
+        return phi_t
+    if unjammed_in_a_row >= 2 or not vn_hi > 0:
+        return lo + 0.5 * width
+    x = lo + width * np.sqrt(GUIDED_TARGET * vtol / vn_hi)
+    return min(max(x, lo + 1e-3 * width), hi - 1e-3 * width)
+
+
 def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                progress: Optional[Callable] = None, minimizer="auto", comm=None,
-               checkpoint=None, checkpoint_every=60.0, stop="floor", early=True):
+               checkpoint=None, checkpoint_every=60.0, stop="floor", early=True,
+               protocol="paper"):
     """Compress/decompress pk (at its phi) until vtol < V/N < 2 vtol; returns (system, phi, log).
+
+    protocol: "paper" (default): steps of step0, reversed and halved whenever V/N crosses 2 vtol
+    upwards or vtol downwards (paper Sec. II B).  "pressure": the same compression by step0 up to
+    the first jammed step; from then on each step goes where guided_phi puts V/N = 1.5 vtol,
+    from the V/N and pressure of the last jammed minimum, kept inside the bracket of the highest
+    unjammed and the lowest jammed phi so far (false position on sqrt(V/N) after an unjammed
+    step, bisection after two): a different path to the same window, so it is a separate
+    protocol with its own ensemble (docs/packing.md, "Pressure-guided onset").
 
     minimizer: "cg" or "newton" run the protocol's minimisations with TAO too (the paper used CG
     throughout); anything else uses FIRE + Newton ("md" and "fire" only change the ladder).
@@ -72,6 +129,9 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     step starts from the previous configuration with zero velocities, so a resumed search is
     bitwise the same as an uninterrupted one.  Only rank 0 of `comm` writes it.
     """
+    if protocol not in PROTOCOLS:
+        raise InputError(f"protocol: must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    guided = protocol == "pressure"
     dim, N = pk.dim, pk.N
     pos, mu, semi = pk.position.copy(), pk.orientation.copy(), pk.semi_axes.copy()
     phi = pk.phi
@@ -79,16 +139,23 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     direction = +1
     history = []
     k0 = 0
+    # the pressure protocol's bracket (highest unjammed, lowest jammed phi), the V/N and the
+    # estimate of the lowest jammed minimum, and the unjammed steps since the last jammed one
+    lo, hi, vn_hi, phi_t, n_un = -np.inf, np.inf, np.nan, np.nan, 0
     writer = checkpoint is not None and (comm is None or comm.Get_rank() == 0)
     st = load_state(checkpoint)
     if st is not None and (st["position"].shape != (N, dim)
-                           or str(st.get("stop", "floor")) != stop):
-        st = None      # a checkpoint of another packing or stopping rule: start afresh
+                           or str(st.get("stop", "floor")) != stop
+                           or str(st.get("protocol", "paper")) != protocol):
+        st = None      # a checkpoint of another packing, stopping rule or protocol: afresh
     if st is not None:
         pos, mu, semi = st["position"].copy(), st["orientation"].copy(), st["semi_axes"].copy()
         phi, step, direction = float(st["phi"]), float(st["step"]), int(st["direction"])
         history = [tuple(h) for h in st["history"].tolist()]
         k0 = int(st["k"])
+        if guided:
+            lo, hi, vn_hi, phi_t, n_un = (float(x) for x in st["bracket"])
+            n_un = int(n_un)
         if int(st["found"]):
             return _system(pos, mu, semi, pk.box, model), phi, history
 
@@ -97,11 +164,16 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
             save_state(checkpoint, k=k, phi=phi, step=step, direction=direction,
                         position=pos, orientation=mu, semi_axes=semi, found=int(found),
                         history=np.array(history, dtype=float).reshape(-1, 4),
-                        stop=np.array(stop))
+                        stop=np.array(stop), protocol=np.array(protocol),
+                        bracket=np.array([lo, hi, vn_hi, phi_t, n_un], dtype=float))
 
     last = time.perf_counter()
     for k in range(k0, max_steps):
-        phi_new = phi + direction * step
+        if guided and hi < np.inf:
+            phi_new = _next_guided(lo, hi, phi_t, vn_hi, vtol, n_un)
+            direction, step = (1 if phi_new > phi else -1), abs(phi_new - phi)
+        else:
+            phi_new = phi + direction * step
         semi = _scaled(semi, phi, phi_new, dim)
         phi = phi_new
         system = _system(pos, mu, semi, pk.box, model)
@@ -133,15 +205,22 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
         if progress is not None:
             progress(k, phi, vn, direction, step)
         if vn > 2 * vtol:
-            if direction > 0:
+            if guided:      # a jammed minimum: the new top of the bracket, and its estimate
+                hi, vn_hi, n_un = phi, vn, 0
+                phi_t = guided_phi(phi, vn, N, system.forces().pressure,
+                                   float(np.prod(pk.box)), vtol)
+            elif direction > 0:
                 direction, step = -1, step / 2
         elif vn < vtol:
-            if direction < 0:
+            if guided:
+                lo = phi
+                n_un += hi < np.inf
+            elif direction < 0:
                 direction, step = +1, step / 2
         else:
             save(k + 1, True)
             return system, phi, history
-        if step < 1e-15:
+        if step < 1e-15 or hi - lo < 1e-15:
             break
         if checkpoint is not None and time.perf_counter() - last >= checkpoint_every:
             save(k + 1, False)
@@ -153,9 +232,11 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
 def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
         model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto",
         ktol=1e-20, comm=None, checkpoint=None, checkpoint_every=60.0,
-        stop="floor", early=True) -> JammingResult:
+        stop="floor", early=True, protocol="paper") -> JammingResult:
     """Make the onset packing and one packing per asked dphi (paper Sec. II B).
 
+    protocol: the onset protocol (PROTOCOLS; find_onset): "paper" (default) or "pressure"; the
+    packings carry it as the attribute "protocol" (PROTOCOLS_ATTR).
     stop: how every minimisation ends (relax.driver.STOP_RULES): "floor" (default: to the
     round-off floor; vtol is then only the onset window) or "vtol" (the paper's rule with
     V_tol = vtol, minimizer auto or fire; the packings carry the attribute stop = "vtol").
@@ -173,10 +254,10 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     system, _, history = find_onset(
         pk0, vtol=vtol, step0=step0, model=model, progress=progress, minimizer=minimizer,
         comm=comm, checkpoint=None if checkpoint is None else checkpoint + ".onset.ckpt",
-        checkpoint_every=checkpoint_every, stop=stop, early=early)
+        checkpoint_every=checkpoint_every, stop=stop, early=early, protocol=protocol)
     # phi_J is the packing fraction of the onset packing, computed from its sizes and box
     phi_J = packing_fraction(system.semi_axes, system.box, dim)
-    extra = dict(alpha_nominal=float(alpha), protocol="compress-decompress", v_tol=vtol,
+    extra = dict(alpha_nominal=float(alpha), protocol=PROTOCOLS_ATTR[protocol], v_tol=vtol,
                  phi0=phi0)
     if stop != "floor":
         extra["stop"] = stop          # only then: the default packings' attributes unchanged
