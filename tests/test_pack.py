@@ -539,3 +539,35 @@ def test_pressure_protocol_resumes_bitwise_from_its_checkpoint(tmp_path):
     assert np.array_equal(np.array(res.history, float), np.array(ref.history, float))
     assert np.array_equal(res.onset.position, ref.onset.position)
     assert res.onset.phi_J == ref.onset.phi_J
+
+
+def test_relax_stops_where_the_packing_unjams(monkeypatch):
+    """relax(vgone): FIRE stops once V/N <= vgone, unpolished (the ladder's unjammed rung), and
+    a minimisation that stays above it is bitwise the one without."""
+    from ellipslepc.relax import driver, jam, relax
+    from ellipslepc.mechanics.potential import System
+    res = jam(16, 2, 1.3, dphis=(1e-4,), seed=1)
+    on = res.onset
+    # the onset decompressed by 2e-8: overlaps that FIRE removes (V/N 1.8e-18 -> 0)
+    semi = on.semi_axes * ((on.phi_J - 2e-8) / on.phi_J) ** 0.5
+    polished = []
+    newton = driver.newton_polish
+    monkeypatch.setattr(driver, "newton_polish", lambda *a, **k: polished.append(1)
+                        or newton(*a, **k))
+    s = System(on.position, on.orientation, semi, on.box)
+    assert s.energy() > 0
+    r = relax(s, on.mass, on.inertia, vgone=1e-20)
+    assert r.status == "energy below vstop" and 0 < s.energy() / 16 <= 1e-20 and not polished
+    full = System(on.position, on.orientation, semi, on.box)
+    r_full = relax(full, on.mass, on.inertia)
+    assert r_full.steps > r.steps and full.energy() / 16 < 1e-20
+    # jammed: the same minimisation with and without vgone
+    q = res.packings[1e-4]
+    rng = np.random.default_rng(0)
+    pos = q.position + 1e-3 * q.semi_axes[:, 1].min() * rng.standard_normal(q.position.shape)
+    out = []
+    for vgone in (-1.0, 1e-20):
+        s = System(pos, q.orientation, q.semi_axes, q.box)
+        relax(s, q.mass, q.inertia, vgone=vgone)
+        out.append((s.position.copy(), s.orientation.copy()))
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])

@@ -62,7 +62,8 @@ PROTOCOL_NEWTON_MAXIT = 8
 POLISH_KICKS = (500, 4000, 32000)
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
-          minimizer="auto", ktol=1e-20, comm=None, progress=None, stop="floor", vabove=-1.0):
+          minimizer="auto", ktol=1e-20, comm=None, progress=None, stop="floor", vabove=-1.0,
+          vgone=-1.0):
     """Minimise `system` in place with `minimizer` (docs/packing.md):
 
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
@@ -94,6 +95,11 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     2.8x less CPU than FIRE from a random overlapping start at 2D N = 1e4, but a 1-ulp change
     of the input moves its minimum by 1e-2 (FIRE: 2e-16), so its result depends on the rank
     count (docs/packing.md, "L-BFGS").
+    vgone >= 0 (outside the protocol, vstop < 0; minimizer auto or fire): FIRE stops once
+    V/N <= vgone, status "energy below vstop", without the polish: the packing has unjammed
+    (the dphi ladder: a 2D N = 240 disk packing that unjammed at dphi = 1e-3 spent 2,000,000 FIRE
+    steps and 130 s going from V/N = 1e-16 to 1e-33 before).  A minimisation that stays above
+    it is unchanged.
     stop: one of STOP_RULES.  "vtol" (minimizer auto or fire, vstop = V_tol > 0, protocol steps
     and ladder alike) is :func:`vtol_minimize`, the paper's stopping rule.  Returns a MinResult.
     """
@@ -120,7 +126,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     if minimizer == "md" and vstop < 0:   # damped MD (Eqs. 3-4) to K/N < ktol
         return md_minimize(system, mass, inertia, ktol=ktol)
     if minimizer == "fire":   # FIRE alone, to 1e-9 of the mean contact force
-        r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=1e-9, vstop=vstop,
+        r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=1e-9,
+                          vstop=vstop if vstop >= 0 else vgone,
                           maxsteps=min(maxsteps, 500_000), comm=comm, progress=progress)
         r.converged = r.status != "maxsteps"
         return r
@@ -164,8 +171,9 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
             more.steps += r.steps
             r = more
     else:
-        r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel, vstop=vstop,
-                          maxsteps=maxsteps, comm=comm, progress=progress)
+        r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel,
+                          vstop=vstop if vstop >= 0 else vgone, maxsteps=maxsteps, comm=comm,
+                          progress=progress)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * floor(system))
         for cycle in range(len(POLISH_KICKS) + 1):

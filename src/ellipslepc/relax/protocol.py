@@ -52,6 +52,11 @@ def _system(pos, mu, semi, box, model):
     return System(pos, mu, semi, box, model=model, skin=SKIN * float(np.min(semi[:, 1])))
 
 
+#: a rung of the dphi ladder whose V/N falls to LADDER_UNJAMMED V_tol has unjammed (its onset
+#: had V/N > V_tol, and compression only raises the minimum of a jammed basin): FIRE stops there
+#: (relax vgone) instead of running to its step limit
+LADDER_UNJAMMED = 1e-4
+
 #: the onset protocols (find_onset, jam): "paper" is the paper's compress/decompress with a halved
 #: step at each reversal (Sec. II B); "pressure" places each step after the first jammed one
 #: from the pressure of the last jammed minimum (PROTOCOLS_ATTR: the packings' "protocol")
@@ -293,7 +298,8 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
             sysd = _system(pos, mu, semi, onset.box, model)
             r = relax(sysd, onset.mass, onset.inertia,
                       minimizer=minimizer if x == dphi else "auto", ktol=ktol, comm=comm,
-                      stop=stop, vstop=vtol if stop == "vtol" else -1.0)
+                      stop=stop, vstop=vtol if stop == "vtol" else -1.0,
+                      vgone=LADDER_UNJAMMED * vtol)
             pos, mu = sysd.position, sysd.orientation
         done = dphi
         unjammed = r.energy / N < vtol
