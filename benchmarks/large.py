@@ -14,9 +14,10 @@ the command's own; NUMBA_NUM_THREADS, OPENBLAS_NUM_THREADS, OMP_NUM_THREADS = 1 
                                  0.02 in the issue), then `ellipslepc relax` to the default
                                  target or to --ftol
   pack   --n N --dphi D          `ellipslepc pack --n N --alpha 1.5 --dphi D --seed 1`
-  onset  --n N [--seed S]        the onset cost ratio of the scale issue: `ellipslepc pack --n N
-                                 --alpha 1.5 --dphi 1e-4 --seed S` (the paper's protocol to onset
-                                 plus dphi), then its dphi packing with every centre moved by
+  onset  --n N [--seed S] [--protocol paper|pressure]
+                                 the onset cost ratio of the scale issue: `ellipslepc pack --n N
+                                 --alpha 1.5 --dphi 1e-4 --seed S` (the paper's protocol, or
+                                 --protocol pressure, to onset plus dphi), then its dphi packing with every centre moved by
                                  --noise (default 0.1) B_min and every axis turned by --noise rad
                                  (Gaussian, seed 1) and `ellipslepc relax` of that: both whole
                                  processes, one after the other, and their wall-time ratio
@@ -190,6 +191,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(prog="./run bench large")
     ap.add_argument("part", choices=("relax", "pack", "newton", "onset", "fire", "protocol"))
     ap.add_argument("--dim", type=int, default=2)
+    ap.add_argument("--protocol", choices=("paper", "pressure"), default="paper",
+                    help="part onset: pack's onset protocol")
     ap.add_argument("--alpha", type=float, default=1.05)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
@@ -297,9 +300,10 @@ def main(argv=None):
         packed = os.path.join(work, f"p{a.n}-s{a.seed}.h5")
         rc, so, se, wall, cpu, rss = timed(
             py + ["pack", "--n", str(a.n), "--alpha", "1.5", "--dphi", "1e-4", "--seed",
-                  str(a.seed), "--out", packed, "--force"], env)
+                  str(a.seed), "--protocol", a.protocol, "--out", packed, "--force"], env)
         steps = re.findall(r"step (\d+) (?:compress|decompress)", se)
         rec = dict(part="onset", N=a.n, seed=a.seed, noise=a.noise, ranks=a.ranks,
+                   protocol=a.protocol,
                    pack=dict(returncode=rc, wall_s=wall, cpu_s=cpu, peak_rss_mb=rss,
                              protocol_steps=int(steps[-1]) + 1 if steps else None))
         if rc == 0:
