@@ -488,7 +488,7 @@ def test_pressure_protocol_reaches_the_window_inside_its_bracket(tmp_path):
     step strictly inside (highest unjammed, lowest jammed phi so far); the onset keeps the
     guarantees (window, force balance at the floor), the packings say which protocol made them,
     and `pack --protocol pressure` writes them."""
-    from ellipslepc.relax import jam
+    from ellipslepc.relax import jam, protocol
     vtol = 1e-16
     for seed in (1, 3):
         res = jam(32, 2, 1.5, dphis=(1e-4,), seed=seed, protocol="pressure")
@@ -497,12 +497,15 @@ def test_pressure_protocol_reaches_the_window_inside_its_bracket(tmp_path):
         assert all(x[2] == 1 and x[3] == 1e-3 for x in h[:first + 1])
         lo = max(x[0] for x in h[:first] if x[1] < vtol)
         hi = h[first][0]
+        n_un = 0
         for phi, vn, _, _ in h[first + 1:]:
             assert lo < phi < hi
             if vn > 2 * vtol:
-                hi = phi
+                hi, n_un = phi, 0
             elif vn < vtol:
-                lo = phi
+                lo, n_un = phi, n_un + (hi < np.inf)
+                if n_un == protocol.GUIDED_RELEASE:     # the top released: compress past it
+                    hi, n_un = np.inf, 0
         assert vtol < res.onset.energy / 32 < 2 * vtol
         assert res.onset.extra_attrs["residual_abs"] < 1e-13
         assert res.onset.extra_attrs["protocol"] == "pressure-guided"

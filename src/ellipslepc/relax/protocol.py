@@ -69,6 +69,8 @@ GUIDED_TARGET = 1.5
 #: window took 86,918 FIRE steps on 2D N = 256 (alpha = 1.5, seed 1; the paper's 26 halvings
 #: from there took 64,000 in all)
 GUIDED_MAX_DROP = 1e4
+#: ... and after this many unjammed steps in a row it drops the bracket's jammed top
+GUIDED_RELEASE = 3
 
 
 def estimate_phi_J(phi, vn, n, pressure, volume):
@@ -116,8 +118,10 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     the first jammed step; from then on each step goes where guided_phi puts V/N = 1.5 vtol,
     from the V/N and pressure of the last jammed minimum, kept inside the bracket of the highest
     unjammed and the lowest jammed phi so far (false position on sqrt(V/N) after an unjammed
-    step, bisection after two): a different path to the same window, so it is a separate
-    protocol with its own ensemble (docs/packing.md, "Pressure-guided onset").
+    step, bisection after two; after GUIDED_RELEASE unjammed steps in a row the jammed top is
+    dropped and the compression goes on past it, the top having been another configuration's):
+    a different path to the same window, so it is a separate protocol with its own ensemble
+    (docs/packing.md, "Pressure-guided onset").
 
     minimizer: "cg" or "newton" run the protocol's minimisations with TAO too (the paper used CG
     throughout); anything else uses FIRE + Newton ("md" and "fire" only change the ladder).
@@ -220,6 +224,13 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
             if guided:
                 lo = phi
                 n_un += hi < np.inf
+                if n_un >= GUIDED_RELEASE:
+                    # the jammed top of the bracket belonged to an earlier configuration: this
+                    # one unjams right below it (2D N = 256, alpha = 1.5, seed 7 bisected up to
+                    # within 1e-15 of it).  Compress past it as the paper does, by twice what is
+                    # left of the bracket, until a jammed step gives a new top
+                    direction, step = +1, 2.0 * (hi - lo)
+                    hi, n_un = np.inf, 0
             elif direction < 0:
                 direction, step = +1, step / 2
         else:
