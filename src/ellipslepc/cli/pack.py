@@ -41,8 +41,8 @@ def add_arguments(p):
     p.add_argument("--protocol", choices=PROTOCOLS, default="paper",
                    help="onset protocol: paper (default: compress/decompress, the step halved "
                         "at each reversal, Sec. II B) or pressure (after the first jammed step, "
-                        "each step placed from the last jammed minimum's pressure; its own "
-                        "ensemble, docs/packing.md)")
+                        "each step placed from the last jammed minimum's pressure: fewer steps, "
+                        "not less time, docs/packing.md)")
     p.add_argument("--ratio", type=finite("--ratio"), default=None,
                    help="size ratio of the bidisperse mix (default 1.4 in 2D, 1 in 3D)")
     p.add_argument("--large-fraction", type=finite("--large-fraction"), default=1 / 3,

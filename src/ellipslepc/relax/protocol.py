@@ -66,8 +66,8 @@ PROTOCOLS_ATTR = {"paper": "compress-decompress", "pressure": "pressure-guided"}
 GUIDED_TARGET = 1.5
 #: ... but lowers V/N by at most this factor per step: a jammed step well above the window is
 #: decided at once by Newton's decrement (relax vabove), while one jump from V/N = 1.2e-7 to the
-#: window took 86,918 FIRE steps on 2D N = 256 (alpha = 1.5, seed 1; the paper's 26 halvings
-#: from there took 64,000 in all)
+#: window took 86,918 FIRE steps on 2D N = 256 (alpha = 1.5, seed 1), most of the whole
+#: protocol's 102,331 with the paper's rule
 GUIDED_MAX_DROP = 1e4
 #: ... and after this many unjammed steps in a row it drops the bracket's jammed top
 GUIDED_RELEASE = 3
@@ -120,8 +120,9 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     unjammed and the lowest jammed phi so far (false position on sqrt(V/N) after an unjammed
     step, bisection after two; after GUIDED_RELEASE unjammed steps in a row the jammed top is
     dropped and the compression goes on past it, the top having been another configuration's):
-    a different path to the same window, so it is a separate protocol with its own ensemble
-    (docs/packing.md, "Pressure-guided onset").
+    a different path to the window, so a separate protocol (on 16 seeds of 2D N = 256 it ended
+    in the paper protocol's packings, in 3 steps after the first jammed one instead of 24, but
+    with as many FIRE steps: docs/packing.md, "Pressure-guided onset").
 
     minimizer: "cg" or "newton" run the protocol's minimisations with TAO too (the paper used CG
     throughout); anything else uses FIRE + Newton ("md" and "fire" only change the ladder).
