@@ -402,6 +402,25 @@ def test_paper_2d_extension_pools_with_paper_2d():
     assert not names & {t.name for t in study_config.expand_tasks(ext)}
 
 
+def test_nz_count_is_also_given_without_the_loose_vtol_packings():
+    """The report counts N_z = N_iso - N_c over every ellipse packing, and again without those
+    minimised only to a loose V_tol (Fig. 18a: stop = "vtol", V_tol > 1e-16), which the paper
+    shows failing; disks are left out of both."""
+    from ellipslepc.studies.report import nz_summary
+
+    def rec(alpha, ok, stop="floor", vtol=1e-16):
+        return study.Record("g", dict(alpha=alpha, nz_rule=ok, stop=stop, vtol=vtol))
+    recs = ([rec(1.05, True)] * 7 + [rec(1.05, False)] + [rec(1.0, False)] * 3
+            + [rec(1.05, False, "vtol", 1e-8)] * 4 + [rec(1.05, True, "vtol", 1e-8)]
+            + [rec(1.05, True, "vtol", 1e-16)] * 2)
+    text = " ".join(nz_summary(study.Results("r.h5", {}, recs)))
+    assert "10 of 15 ellipse/ellipsoid packings (66.7%)" in text
+    assert "Without the 5 packings minimised only to a loose V_tol" in text
+    assert "the count failing): 9 of 10 (90.00%)" in text
+    plain = " ".join(nz_summary(study.Results("r.h5", {}, recs[:8])))
+    assert "7 of 8" in plain and "loose" not in plain
+
+
 def test_quartic_modes_band_and_fit_ranges_in_the_schema():
     cfg = study_config.parse_config(TINY + "[quartic]\nmodes = 'band'\n")
     assert cfg.quartic.modes == study_config.WHOLE_BAND and cfg.quartic.wanted

@@ -90,6 +90,37 @@ def rattler_section(res):
     return L
 
 
+#: the paper's V_tol: packings minimised by the "vtol" rule with a larger one are the loose ones
+#: of Fig. 18a, where the paper shows the N_z count failing
+STRICT_VTOL = 1e-16
+
+
+def loose_vtol(r):
+    """Whether the packing record r was minimised only to a loose V_tol (Fig. 18a's variants:
+    stop = "vtol" with V_tol > STRICT_VTOL)."""
+    return r.attrs.get("stop") == "vtol" and float(r.attrs.get("vtol", 0.0)) > STRICT_VTOL
+
+
+def nz_summary(res):
+    """The report's N_z = N_iso - N_c count over the ellipse/ellipsoid packings (alpha > 1), and
+    again without the loose-V_tol ones (loose_vtol) where there are any: the paper's claim is
+    about packings minimised to V_tol = 1e-16, Fig. 18a about the others."""
+    nz = [bool(r.attrs["nz_rule"]) for r in res.records if r.attrs["alpha"] > 1]
+    L = [f"{sum(nz)} of {len(nz)} ellipse/ellipsoid packings "
+         f"({100 * np.mean(nz) if nz else 0:.1f}%) have exactly N_z = N_iso - N_c "
+         "non-trivial zero modes of H (rattlers removed, zero threshold at the largest "
+         "spectral gap).  Disks/spheres (alpha = 1) are left out: their rotations are "
+         "trivial and the ellipse count N_iso does not apply (n/a below).\n"]
+    tight = [bool(r.attrs["nz_rule"]) for r in res.records
+             if r.attrs["alpha"] > 1 and not loose_vtol(r)]
+    if len(tight) < len(nz):
+        L.append(f"Without the {len(nz) - len(tight)} packings minimised only to a loose V_tol "
+                 f"(stop = \"vtol\" with V_tol > {STRICT_VTOL:g}, Fig. 18a, where the paper shows "
+                 f"the count failing): {sum(tight)} of {len(tight)} "
+                 f"({100 * np.mean(tight) if tight else 0:.2f}%).\n")
+    return L
+
+
 def missing_packings(res):
     """'task: dphi ...' for every packing of the study's configuration absent from the file
     (of each pooled study's configuration from its own file)."""
@@ -189,13 +220,8 @@ def write_report(res, drawn, path, figdir):
     except Exception:
         pass
     # ---------------------------------------------------------------- counting summary
-    nz = [bool(r.attrs["nz_rule"]) for r in res.records if r.attrs["alpha"] > 1]
     L.append("## Zero modes of H: N_z = N_iso - N_c\n")
-    L.append(f"{sum(nz)} of {len(nz)} ellipse/ellipsoid packings "
-             f"({100 * np.mean(nz) if nz else 0:.1f}%) have exactly N_z = N_iso - N_c "
-             "non-trivial zero modes of H (rattlers removed, zero threshold at the largest "
-             "spectral gap).  Disks/spheres (alpha = 1) are left out: their rotations are "
-             "trivial and the ellipse count N_iso does not apply (n/a below).\n")
+    L.extend(nz_summary(res))
     L.append("| dim | alpha | packings | N_z = N_iso - N_c | z at onset | phi_J |")
     L.append("|---|---|---|---|---|---|")
     for dim in (2, 3):
