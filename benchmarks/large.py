@@ -128,30 +128,22 @@ def protocol_child(dim, n, alpha, seed):
     tally = {"fire_calls": 0, "fire_steps": 0, "fire_s": 0.0, "rebuilds": 0,
              "newton_calls": 0, "newton_its": 0, "newton_s": 0.0}
 
-    def wrap_fire(f):
+    def wrap(f, kind, counts):
+        """f, adding its wall time, calls and the result fields `counts` to tally[kind_*]."""
         def g(*args, **kw):
             t0 = time.perf_counter()
             r = f(*args, **kw)
-            tally["fire_s"] += time.perf_counter() - t0
-            tally["fire_calls"] += 1
-            tally["fire_steps"] += r.steps
-            tally["rebuilds"] += r.rebuilds
-            return r
-        return g
-
-    def wrap_newton(f):
-        def g(*args, **kw):
-            t0 = time.perf_counter()
-            r = f(*args, **kw)
-            tally["newton_s"] += time.perf_counter() - t0
-            tally["newton_calls"] += 1
-            tally["newton_its"] += int(getattr(r, "iterations", 0))
+            tally[f"{kind}_s"] += time.perf_counter() - t0
+            tally[f"{kind}_calls"] += 1
+            for key, field in counts.items():
+                tally[key] += int(getattr(r, field))
             return r
         return g
 
     for mod in (drv, prot):
-        mod.fire_minimize = wrap_fire(mod.fire_minimize)
-        mod.newton_polish = wrap_newton(mod.newton_polish)
+        mod.fire_minimize = wrap(mod.fire_minimize, "fire",
+                                 {"fire_steps": "steps", "rebuilds": "rebuilds"})
+        mod.newton_polish = wrap(mod.newton_polish, "newton", {"newton_its": "iterations"})
     find_onset = prot.find_onset
 
     def timed_onset(*args, **kw):
