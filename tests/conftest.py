@@ -39,3 +39,44 @@ def mpi_env():
                NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
                OMPI_MCA_rmaps_base_oversubscribe="1")
     return env
+
+
+def session_pids(sid):
+    """The processes of session ``sid`` (a Popen started with start_new_session=True)."""
+    pids = []
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        # after the command name: state, ppid, pgrp, session; a zombie is already dead
+        if int(fields[3]) == sid and fields[0] != "Z":
+            pids.append(int(name))
+    return pids
+
+
+def kill_session(p, timeout=60.0):
+    """SIGKILL every process of the session that ``p`` (started with start_new_session=True)
+    leads, and wait until none is left.  Killing mpirun's process group is not enough: Open MPI
+    puts each rank in a process group of its own, so a rank of a killed mpirun may still run (and
+    hold the output's lock) for a while."""
+    import signal
+    import time
+    t0 = time.time()
+    while True:
+        pids = session_pids(p.pid)
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        p.poll()
+        if not pids:
+            break
+        if time.time() - t0 > timeout:
+            raise AssertionError(f"processes {pids} of the killed run are still alive")
+        time.sleep(0.05)
+    p.wait()

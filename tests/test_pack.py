@@ -1,6 +1,5 @@
 """Jammed packings from the protocol of Sec. II B, through the CLI and the API."""
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -8,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import mpi_env
+from conftest import kill_session, mpi_env
 from ellipslepc.cli import main
 from ellipslepc.core.contacts import contact_stats
 from ellipslepc.io import read_packings
@@ -187,8 +186,7 @@ def test_sweep_on_two_ranks_equals_serial_and_resumes_after_kill(tmp_path):
     killed = p.poll() is None
     assert killed, "the sweep finished before a shard was seen: nothing was killed"
     if killed:
-        os.killpg(p.pid, signal.SIGKILL)
-        p.wait()
+        kill_session(p)       # mpirun and its ranks (each in a process group of its own)
         done_before = sorted(f for f in os.listdir(parts) if f.endswith(".h5"))
         assert done_before and not out.exists()
     # the rerun (with progress shown) must skip every seed finished before the kill
