@@ -2,6 +2,7 @@
 D(omega), compression fits with an onset offset, <delta*> over the whole quartic band, and the
 report's scaling table.  Synthetic records only (no packings): every test runs in well under a
 second, and each one fails on the definition it replaced."""
+import dataclasses
 import math
 import re
 
@@ -284,3 +285,70 @@ def test_report_scaling_table(tmp_path):
                                      if r.attrs["alpha"] == 1.05 and r.attrs["dphi"] == 1e-6])
     line = [x for x in text.splitlines() if x.startswith("| main | 2 | 60 | 1.05 | v | 1e-06 |")]
     assert len(line) == 1 and f"| {ens[0]:.3g} |" in line[0]
+
+
+def _with_modes(r, extra, stop="floor"):
+    """Record r with the non-trivial eigenvalues `extra` added (and the trivial flags kept)."""
+    ev = np.concatenate([r["eigenvalues"], np.asarray(extra, float)])
+    triv = np.concatenate([r["trivial"], np.zeros(len(extra), bool)])
+    nan = np.full(len(extra), np.nan)
+    data = dict(r.data, eigenvalues=ev, trivial=triv,
+                translational=np.concatenate([r["translational"], nan]),
+                h_projection=np.concatenate([r["h_projection"], nan]),
+                s_projection=np.concatenate([r["s_projection"], nan]))
+    # the extra modes replace as many of the top translational ones: the mode count stays 3N
+    order = np.argsort(np.where(triv, -np.inf, ev), kind="stable")
+    keep = np.sort(order[:len(r["eigenvalues"])])
+    data = {k: (v[keep] if k in ("eigenvalues", "trivial", "translational", "h_projection",
+                                  "s_projection") else v) for k, v in data.items()}
+    return Record(r.group, dict(r.attrs, stop=stop), data)
+
+
+def test_a_mode_zero_to_round_off_does_not_make_the_low_band_peak():
+    """One packing of ten with an extra mode at omega = 1e-8 of the largest (a zero mode of M to
+    round-off: omega^2 = 1e-16 max omega^2): binned, its single mode made the ensemble's low-band
+    peak, because D is per unit omega and the lowest log bins are narrow (2D N = 240, alpha =
+    1.005, dphi = 1e-8: omega_1 = 2e-8 against a band median of 5e-5)."""
+    recs = [synth(1.01, 1e-6, s, N=60, w1=1e-3, w2=3e-2, edge=0.3) for s in range(10)]
+    clean = fits.ensemble_frequencies(recs, 50)
+    assert abs(math.log(clean[0] / 1e-3)) < math.log(2.0)
+    top = float(fits.omegas(recs[3]).max())
+    recs[3] = _with_modes(recs[3], [(1e-8 * top) ** 2])
+    w = fits.ensemble_frequencies(recs, 50)
+    assert abs(math.log(w[0] / 1e-3)) < math.log(2.0), w
+    assert len(fits.nonzero_omegas(recs[3])) == len(fits.omegas(recs[3])) - 1
+    assert abs(math.log(w[2] / clean[2])) < math.log(1.5)
+    # a real soft mode far above round-off is binned
+    recs[3] = _with_modes(recs[3], [(1e-5 * top) ** 2])
+    assert len(fits.nonzero_omegas(recs[3])) == len(fits.omegas(recs[3])) - 1
+
+
+def test_saddles_are_left_out_and_named_in_the_report(tmp_path):
+    """A packing minimised to the floor where M has a negative eigenvalue is a saddle of V: the
+    figures and fits leave it out and the report says which; a loose-V_tol packing (Fig. 18a)
+    with one is no minimum by design and stays."""
+    res = scaling_study()
+    recs = list(res.records)
+    top = float(np.abs(recs[0]["eigenvalues"]).max())
+    recs[0] = _with_modes(recs[0], [-1e-6 * top])                   # a saddle
+    recs[1] = _with_modes(recs[1], [-1e-6 * top], stop="vtol")      # loose: kept
+    recs[2] = _with_modes(recs[2], [-1e-14 * top])                  # round-off: stable
+    assert [fits.n_unstable(r) for r in recs[:3]] == [1, 1, 0]
+    assert [fits.saddle(r) for r in recs[:3]] == [True, False, False]
+    stored = Record(recs[4].group, dict(recs[4].attrs, n_negative=2), recs[4].data)
+    assert fits.n_unstable(stored) == 2 and fits.saddle(stored)
+    recs[4] = stored
+    res = Results("synthetic.h5", res.root, recs)
+    out = fits.without_saddles(res)
+    assert len(out.records) == len(recs) - 2 and len(out.saddles) == 2
+    assert {r.group for r in out.saddles} == {recs[0].group, recs[4].group}
+    assert fits.without_saddles(out).saddles == out.saddles
+    text = open(write_report(out, {}, str(tmp_path / "r.md"), str(tmp_path / "f"))).read()
+    line = [x for x in text.splitlines() if x.startswith("Left out of every figure")]
+    assert len(line) == 1 and f"2 of {len(recs)} packings" in line[0]
+    a0 = recs[0].attrs
+    assert f"alpha {a0['alpha']:g} dphi {a0['dphi']:g} seed {a0['seed']} (1)" in line[0]
+    # a saddle is not reported missing: the file has it
+    from ellipslepc.studies.report import missing_packings
+    assert missing_packings(out) == missing_packings(res)
+    assert missing_packings(dataclasses.replace(out, saddles=[])) != missing_packings(res)

@@ -24,13 +24,14 @@ Contract: pure functions of :class:`~ellipslepc.studies.runner.Results` records;
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import List
 
 import numpy as np
 
 from ..core.geometry import dof_per_particle
-from ..spectra import characteristic_frequencies, dos_edges, dos_from_counts
+from ..spectra import NEGATIVE_REL, characteristic_frequencies, dos_edges, dos_from_counts
 from .config import FitsConfig
 
 #: aspect ratios closer than this are the same (they are asked with at most 10 digits, and
@@ -49,6 +50,13 @@ PAPER_N = {2: 240, 3: 512}
 
 #: D(omega) bins of the ensemble estimator when the study file does not say ([spectra] bins)
 DEFAULT_BINS = 50
+
+#: a non-trivial eigenvalue of M with |lambda| <= ZERO_REL max|lambda| is zero to round-off
+#: (about 500 eps; the dense eigensolver's error is a few eps max|lambda|): such a mode has
+#: omega = 0 in the ensemble D(omega), as the paper plots zero modes not at all.  A packing of
+#: alpha = 1.005, dphi = 1e-8 (2D N = 240) had one at omega = 2e-8, 180 times below the next
+#: mode; binned, that single mode made the ensemble's low-band peak (D is per unit omega).
+ZERO_REL = 1e-13
 
 
 def alpha_in_range(alpha, lo, hi, atol=ALPHA_ATOL):
@@ -105,11 +113,59 @@ def omegas(r):
     tr = np.asarray(r["trivial"], dtype=bool)
     return np.sqrt(np.clip(ev[~tr], 0.0, None)) * float(r["omega_unit"])
 
+
+def nonzero_omegas(r):
+    """omegas(r) without the modes that are zero to round-off (ZERO_REL of the largest
+    eigenvalue of a record that holds them all; SLEPc records with only the lowest ones: the
+    positive ones)."""
+    om = omegas(r)
+    if full_spectrum(r) and len(om):
+        return om[om > math.sqrt(ZERO_REL) * float(om.max())]
+    return om[om > 0]
+
+
+def n_unstable(r):
+    """The unstable modes of a packing record: its n_negative (spectra.analyse: non-trivial
+    eigenvalues of M below -NEGATIVE_REL of its norm); for a record without it, the non-trivial
+    eigenvalues below -NEGATIVE_REL max|lambda| (a full spectrum; else 0: not known)."""
+    v = r.attrs.get("n_negative")
+    if v is not None and np.isfinite(v):
+        return int(v)
+    if not full_spectrum(r):
+        return 0
+    ev = np.asarray(r["eigenvalues"], dtype=float)
+    ev = ev[~np.asarray(r["trivial"], dtype=bool)]
+    if not len(ev):
+        return 0
+    return int(np.sum(ev < -NEGATIVE_REL * float(np.abs(ev).max())))
+
+
+def saddle(r):
+    """Whether r was minimised to the round-off floor (stop "floor") and M still has a negative
+    eigenvalue there: a saddle point of V, not a mechanically stable packing.  Packings minimised
+    only to a loose tolerance (Fig. 18's stop = "vtol", damped MD's K_tol) are no minima by
+    design and are never called saddles."""
+    return str(r.attrs.get("stop", "floor")) == "floor" and r.attrs.get("minimizer") != "md" \
+        and n_unstable(r) > 0
+
+
+def without_saddles(res):
+    """`res` (a studies.runner.Results) with the saddles (:func:`saddle`) moved from its
+    records to its `saddles` list: the figures and the report are of stable packings only, and
+    the report says which it left out."""
+    keep = [r for r in res.records if not saddle(r)]
+    if len(keep) == len(res.records):
+        return res
+    return dataclasses.replace(res, records=keep,
+                               saddles=list(res.saddles) + [r for r in res.records if saddle(r)])
+
 def pooled_dos(recs, bins=40, values=None):
     """D(omega) of the pooled modes of `recs` on log bins: (centres, D)."""
     if values is None:
-        values = [omegas(r) for r in recs]
-    n_modes = sum(len(v) for v in values)
+        n_modes = sum(len(omegas(r)) for r in recs)
+        values = [nonzero_omegas(r) for r in recs]
+    else:
+        n_modes = sum(len(v) for v in values)
     om = np.concatenate(values) if values else np.zeros(0)
     pos = om[om > 0]
     if len(pos) < 2:
@@ -353,8 +409,8 @@ def _cumulative(r, edges):
     modes): exact from the eigenvalues, or, for a record with only the lowest eigenvalues,
     interpolated from its own D(omega) (dos_edges, dos: inertia counts of the SLEPc path)."""
     if full_spectrum(r) or "dos" not in r.data:
-        om = _sorted_omegas(r)
-        return np.searchsorted(om, edges, side="left").astype(float), len(om)
+        om = np.sort(nonzero_omegas(r))
+        return np.searchsorted(om, edges, side="left").astype(float), len(omegas(r))
     e = np.asarray(r["dos_edges"], dtype=float)
     D = np.asarray(r["dos"], dtype=float)
     n = (int(r.attrs["N"]) * dof_per_particle(int(r.attrs["dim"]))
@@ -370,8 +426,7 @@ def ensemble_dos(recs, bins=DEFAULT_BINS):
     per-packing definitions).  (None, None) without two positive frequencies."""
     lo, hi = math.inf, 0.0
     for r in recs:
-        om = omegas(r)
-        pos = om[om > 0]
+        pos = nonzero_omegas(r)
         if len(pos):
             lo, hi = min(lo, float(pos.min())), max(hi, float(pos.max()))
         if not full_spectrum(r) and "dos_edges" in r.data:

@@ -9,9 +9,10 @@ import numpy as np
 
 from ..io import atomic
 from .config import expand_tasks
+from ..spectra import NEGATIVE_REL
 from .fits import (ALPHA_ATOL, PAPER_DPHI_RANGE, PAPER_N, VERDICT_RTOL, alpha_range,
                    compute_fits, dos_bins, dphi_range, ensemble_table, main, mean_sem,
-                   rattler_fraction, values_of)
+                   n_unstable, rattler_fraction, values_of)
 
 
 def _f(x, fmt=".3g"):
@@ -131,7 +132,7 @@ def missing_packings(res):
     except Exception:
         return []
     have = {}
-    for r in res.records:
+    for r in list(res.records) + list(res.saddles):
         have.setdefault(r.attrs["task"], set()).add(float(r.attrs["dphi"]))
     out = []
     for t in tasks:
@@ -144,6 +145,25 @@ def missing_packings(res):
         if lack:
             out.append(f"{t.name} (dphi {', '.join(f'{d:g}' for d in lack)})")
     return out
+
+
+def saddle_lines(res):
+    """The report's paragraph on the packings left out as saddles of V (fits.without_saddles):
+    how many, and which (series, alpha, dphi, seed, unstable modes)."""
+    if not res.saddles:
+        return []
+    n_all = len(res.records) + len(res.saddles)
+    items = sorted(res.saddles, key=lambda r: (str(r.attrs.get("series")), int(r.attrs["dim"]),
+                                               float(r.attrs["alpha"]), float(r.attrs["dphi"]),
+                                               int(r.attrs.get("seed", 0))))
+    desc = [f"{r.attrs.get('series')} {int(r.attrs['dim'])}D alpha {float(r.attrs['alpha']):g} "
+            f"dphi {float(r.attrs['dphi']):g} seed {r.attrs.get('seed')} "
+            f"({n_unstable(r)})" for r in items]
+    return [f"Left out of every figure and fit below: {len(res.saddles)} of {n_all} packings "
+            "were minimised to the round-off floor at a saddle of V, where the dynamical matrix "
+            f"M still has negative eigenvalues (below -{NEGATIVE_REL:g} of its largest; the "
+            "number in brackets), so they are not the mechanically stable packings of the "
+            "paper: " + "; ".join(desc[:60]) + ("; ..." if len(desc) > 60 else "") + ".\n"]
 
 
 def _fits_method(res, lo, hi):
@@ -208,6 +228,7 @@ def write_report(res, drawn, path, figdir):
         L.append(f"Packings the configuration asks for but the file lacks (minimisation did not "
                  f"converge, the packing unjammed, or the task failed): {len(missing)}: "
                  + "; ".join(missing[:40]) + ("; ..." if len(missing) > 40 else "") + ". ")
+    L.extend(saddle_lines(res))
     L.append(f"Report generated {time.strftime('%Y-%m-%d %H:%M')} by `ellipslepc figures`; "
              "every number below is computed from this results file. Units: omega in "
              "sqrt(eps/(m b_s^2)), delta in b_s sqrt(m).\n")

@@ -49,7 +49,7 @@ ATTRS = ("series", "task", "dim", "N", "alpha", "dphi", "phi", "phi_J", "seed", 
          "minimizer", "vtol", "ktol", "stop", "variant", "z", "z_iso", "n_contacts", "n_iso",
          "n_rattlers", "n_quartic", "nz_rule", "h_gap", "omega_unit", "omega_1", "omega_2",
          "omega_3", "energy_per_n", "residual", "delta_unit", "delta_star_low", "n_modes_quartic",
-         "md_kinetic", "md_floor")
+         "md_kinetic", "md_floor", "n_negative")
 #: arrays kept from spectra.analyse
 DATASETS = ("eigenvalues", "trivial", "h_projection", "s_projection", "translational",
             "h_eigenvalues", "s_eigenvalues", "dos_edges", "dos")
@@ -101,7 +101,7 @@ def analyse_packing(pk, cfg: StudyConfig, info, do_quartic, progress=None, sprea
     at["md_kinetic"] = float(ea.get("md_kinetic", math.nan))
     at["md_floor"] = int(ea.get("md_status", "") == "round-off floor")
     for k in ("z", "z_iso", "n_contacts", "n_iso", "n_rattlers", "n_quartic", "nz_rule",
-              "h_gap", "omega_unit", "omega_1", "omega_2", "omega_3"):
+              "h_gap", "omega_unit", "omega_1", "omega_2", "omega_3", "n_negative"):
         v = m.attrs.get(k, math.nan)
         at[k] = v if v is not None else math.nan
     at["delta_star_low"] = math.nan
@@ -424,6 +424,8 @@ class Results:
     fit_range: Optional[tuple] = None     # (alpha_min, alpha_max) overriding the config
     #: pooled results (pool_studies): the Results of every file, the first one's config rules
     sources: List["Results"] = field(default_factory=list)
+    #: records left out of `records` as saddles of V (studies.fits.without_saddles)
+    saddles: List[Record] = field(default_factory=list)
 
     @property
     def config(self) -> StudyConfig:

@@ -22,6 +22,7 @@ from ..parallel import init
 from ..relax.protocol import jam
 from . import config, runner
 from . import figures as figmod
+from . import fits as fitsmod
 from .figures import CAPTIONS, FIGURES, Skip
 from .report import write_report
 
@@ -41,6 +42,7 @@ def write_figures_report(res, figdir, report, only=None, progress=None):
     directory) raises the OSError naming the final path and leaves nothing behind; a figure
     without data is skipped, and one that fails otherwise is listed as failed in the report.
     Returns ``(drawn, report)``; ``drawn`` as :func:`studies.figures.draw_all`."""
+    res = fitsmod.without_saddles(res)     # figures and report of stable packings only
     drawn = {}
     stage, current = None, figdir
     try:
