@@ -20,6 +20,7 @@ from ..errors import InputError
 from ..parallel import init
 from .fire import MinResult, fire_minimize, floor, md_minimize, residual
 from .newton import newton_polish
+from .stability import escape, unstable_direction
 from .tao import tao_minimize
 
 #: Verlet skin of the protocol's and relax's systems, in units of B_min (System's default is
@@ -61,9 +62,14 @@ PROTOCOL_NEWTON_MAXIT = 8
 #: 178,910 steps on one protocol step of 3D N = 128 (alpha = 1.05, seed 1, phi = 0.655071838)
 POLISH_KICKS = (500, 4000, 32000)
 
+#: saddle escapes of relax (auto and lbfgs, outside the protocol): at most this many times a
+#: minimised state whose M has negative eigenvalues is moved down along one and minimised again
+ESCAPES = 5
+
+
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
           minimizer="auto", ktol=1e-20, comm=None, progress=None, stop="floor", vabove=-1.0,
-          vgone=-1.0):
+          vgone=-1.0, escapes=ESCAPES):
     """Minimise `system` in place with `minimizer` (docs/packing.md):
 
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
@@ -101,7 +107,12 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     steps and 130 s going from V/N = 1e-16 to 1e-33 before).  A minimisation that stays above
     it is unchanged.
     stop: one of STOP_RULES.  "vtol" (minimizer auto or fire, vstop = V_tol > 0, protocol steps
-    and ladder alike) is :func:`vtol_minimize`, the paper's stopping rule.  Returns a MinResult.
+    and ladder alike) is :func:`vtol_minimize`, the paper's stopping rule.
+    escapes (auto and lbfgs, outside the protocol): a converged state where M still has
+    negative eigenvalues is a saddle of V (relax.stability): it is moved down along the lowest
+    mode and minimised again (FIRE + Newton), up to `escapes` times (0: never checked; above
+    stability.CHECK_MAX unknowns it is not checked).  The MinResult's n_negative is the count at
+    the end (-1: not checked) and its escapes the moves made.  Returns a MinResult.
     """
     if minimizer not in MINIMIZERS:
         raise InputError(f"minimizer: must be one of {', '.join(MINIMIZERS)}, got {minimizer!r}")
@@ -200,7 +211,35 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         r.converged = res <= target or (vstop >= 0 and r.energy / N <= vstop)
         if vstop >= 0 and r.energy / N <= vstop:
             r.status = "energy below vstop"
+        if vstop < 0 and escapes > 0 and r.converged:
+            r = _stabilise(system, mass, inertia, r, escapes, progress,
+                           dict(ftol=ftol, ftol_rel=ftol_rel, maxsteps=maxsteps, comm=comm,
+                                progress=progress, vgone=vgone))
     r.wall_time = time.perf_counter() - t0
+    return r
+
+
+def _stabilise(system, mass, inertia, r, escapes, progress, kwargs):
+    """relax's saddle escapes: while M has negative eigenvalues at the minimised state, move
+    down along the lowest mode (stability.escape) and relax again (auto, no escapes)."""
+    b_min = float(system.semi_axes[:, 1].min())
+    moves = 0
+    for _ in range(escapes + 1):
+        st = unstable_direction(system, mass, inertia)
+        r.n_negative = st.n_negative
+        if st.stable or st.direction is None or moves == escapes:
+            break
+        if escape(system, st.direction, b_min) <= 0.0:
+            break                       # no lower energy along it: a round-off saddle
+        moves += 1
+        if progress is not None:
+            progress("escape", moves, system.energy() / system.N, st.lowest, None)
+        steps = r.steps
+        r = relax(system, mass, inertia, minimizer="auto", escapes=0, **kwargs)
+        r.steps += steps
+        if not r.converged or r.status == "energy below vstop":
+            break
+    r.escapes = moves
     return r
 
 def _above(r, system, fr, res, t0):

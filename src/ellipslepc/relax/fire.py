@@ -339,6 +339,8 @@ class MinResult:
     wall_time: float
     kinetic: float = float("nan")    # damped MD: K/N at the stop (paper's K_tol criterion)
     gamma: float = float("nan")      # damped MD: the damping rate b_r / m = b_theta / I used
+    n_negative: int = -1             # relax: negative eigenvalues of M at the end (-1: unchecked)
+    escapes: int = 0                 # relax: moves down from a saddle (relax.stability)
 
 
 def inverse_masses(mass, inertia, dim):

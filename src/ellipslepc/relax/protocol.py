@@ -318,6 +318,9 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
         if progress is not None:
             progress(-1, phi_J + dphi, r.energy / N, 0, dphi)
         more = dict(converged=int(r.converged and not unjammed), unjammed=int(unjammed))
+        if r.escapes > 0 or r.n_negative > 0:
+            # moved down from a saddle (relax.stability), or M still has negative eigenvalues
+            more.update(saddle_escapes=int(r.escapes), n_negative=int(r.n_negative))
         if minimizer == "md":
             # K/N reached and why MD stopped: "round-off floor" when double precision kept K
             # above K_tol (relax.fire.md_minimize); that packing is as balanced as MD gets
