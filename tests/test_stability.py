@@ -108,3 +108,24 @@ def test_relax_moves_down_from_the_saddle(N):
     s2 = straight_chain(N)
     r2 = driver.relax(s2, mass, inertia, ftol=1e-13)
     assert r2.escapes == r.escapes and np.array_equal(s2.position, s.position)
+
+
+def test_newton_stops_creeping_off_a_saddle_when_asked():
+    """Convexified Newton leaves a saddle only slowly (each shifted step grows the unstable
+    component by 1 + |lambda| / tau): from the chain shifted by 1e-6 it took 46 iterations here.
+    saddle_stop ends it after STALL_WINDOW shifted iterations without progress, status
+    "saddle", for relax to move along the unstable mode instead."""
+    from ellipslepc.relax.newton import STALL_WINDOW, newton_polish
+    s = straight_chain(170)
+    p = s.position.copy()
+    p[:, 1] += 1e-6 * np.random.default_rng(1).standard_normal(s.N)
+    s.set_configuration(p, s.orientation)
+    V0 = s.energy()
+    slow = newton_polish(s, ftol=1e-14, convexify=True, floor_stall=True, maxit=200)
+    assert slow.status != "saddle" and slow.iterations > 2 * STALL_WINDOW
+    assert s.energy() < 1e-6 * V0
+    s.set_configuration(p, s.orientation)
+    fast = newton_polish(s, ftol=1e-14, convexify=True, floor_stall=True, saddle_stop=True,
+                         maxit=200)
+    assert fast.status == "saddle" and fast.iterations <= 2 * STALL_WINDOW
+    assert not check(s).stable

@@ -187,16 +187,26 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                           progress=progress)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * floor(system))
+        moves = 0
         for cycle in range(len(POLISH_KICKS) + 1):
             nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
                                vabove=vabove if vstop >= 0 else -1.0,
                                comm=comm if vstop < 0 else None,
-                               convexify=vstop < 0, floor_stall=vstop < 0)
+                               convexify=vstop < 0, floor_stall=vstop < 0,
+                               saddle_stop=vstop < 0 and moves < escapes)
             res = nr.residual
             if nr.status == "above":
                 return _above(r, system, system.forces(), res, t0)
             if res <= target or (vstop >= 0 and system.energy() / N <= vstop):
                 break
+            if nr.status == "saddle":
+                # convexified Newton creeping off a saddle: move down along the unstable mode
+                st = unstable_direction(system, mass, inertia)
+                if st.direction is not None and escape(
+                        system, st.direction, float(system.semi_axes[:, 1].min())) > 0.0:
+                    moves += 1
+                    if progress is not None:
+                        progress("escape", moves, system.energy() / N, st.lowest, None)
             # Newton stalled (a contact opening or closing in the step, or a saddle): let FIRE
             # move on, three decades further or for POLISH_KICKS[cycle] steps, then polish again
             kick = POLISH_KICKS[cycle] if cycle < len(POLISH_KICKS) else maxsteps
@@ -211,6 +221,7 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         r.converged = res <= target or (vstop >= 0 and r.energy / N <= vstop)
         if vstop >= 0 and r.energy / N <= vstop:
             r.status = "energy below vstop"
+        r.escapes = moves
         if vstop < 0 and escapes > 0 and r.converged:
             r = _stabilise(system, mass, inertia, r, escapes, progress,
                            dict(ftol=ftol, ftol_rel=ftol_rel, maxsteps=maxsteps, comm=comm,
@@ -223,11 +234,11 @@ def _stabilise(system, mass, inertia, r, escapes, progress, kwargs):
     """relax's saddle escapes: while M has negative eigenvalues at the minimised state, move
     down along the lowest mode (stability.escape) and relax again (auto, no escapes)."""
     b_min = float(system.semi_axes[:, 1].min())
-    moves = 0
+    moves = r.escapes
     for _ in range(escapes + 1):
         st = unstable_direction(system, mass, inertia)
         r.n_negative = st.n_negative
-        if st.stable or st.direction is None or moves == escapes:
+        if st.stable or st.direction is None or moves >= escapes:
             break
         if escape(system, st.direction, b_min) <= 0.0:
             break                       # no lower energy along it: a round-off saddle
@@ -237,6 +248,7 @@ def _stabilise(system, mass, inertia, r, escapes, progress, kwargs):
         steps = r.steps
         r = relax(system, mass, inertia, minimizer="auto", escapes=0, **kwargs)
         r.steps += steps
+        moves += r.escapes
         if not r.converged or r.status == "energy below vstop":
             break
     r.escapes = moves

@@ -37,7 +37,7 @@ class NewtonResult(tuple):
     """(residual, iterations) of :func:`newton_polish`, with ``status``: "ftol" (residual <=
     ftol or zero force), "vstop" (V/N <= vstop), "above" (the minimum is certainly above
     vabove), "floor" (no step accepted: the round-off floor), "stalled" (see newton_polish),
-    "maxit"."""
+    "saddle" (newton_polish saddle_stop), "maxit"."""
 
     def __new__(cls, residual, iterations, status):
         t = super().__new__(cls, (residual, iterations))
@@ -156,6 +156,22 @@ class _Factorisation:
         self.comm.Allgatherv(local, [out, self.comm.allgather(nloc)])
         return out, neg
 
+    def solve_again(self, b):
+        """x with A x = b for the A of the last successful solve (its factorisation reused;
+        serial only); NaNs if there is none or the solve fails."""
+        PETSc = init()
+        n = self.rhs.getSize() if self.rhs is not None else len(b)
+        if self.ksp is None or self.comm is not None:
+            return np.full(n, np.nan)
+        try:
+            self.rhs.setArray(np.ascontiguousarray(b, dtype=float))
+            self.ksp.solve(self.rhs, self.x)
+            if self.ksp.getConvergedReason() < 0:
+                return np.full(n, np.nan)
+        except PETSc.Error:
+            return np.full(n, np.nan)
+        return self.x.getArray().copy()
+
     def destroy(self):
         # destroy every handle: a PC left to the garbage collector kept its MUMPS factor
         # (+46 MB per call at n = 3e4, 4.6 GB peak RSS for a 2D N = 1e4 relax)
@@ -214,7 +230,7 @@ STALL_FACTOR = 2.0
 
 def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, vstop=-1.0,
                   progress=None, vabove=-1.0, stall_above=-1.0, comm=None, convexify=False,
-                  floor_stall=False):
+                  floor_stall=False, saddle_stop=False):
     """Newton with the exact Hessian M and a backtracking line search, re-anchored each step.
 
     Each iteration solves (M + mu I) du = F at the current configuration (so the 3D exp-map
@@ -251,6 +267,11 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     iterations (docs/benchmarks.md).  One MUMPS factorisation is kept over such a polish:
     where the pattern of M + tau I is unchanged (every shift of an iteration, and the steps
     whose contacts do not change) MUMPS's analysis is reused.
+    saddle_stop (with convexify): stop with status "saddle" when each of the last STALL_WINDOW
+    iterations needed a shift (M indefinite) and the residual has not improved STALL_FACTOR-fold
+    over them: convexified steps creep off a saddle (about 100 iterations of 0.8-1 s on a
+    perturbed 2D N = 25,600 tiling, docs/benchmarks.md), and the caller can move off it along
+    the unstable mode instead (relax.stability).
     Returns a NewtonResult: (residual max_i max(|F_i|, |T_i|/B_i), iterations), .status.
     """
     if system.N * system.d_f < NEWTON_MUMPS_MIN_N:
@@ -264,6 +285,7 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     res, fr = residual_(system)
     tau = 0.0                     # convexify's extra shift (relative to max|diag M|)
     noisy = 0                     # accepted steps in a row whose energy change was round-off
+    indefinite = 0                # iterations in a row whose M needed convexify's shift
     it = 0
     status = "maxit"
     full_step = False             # the last step was a whole Newton step (the quadratic regime)
@@ -287,6 +309,7 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
                 tau = max(tau * CONVEX_GROWTH, CONVEX_SHIFT0)
                 du, neg = _solve(_shifted(M, row0, (shift_rel + tau) * scale), b, comm, factor)
             shifted = tau > 0.0
+            indefinite = indefinite + 1 if shifted else 0
             tau = tau / CONVEX_GROWTH if tau > CONVEX_SHIFT0 else 0.0
             newton_dir = bool(np.all(np.isfinite(du))) and float(F @ du) > 0.0
             if not newton_dir:
@@ -337,6 +360,9 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
                     break
                 if floor_stall and noisy >= STALL_WINDOW:
                     status = "floor"
+                    break
+                if saddle_stop and indefinite >= STALL_WINDOW:
+                    status = "saddle"
                     break
     finally:
         if factor is not None:

@@ -124,8 +124,9 @@ def _weighted(M, rng):
         # lambda_min + c_hi < (1 - 1/SHIFT_RATIO) c_hi): converges to the lowest mode of M
         x = b / np.linalg.norm(b)
         q = np.inf
+        _inertia(factor, M, c_hi, x)           # factorise M + c_hi I once
         for _ in range(INVERSE_ITERATIONS):
-            _, y = _inertia(factor, M, c_hi, x)
+            y = factor.solve_again(x)
             if not np.all(np.isfinite(y)):
                 break
             x_new = y / np.linalg.norm(y)
