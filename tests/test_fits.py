@@ -352,3 +352,25 @@ def test_saddles_are_left_out_and_named_in_the_report(tmp_path):
     from ellipslepc.studies.report import missing_packings
     assert missing_packings(out) == missing_packings(res)
     assert missing_packings(dataclasses.replace(out, saddles=[])) != missing_packings(res)
+
+
+def test_a_finite_size_series_gets_rows_of_each_N():
+    """Main-series packings of several N: the paper's rows pool them, and every N gets rows of
+    its own (quantity "... (2D, N = 60)"), fitted on its packings alone; one N, no such rows."""
+    one = fits.compute_fits(scaling_study())
+    assert not [r for r in one if ", N = " in r["quantity"]]
+    recs = []
+    for a in AM1:
+        for d in (1e-8, 1e-6, 1e-4):
+            for N, w in ((60, 0.3), (120, 0.6)):
+                recs.append(synth(1 + a, d, 1, N=N, w1=w * math.sqrt((d + DPHI0) * a),
+                                  w2=3 * a))
+    res = Results("synthetic.h5", dict(config=TOML, n_done=1, n_tasks=1, partial=0), recs)
+    rows = fits.compute_fits(res)
+    pooled = rows_of(rows, "omega_1 band median (2D)")
+    assert pooled["a (dphi)"]["N"] == [60, 120]
+    for N in (60, 120):
+        own = rows_of(rows, f"omega_1 band median (2D, N = {N})")
+        assert own["a (dphi)"]["N"] == [N]
+        assert own["a (dphi)"]["n"] == len(AM1) * 2      # its packings in the dphi range
+        assert abs(own["b (alpha-1)"]["ours"] - 0.5) < 0.05

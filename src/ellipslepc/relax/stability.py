@@ -8,9 +8,9 @@ packing under the translations' round-off) and returns a :class:`Stability`: the
 eigenvalues below -STABLE_REL max|diag M| (Sylvester's inertia of the LDL^T of
 M + STABLE_REL max|diag M| I; dense below DENSE_MAX unknowns) and, where there are any, a
 direction of negative curvature as a generalised displacement (the coordinates of
-:func:`~ellipslepc.relax.fire.apply_displacement`).  :func:`escape` moves the system down along it, to the lowest
-energy of a doubling line search on both signs.  Neither minimises: the caller (relax) minimises
-again from there and asks again.
+:func:`~ellipslepc.relax.fire.apply_displacement`).  :func:`escape` moves the system down
+along it, to the lowest energy of a doubling line search on both signs.  Neither minimises:
+the caller (relax) minimises again from there and asks again.
 
 Why: FIRE followed by Newton on the exact Hessian stops where the force vanishes, and Newton
 converges to saddles as readily as to minima.  Of the 1,221 packings of the 2D N = 240 study
@@ -68,7 +68,7 @@ class Stability:
 
 
 def _inertia(factor, M, shift, b):
-    """Negative eigenvalues of M + shift I (MUMPS LDL^T), and the solution of (M + shift I) x = b."""
+    """Negative eigenvalues of M + shift I (MUMPS LDL^T), and x with (M + shift I) x = b."""
     import scipy.sparse as sp
     x, neg = factor.solve(M + shift * sp.eye(M.shape[0], format="csr"), b)
     return neg, x

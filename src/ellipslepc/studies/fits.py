@@ -655,165 +655,172 @@ def compute_fits(res) -> List[dict]:
         rows.append(row)
 
     for dim in (2, 3):
-        recs = [r for r in main(res, dim) if alpha_in_range(r.attrs["alpha"], lo, hi)]
-        if not recs:
-            continue
-        D = f"{dim}D"
-        pk = [r for r in recs if r.attrs["dphi"] > 0]
-        if not pk:
-            continue
-        dlo, dhi = dphi_range(res, dim)
-        arng = f"{lo:g} < alpha-1 <= {hi:g}"
-        drng = f"{dlo:g} <= dphi <= {dhi:g}"
-        sets = ensemble_table(pk, bins)
-        in_d = [s for s in sets if dphi_in_range(s["dphi"], dlo, dhi)]
-        d0 = min(s["dphi"] for s in sets)
-        at_d0 = [s for s in sets if s["dphi"] == d0]
+        recs_dim = [r for r in main(res, dim) if alpha_in_range(r.attrs["alpha"], lo, hi)]
+        Ns = sorted({int(r.attrs["N"]) for r in recs_dim})
+        # every N together (the paper's rows), and each N alone where there are several (a
+        # finite-size series: does a gap to the paper close with N?)
+        groups = [(f"{dim}D", recs_dim)]
+        if len(Ns) > 1:
+            groups += [(f"{dim}D, N = {N}", [r for r in recs_dim if int(r.attrs["N"]) == N])
+                       for N in Ns]
+        for D, recs in groups:
+            if not recs:
+                continue
+            pk = [r for r in recs if r.attrs["dphi"] > 0]
+            if not pk:
+                continue
+            dlo, dhi = dphi_range(res, dim)
+            arng = f"{lo:g} < alpha-1 <= {hi:g}"
+            drng = f"{dlo:g} <= dphi <= {dhi:g}"
+            sets = ensemble_table(pk, bins)
+            in_d = [s for s in sets if dphi_in_range(s["dphi"], dlo, dhi)]
+            d0 = min(s["dphi"] for s in sets)
+            at_d0 = [s for s in sets if s["dphi"] == d0]
 
-        def srecs(ss):
-            return [r for s in ss for r in s["records"]]
+            def srecs(ss):
+                return [r for s in ss for r in s["records"]]
 
-        def fit_sets(q, law1, law2, ss, key, pa, pb, est, rng, pspan=None):
-            """a (dphi), b (alpha-1) of y over the sets ss (b only with one dphi)."""
-            y = np.array([s[key] if np.isscalar(s[key]) else s[key][0] for s in ss], float)
-            xd = np.array([s["dphi"] for s in ss])
-            xa = np.array([s["alpha"] - 1 for s in ss])
-            rr = srecs(ss)
+            def fit_sets(q, law1, law2, ss, key, pa, pb, est, rng, pspan=None):
+                """a (dphi), b (alpha-1) of y over the sets ss (b only with one dphi)."""
+                y = np.array([s[key] if np.isscalar(s[key]) else s[key][0] for s in ss], float)
+                xd = np.array([s["dphi"] for s in ss])
+                xa = np.array([s["alpha"] - 1 for s in ss])
+                rr = srecs(ss)
+                if len(set(xd)) > 1:
+                    a, se, n, _ = fit_loglog(y, xd, xa)
+                    add(q, law1, "a (dphi)", pa, a[0], se[0], n, rng, rr, xa, xd, est,
+                        paper_span=pspan)
+                    add(q, law1, "b (alpha-1)", pb, a[1], se[1], n, rng, rr, xa, xd, est)
+                else:
+                    a, se, n, _ = fit_loglog(y, xa)
+                    add(q, law2, "b (alpha-1)", pb, a[0], se[0], n,
+                        rng + (f", dphi={xd[0]:g}" if len(xd) else ""), rr, xa, xd, est,
+                        why="" if len(xd) else f"no sets with {drng}")
+
+            def fit_offset(q, law, ss, key, pa, pb, est, pspan=None):
+                y = np.array([s[key] if np.isscalar(s[key]) else s[key][0] for s in ss], float)
+                xd = np.array([s["dphi"] for s in ss])
+                xa = np.array([s["alpha"] - 1 for s in ss])
+                f = fit_loglog_offset(y, xd, xa)
+                note = f"{arng}, all dphi > 0"
+                if math.isfinite(f["dphi_0"]):
+                    note += f", dphi_0 = {f['dphi_0']:.2g}" + (
+                        f" ± {f['dphi_0_se']:.1g}" if math.isfinite(f["dphi_0_se"]) else "")
+                why = "" if len(set(xd)) >= 3 else "fewer than 3 dphi"
+                rr = srecs(ss)
+                add(q, law, "a (dphi)", pa, f["coef"][0], f["se"][0], f["n"], note, rr, xa, xd,
+                    est, why, paper_span=pspan)
+                add(q, law, "b (alpha-1)", pb, f["coef"][1], f["se"][1], f["n"], note, rr, xa, xd,
+                    est, why)
+
+            # omega_1: the ensemble D(omega) peak (main), with an offset, and the band medians
+            ens = "low-band peak of the ensemble D(omega) of each (alpha, dphi) set (Sec. III A)"
+            span_w1 = _decades(PAPER_DPHI_RANGE[dim])           # Figs. 9b, 10b
+            span_ds = 4.0 if dim == 2 else 2.0                  # Fig. 15 insets: 1e-8 (1e-6)..1e-4
+            fit_sets(f"omega_1 ({D})", "omega_1 ~ dphi^a (alpha-1)^b", "omega_1 ~ (alpha-1)^b",
+                     in_d, "omega_1", 0.5, 0.5, ens + "; the paper's dphi range (Figs. 9b, 10b)",
+                     f"{arng}, {drng}", pspan=span_w1)
+            fit_offset(f"omega_1 offset fit ({D})", "omega_1 = A (dphi + dphi_0)^a (alpha-1)^b",
+                       sets, "omega_1", 0.5, 0.5, ens + "; every dphi > 0, dphi_0 fitted",
+                       pspan=span_w1)
+            med = [r for r in pk if dphi_in_range(r.attrs["dphi"], dlo, dhi)]
+            bm = np.array([band_medians(r) for r in med]).reshape(-1, 2)
+            xd = np.array([r.attrs["dphi"] for r in med])
+            xa = np.array([r.attrs["alpha"] - 1 for r in med])
+            est = "median frequency of the quartic band, per packing"
+            law = "median_low ~ dphi^a (alpha-1)^b"
             if len(set(xd)) > 1:
-                a, se, n, _ = fit_loglog(y, xd, xa)
-                add(q, law1, "a (dphi)", pa, a[0], se[0], n, rng, rr, xa, xd, est,
-                    paper_span=pspan)
-                add(q, law1, "b (alpha-1)", pb, a[1], se[1], n, rng, rr, xa, xd, est)
+                a, se, n, _ = fit_loglog(bm[:, 0], xd, xa)
+                add(f"omega_1 band median ({D})", law, "a (dphi)", 0.5, a[0], se[0], n,
+                    f"{arng}, {drng}", med, xa, xd, est)
+                add(f"omega_1 band median ({D})", law, "b (alpha-1)", 0.5, a[1], se[1], n,
+                    f"{arng}, {drng}", med, xa, xd, est)
             else:
+                a, se, n, _ = fit_loglog(bm[:, 0], xa)
+                add(f"omega_1 band median ({D})", "median_low ~ (alpha-1)^b", "b (alpha-1)", 0.5,
+                    a[0], se[0], n, f"{arng}, {drng}", med, xa, xd, est)
+            # omega_2, omega_3 at the smallest dphi (Figs. 9a, 10a), where omega_2 < omega_3
+            tracked = [s for s in at_d0 if np.isfinite(s["omega_2"]) and np.isfinite(s["omega_3"])
+                       and s["omega_2"] < s["omega_3"]]
+            xa = np.array([s["alpha"] - 1 for s in tracked])
+            for key, paper in (("omega_2", 1.0), ("omega_3", 0.5)):
+                y = np.array([s[key] for s in tracked], dtype=float)
                 a, se, n, _ = fit_loglog(y, xa)
-                add(q, law2, "b (alpha-1)", pb, a[0], se[0], n,
-                    rng + (f", dphi={xd[0]:g}" if len(xd) else ""), rr, xa, xd, est,
-                    why="" if len(xd) else f"no sets with {drng}")
-
-        def fit_offset(q, law, ss, key, pa, pb, est, pspan=None):
-            y = np.array([s[key] if np.isscalar(s[key]) else s[key][0] for s in ss], float)
-            xd = np.array([s["dphi"] for s in ss])
-            xa = np.array([s["alpha"] - 1 for s in ss])
-            f = fit_loglog_offset(y, xd, xa)
-            note = f"{arng}, all dphi > 0"
-            if math.isfinite(f["dphi_0"]):
-                note += f", dphi_0 = {f['dphi_0']:.2g}" + (
-                    f" ± {f['dphi_0_se']:.1g}" if math.isfinite(f["dphi_0_se"]) else "")
-            why = "" if len(set(xd)) >= 3 else "fewer than 3 dphi"
-            rr = srecs(ss)
-            add(q, law, "a (dphi)", pa, f["coef"][0], f["se"][0], f["n"], note, rr, xa, xd,
-                est, why, paper_span=pspan)
-            add(q, law, "b (alpha-1)", pb, f["coef"][1], f["se"][1], f["n"], note, rr, xa, xd,
-                est, why)
-
-        # omega_1: the ensemble D(omega) peak (main), with an offset, and the band medians
-        ens = "low-band peak of the ensemble D(omega) of each (alpha, dphi) set (Sec. III A)"
-        span_w1 = _decades(PAPER_DPHI_RANGE[dim])           # Figs. 9b, 10b
-        span_ds = 4.0 if dim == 2 else 2.0                  # Fig. 15 insets: 1e-8 (1e-6)..1e-4
-        fit_sets(f"omega_1 ({D})", "omega_1 ~ dphi^a (alpha-1)^b", "omega_1 ~ (alpha-1)^b",
-                 in_d, "omega_1", 0.5, 0.5, ens + "; the paper's dphi range (Figs. 9b, 10b)",
-                 f"{arng}, {drng}", pspan=span_w1)
-        fit_offset(f"omega_1 offset fit ({D})", "omega_1 = A (dphi + dphi_0)^a (alpha-1)^b",
-                   sets, "omega_1", 0.5, 0.5, ens + "; every dphi > 0, dphi_0 fitted",
-                   pspan=span_w1)
-        med = [r for r in pk if dphi_in_range(r.attrs["dphi"], dlo, dhi)]
-        bm = np.array([band_medians(r) for r in med]).reshape(-1, 2)
-        xd = np.array([r.attrs["dphi"] for r in med])
-        xa = np.array([r.attrs["alpha"] - 1 for r in med])
-        est = "median frequency of the quartic band, per packing"
-        law = "median_low ~ dphi^a (alpha-1)^b"
-        if len(set(xd)) > 1:
-            a, se, n, _ = fit_loglog(bm[:, 0], xd, xa)
-            add(f"omega_1 band median ({D})", law, "a (dphi)", 0.5, a[0], se[0], n,
-                f"{arng}, {drng}", med, xa, xd, est)
-            add(f"omega_1 band median ({D})", law, "b (alpha-1)", 0.5, a[1], se[1], n,
-                f"{arng}, {drng}", med, xa, xd, est)
-        else:
-            a, se, n, _ = fit_loglog(bm[:, 0], xa)
-            add(f"omega_1 band median ({D})", "median_low ~ (alpha-1)^b", "b (alpha-1)", 0.5,
-                a[0], se[0], n, f"{arng}, {drng}", med, xa, xd, est)
-        # omega_2, omega_3 at the smallest dphi (Figs. 9a, 10a), where omega_2 < omega_3
-        tracked = [s for s in at_d0 if np.isfinite(s["omega_2"]) and np.isfinite(s["omega_3"])
-                   and s["omega_2"] < s["omega_3"]]
-        xa = np.array([s["alpha"] - 1 for s in tracked])
-        for key, paper in (("omega_2", 1.0), ("omega_3", 0.5)):
-            y = np.array([s[key] for s in tracked], dtype=float)
+                add(f"{key} ({D})", f"{key} ~ (alpha-1)^b", "b (alpha-1)", paper, a[0], se[0], n,
+                    f"{arng}, dphi={d0:g}, where omega_2 < omega_3", srecs(tracked), xa, [d0],
+                    ens.replace("low-band peak", "intermediate peak" if key == "omega_2" else
+                                "largest omega < 1 with D < 0.15"),
+                    why=f"omega_2 < omega_3 at fewer than 2 alpha (dphi={d0:g})")
+            r0 = srecs(at_d0)
+            y = np.array([band_medians(r)[1] for r in r0])
+            xa = np.array([r.attrs["alpha"] - 1 for r in r0])
             a, se, n, _ = fit_loglog(y, xa)
-            add(f"{key} ({D})", f"{key} ~ (alpha-1)^b", "b (alpha-1)", paper, a[0], se[0], n,
-                f"{arng}, dphi={d0:g}, where omega_2 < omega_3", srecs(tracked), xa, [d0],
-                ens.replace("low-band peak", "intermediate peak" if key == "omega_2" else
-                            "largest omega < 1 with D < 0.15"),
-                why=f"omega_2 < omega_3 at fewer than 2 alpha (dphi={d0:g})")
-        r0 = srecs(at_d0)
-        y = np.array([band_medians(r)[1] for r in r0])
-        xa = np.array([r.attrs["alpha"] - 1 for r in r0])
-        a, se, n, _ = fit_loglog(y, xa)
-        add(f"omega_2 band median ({D})", "median_mid ~ (alpha-1)^b", "b (alpha-1)", 1.0, a[0],
-            se[0], n, f"{arng}, dphi={d0:g}", r0, xa, [d0],
-            "median frequency of the rest of the rotational band, per packing")
-        # <delta*>: mean over every analysed quartic-band mode of each set
-        qs = [s for s in sets if s["delta_star"][2] > 0]
-        if qs:
-            est = "<delta*>: mean over every analysed quartic-band mode of each set"
-            fit_sets(f"delta* ({D})", "delta* ~ dphi^a (alpha-1)^b", "delta* ~ (alpha-1)^b",
-                     [s for s in qs if dphi_in_range(s["dphi"], dlo, dhi)], "delta_star",
-                     0.5, -0.25, est + "; the paper's dphi range (Figs. 9b, 10b)",
-                     f"{arng}, {drng}", pspan=span_ds)
-            if len({s["dphi"] for s in qs}) >= 3:
-                fit_offset(f"delta* offset fit ({D})",
-                           "delta* = A (dphi + dphi_0)^a (alpha-1)^b", qs, "delta_star", 0.5,
-                           -0.25, est + "; every dphi > 0, dphi_0 fitted", pspan=span_ds)
-        # 1 - e_0 . e_0^DM of the quartic band (Sec. I: ~ dphi^2; no figure in the paper)
-        es = [s for s in e0_table(pk) if s["median"] > 0]
-        if es:
-            ey = np.array([s["median"] for s in es], dtype=float)
-            exd = np.array([s["dphi"] for s in es])
-            exa = np.array([s["alpha"] - 1 for s in es])
-            if len(set(exa)) > 1:
-                a, se, n, _ = fit_loglog(ey, exd, exa)
-            else:
-                a, se, n, _ = fit_loglog(ey, exd)
-            add(f"1 - e_0.e_0^DM ({D})", "1 - e_0.e_0^DM ~ dphi^a" + (" (alpha-1)^b"
-                                                                   if len(set(exa)) > 1 else ""),
-                "a (dphi)", 2.0, a[0], se[0], n, f"{arng}, every dphi > 0 with quartic data",
-                srecs(es), exa, exd,
-                "median of 1 - e_0.e_0^DM = 1 - sqrt(1 - null_defect) over the analysed "
-                "quartic-band modes of each (alpha, dphi) set",
-                why="" if len(set(exd)) > 1 else "quartic-band data at fewer than 2 dphi",
-                paper_span=span_w1)
-        # <T> of the low and intermediate bands at the smallest dphi (Figs. 16b, 17 insets)
-        T = np.array([low_mid_T(r) for r in r0]).reshape(-1, 2)
-        for j, band in ((0, "low"), (1, "intermediate")):
-            a, se, n, _ = fit_loglog(T[:, j], xa)
-            add(f"<T> {band} band ({D})", "<T> ~ (alpha-1)^b", "b (alpha-1)",
-                1.5 if dim == 2 else 1.25, a[0], se[0], n, f"{arng}, dphi={d0:g}", r0, xa,
-                [d0], f"mean translational content of the {band} band, per packing",
-                paper_span=_decades([1e-3, 5e-2]))           # Figs. 16b, 17: 1.001..1.05
-        # Fig. 12 insets: low band H ~ dphi^2, intermediate/high band -S ~ dphi
-        a_ = nearest(values_of(pk, "alpha"), 1.05)
-        rr = sel(pk, alpha=a_) if a_ is not None else []
-        if len({r.attrs["dphi"] for r in rr}) >= 3:
-            Hl, Sh, xs, used = [], [], [], []
-            for r in rr:
-                nt = ~np.asarray(r["trivial"], dtype=bool)
-                nq = int(r.attrs["n_quartic"])
-                if nq < 1:
-                    continue
-                u2 = float(r.attrs["omega_unit"]) ** 2
-                hp = np.asarray(r["h_projection"])[nt] * u2
-                spj = np.asarray(r["s_projection"])[nt] * u2
-                Hl.append(np.median(hp[:nq]))
-                Sh.append(np.median(spj[nq:]))
-                xs.append(r.attrs["dphi"])
-                used.append(r)
-            if len(xs) >= 3:
-                est = "median over the band's modes, per packing"
-                a, se, n, _ = fit_loglog(Hl, xs)
-                add(f"H_i low band ({D}, alpha={a_:g})", "H ~ dphi^a (median)", "a (dphi)", 2.0,
-                    a[0], se[0], n, f"alpha={a_:g}, all dphi > 0", used, [], xs, est,
-                    paper_span=3.0)                          # Fig. 12: 1e-6..1e-3
-                a, se, n, _ = fit_loglog(Sh, xs)
-                add(f"-S_i upper bands ({D}, alpha={a_:g})", "-S ~ dphi^a (median)",
-                    "a (dphi)", 1.0, a[0], se[0], n, f"alpha={a_:g}, all dphi > 0", used, [],
-                    xs, est, paper_span=3.0)
+            add(f"omega_2 band median ({D})", "median_mid ~ (alpha-1)^b", "b (alpha-1)", 1.0, a[0],
+                se[0], n, f"{arng}, dphi={d0:g}", r0, xa, [d0],
+                "median frequency of the rest of the rotational band, per packing")
+            # <delta*>: mean over every analysed quartic-band mode of each set
+            qs = [s for s in sets if s["delta_star"][2] > 0]
+            if qs:
+                est = "<delta*>: mean over every analysed quartic-band mode of each set"
+                fit_sets(f"delta* ({D})", "delta* ~ dphi^a (alpha-1)^b", "delta* ~ (alpha-1)^b",
+                         [s for s in qs if dphi_in_range(s["dphi"], dlo, dhi)], "delta_star",
+                         0.5, -0.25, est + "; the paper's dphi range (Figs. 9b, 10b)",
+                         f"{arng}, {drng}", pspan=span_ds)
+                if len({s["dphi"] for s in qs}) >= 3:
+                    fit_offset(f"delta* offset fit ({D})",
+                               "delta* = A (dphi + dphi_0)^a (alpha-1)^b", qs, "delta_star", 0.5,
+                               -0.25, est + "; every dphi > 0, dphi_0 fitted", pspan=span_ds)
+            # 1 - e_0 . e_0^DM of the quartic band (Sec. I: ~ dphi^2; no figure in the paper)
+            es = [s for s in e0_table(pk) if s["median"] > 0]
+            if es:
+                ey = np.array([s["median"] for s in es], dtype=float)
+                exd = np.array([s["dphi"] for s in es])
+                exa = np.array([s["alpha"] - 1 for s in es])
+                if len(set(exa)) > 1:
+                    a, se, n, _ = fit_loglog(ey, exd, exa)
+                else:
+                    a, se, n, _ = fit_loglog(ey, exd)
+                law = "1 - e_0.e_0^DM ~ dphi^a" + (" (alpha-1)^b" if len(set(exa)) > 1 else "")
+                add(f"1 - e_0.e_0^DM ({D})", law,
+                    "a (dphi)", 2.0, a[0], se[0], n, f"{arng}, every dphi > 0 with quartic data",
+                    srecs(es), exa, exd,
+                    "median of 1 - e_0.e_0^DM = 1 - sqrt(1 - null_defect) over the analysed "
+                    "quartic-band modes of each (alpha, dphi) set",
+                    why="" if len(set(exd)) > 1 else "quartic-band data at fewer than 2 dphi",
+                    paper_span=span_w1)
+            # <T> of the low and intermediate bands at the smallest dphi (Figs. 16b, 17 insets)
+            T = np.array([low_mid_T(r) for r in r0]).reshape(-1, 2)
+            for j, band in ((0, "low"), (1, "intermediate")):
+                a, se, n, _ = fit_loglog(T[:, j], xa)
+                add(f"<T> {band} band ({D})", "<T> ~ (alpha-1)^b", "b (alpha-1)",
+                    1.5 if dim == 2 else 1.25, a[0], se[0], n, f"{arng}, dphi={d0:g}", r0, xa,
+                    [d0], f"mean translational content of the {band} band, per packing",
+                    paper_span=_decades([1e-3, 5e-2]))           # Figs. 16b, 17: 1.001..1.05
+            # Fig. 12 insets: low band H ~ dphi^2, intermediate/high band -S ~ dphi
+            a_ = nearest(values_of(pk, "alpha"), 1.05)
+            rr = sel(pk, alpha=a_) if a_ is not None else []
+            if len({r.attrs["dphi"] for r in rr}) >= 3:
+                Hl, Sh, xs, used = [], [], [], []
+                for r in rr:
+                    nt = ~np.asarray(r["trivial"], dtype=bool)
+                    nq = int(r.attrs["n_quartic"])
+                    if nq < 1:
+                        continue
+                    u2 = float(r.attrs["omega_unit"]) ** 2
+                    hp = np.asarray(r["h_projection"])[nt] * u2
+                    spj = np.asarray(r["s_projection"])[nt] * u2
+                    Hl.append(np.median(hp[:nq]))
+                    Sh.append(np.median(spj[nq:]))
+                    xs.append(r.attrs["dphi"])
+                    used.append(r)
+                if len(xs) >= 3:
+                    est = "median over the band's modes, per packing"
+                    a, se, n, _ = fit_loglog(Hl, xs)
+                    add(f"H_i low band ({D}, alpha={a_:g})", "H ~ dphi^a (median)", "a (dphi)", 2.0,
+                        a[0], se[0], n, f"alpha={a_:g}, all dphi > 0", used, [], xs, est,
+                        paper_span=3.0)                          # Fig. 12: 1e-6..1e-3
+                    a, se, n, _ = fit_loglog(Sh, xs)
+                    add(f"-S_i upper bands ({D}, alpha={a_:g})", "-S ~ dphi^a (median)",
+                        "a (dphi)", 1.0, a[0], se[0], n, f"alpha={a_:g}, all dphi > 0", used, [],
+                        xs, est, paper_span=3.0)
     return rows
