@@ -345,8 +345,13 @@ def test_e0_exponent_row_in_the_scaling_table(tmp_path):
     res = results(e0_study())
     row, = [r for r in fits.compute_fits(res) if r["quantity"] == "1 - e_0.e_0^DM (2D)"]
     assert row["variable"] == "a (dphi)" and row["paper"] == 2.0
-    assert row["ours"] == pytest.approx(2.0, abs=1e-6) and row["n"] == 15
+    # the paper's dphi range (1e-7 ... 1e-2 in 2D): the sets at 1e-8 are left out
+    assert row["ours"] == pytest.approx(2.0, abs=1e-6) and row["n"] == 12
     assert row["verdict"].startswith("reproduced")
+    # every dphi with an offset (here none: exactly dphi^2)
+    off, = [r for r in fits.compute_fits(res)
+            if r["quantity"] == "1 - e_0.e_0^DM offset fit (2D)"]
+    assert off["ours"] == pytest.approx(2.0, abs=1e-3) and off["n"] == 15
     text = open(write_report(res, {}, str(tmp_path / "r.md"), str(tmp_path))).read()
     header = [ln for ln in text.splitlines() if ln.startswith("| quantity |")][0]
     cols = [c.strip() for c in header.strip("|").split("|")]

@@ -771,7 +771,12 @@ def compute_fits(res) -> List[dict]:
                                "delta* = A (dphi + dphi_0)^a (alpha-1)^b", qs, "delta_star", 0.5,
                                -0.25, est + "; every dphi > 0, dphi_0 fitted", pspan=span_ds)
             # 1 - e_0 . e_0^DM of the quartic band (Sec. I: ~ dphi^2; no figure in the paper)
-            es = [s for s in e0_table(pk) if s["median"] > 0]
+            # fitted over the paper's dphi range, as omega_1 and delta* (the onset's own
+            # compression of ~1e-8 flattens it below), and again over every dphi with an offset
+            e_all = [s for s in e0_table(pk) if s["median"] > 0]
+            es = [s for s in e_all if dphi_in_range(s["dphi"], dlo, dhi)]
+            e_est = ("median of 1 - e_0.e_0^DM = 1 - sqrt(1 - null_defect) over the analysed "
+                     "quartic-band modes of each (alpha, dphi) set")
             if es:
                 ey = np.array([s["median"] for s in es], dtype=float)
                 exd = np.array([s["dphi"] for s in es])
@@ -782,11 +787,22 @@ def compute_fits(res) -> List[dict]:
                     a, se, n, _ = fit_loglog(ey, exd)
                 law = "1 - e_0.e_0^DM ~ dphi^a" + (" (alpha-1)^b" if len(set(exa)) > 1 else "")
                 add(f"1 - e_0.e_0^DM ({D})", law,
-                    "a (dphi)", 2.0, a[0], se[0], n, f"{arng}, every dphi > 0 with quartic data",
-                    srecs(es), exa, exd,
-                    "median of 1 - e_0.e_0^DM = 1 - sqrt(1 - null_defect) over the analysed "
-                    "quartic-band modes of each (alpha, dphi) set",
+                    "a (dphi)", 2.0, a[0], se[0], n, f"{arng}, {drng}, quartic data",
+                    srecs(es), exa, exd, e_est + "; the paper's dphi range (Figs. 9b, 10b)",
                     why="" if len(set(exd)) > 1 else "quartic-band data at fewer than 2 dphi",
+                    paper_span=span_w1)
+            if len({s["dphi"] for s in e_all}) >= 3 and len({s["alpha"] for s in e_all}) > 1:
+                f = fit_loglog_offset([s["median"] for s in e_all], [s["dphi"] for s in e_all],
+                                      [s["alpha"] - 1 for s in e_all])
+                note = f"{arng}, all dphi > 0 with quartic data"
+                if math.isfinite(f["dphi_0"]):
+                    note += f", dphi_0 = {f['dphi_0']:.2g}" + (
+                        f" ± {f['dphi_0_se']:.1g}" if math.isfinite(f["dphi_0_se"]) else "")
+                add(f"1 - e_0.e_0^DM offset fit ({D})",
+                    "1 - e_0.e_0^DM = A (dphi + dphi_0)^a (alpha-1)^b", "a (dphi)", 2.0,
+                    f["coef"][0], f["se"][0], f["n"], note, srecs(e_all),
+                    np.array([s["alpha"] - 1 for s in e_all]),
+                    np.array([s["dphi"] for s in e_all]), e_est + "; every dphi > 0, dphi_0 fitted",
                     paper_span=span_w1)
             # <T> of the low and intermediate bands at the smallest dphi (Figs. 16b, 17 insets)
             T = np.array([low_mid_T(r) for r in r0]).reshape(-1, 2)
