@@ -307,9 +307,11 @@ def test_newton_stall_rule_stops_steps_that_change_nothing(monkeypatch):
     s.set_configuration(*start)
     r = newton_polish(s, maxit=40, floor_stall=True)
     assert r.status == "floor" and mn.STALL_WINDOW <= r.iterations < 40
-    # a real polish is never taken for a stall, nor stopped above the floor
+    # a real polish is never taken for a stall above the floor scale, nor stopped above it
+    # (with stall_above = 0 a polish that sits at the floor for STALL_WINDOW noisy steps is
+    # "stalled" by construction; that depends on round-off)
     monkeypatch.undo()
-    for kw in (dict(stall_above=0.0), dict(floor_stall=True)):
+    for kw in (dict(stall_above=1e-13), dict(floor_stall=True)):
         s.set_configuration(*start)
         r = newton_polish(s, **kw)
         assert r.status != "stalled" and r.residual < 1e-13

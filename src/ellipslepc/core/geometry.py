@@ -103,48 +103,67 @@ def _generator_t(mu, k, u, e1, e2, t, d):
 
 
 @njit(cache=True, inline="always")
+def _frame_of(k, mu, semi, Q, dQ, d2Q, d, second, e1, e2, t, sv):
+    """Q[k], dQ[k] and, when `second`, d2Q[k] of the unit axis mu[k] (frames_into's body)."""
+    dr = 1 if d == 2 else 2
+    A2 = semi[k, 0] ** 2
+    B2 = semi[k, 1] ** 2
+    g = A2 - B2
+    for p in range(d):
+        for q in range(d):
+            Q[k, p, q] = g * mu[k, p] * mu[k, q]
+        Q[k, p, p] += B2
+    if d == 3:
+        tangent_of(mu, k, e1, e2)
+    for u in range(dr):
+        _generator_t(mu, k, u, e1, e2, t[u], d)
+        for p in range(d):
+            for q in range(d):
+                dQ[k, u, p, q] = g * (t[u, p] * mu[k, q] + mu[k, p] * t[u, q])
+    if second:
+        for u in range(dr):
+            for v in range(dr):
+                # s = (E_u t_v + E_v t_u) / 2
+                if d == 2:
+                    sv[0] = -t[v, 1]            # J t = (-t_y, t_x); both terms alike
+                    sv[1] = t[v, 0]
+                else:
+                    eu = e1 if u == 0 else e2
+                    ev = e1 if v == 0 else e2
+                    sv[0] = 0.5 * ((eu[1] * t[v, 2] - eu[2] * t[v, 1])
+                                   + (ev[1] * t[u, 2] - ev[2] * t[u, 1]))
+                    sv[1] = 0.5 * ((eu[2] * t[v, 0] - eu[0] * t[v, 2])
+                                   + (ev[2] * t[u, 0] - ev[0] * t[u, 2]))
+                    sv[2] = 0.5 * ((eu[0] * t[v, 1] - eu[1] * t[v, 0])
+                                   + (ev[0] * t[u, 1] - ev[1] * t[u, 0]))
+                for p in range(d):
+                    for q in range(d):
+                        d2Q[k, u, v, p, q] = g * (sv[p] * mu[k, q] + mu[k, p] * sv[q]
+                                                  + t[u, p] * t[v, q] + t[v, p] * t[u, q])
+
+
+@njit(cache=True, inline="always")
 def frames_into(mu, semi, Q, dQ, d2Q, d, second):
     """Q (N,d,d), dQ (N,d_r,d,d) and, when `second`, d2Q (N,d_r,d_r,d,d) of unit axes mu."""
-    dr = 1 if d == 2 else 2
     e1 = np.empty(3)
     e2 = np.empty(3)
     t = np.empty((2, 3))
     sv = np.empty(3)
     for k in range(mu.shape[0]):
-        A2 = semi[k, 0] ** 2
-        B2 = semi[k, 1] ** 2
-        g = A2 - B2
-        for p in range(d):
-            for q in range(d):
-                Q[k, p, q] = g * mu[k, p] * mu[k, q]
-            Q[k, p, p] += B2
-        if d == 3:
-            tangent_of(mu, k, e1, e2)
-        for u in range(dr):
-            _generator_t(mu, k, u, e1, e2, t[u], d)
-            for p in range(d):
-                for q in range(d):
-                    dQ[k, u, p, q] = g * (t[u, p] * mu[k, q] + mu[k, p] * t[u, q])
-        if second:
-            for u in range(dr):
-                for v in range(dr):
-                    # s = (E_u t_v + E_v t_u) / 2
-                    if d == 2:
-                        sv[0] = -t[v, 1]            # J t = (-t_y, t_x); both terms alike
-                        sv[1] = t[v, 0]
-                    else:
-                        eu = e1 if u == 0 else e2
-                        ev = e1 if v == 0 else e2
-                        sv[0] = 0.5 * ((eu[1] * t[v, 2] - eu[2] * t[v, 1])
-                                       + (ev[1] * t[u, 2] - ev[2] * t[u, 1]))
-                        sv[1] = 0.5 * ((eu[2] * t[v, 0] - eu[0] * t[v, 2])
-                                       + (ev[2] * t[u, 0] - ev[0] * t[u, 2]))
-                        sv[2] = 0.5 * ((eu[0] * t[v, 1] - eu[1] * t[v, 0])
-                                       + (ev[0] * t[u, 1] - ev[1] * t[u, 0]))
-                    for p in range(d):
-                        for q in range(d):
-                            d2Q[k, u, v, p, q] = g * (sv[p] * mu[k, q] + mu[k, p] * sv[q]
-                                                      + t[u, p] * t[v, q] + t[v, p] * t[u, q])
+        _frame_of(k, mu, semi, Q, dQ, d2Q, d, second, e1, e2, t, sv)
+
+
+@njit(cache=True, inline="always")
+def frames_rows_into(mu, semi, Q, dQ, rows, d):
+    """Q and dQ (as frames_into, no d2Q) of the particles `rows` only, bitwise the same values:
+    an MPI rank's owned particles and their ghosts (relax.fire)."""
+    e1 = np.empty(3)
+    e2 = np.empty(3)
+    t = np.empty((2, 3))
+    sv = np.empty(3)
+    d2Q = np.empty((1, 1, 1, 1, 1))
+    for r in range(rows.shape[0]):
+        _frame_of(rows[r], mu, semi, Q, dQ, d2Q, d, False, e1, e2, t, sv)
 
 
 @njit(cache=True, inline="always")

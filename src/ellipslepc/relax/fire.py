@@ -93,25 +93,30 @@ def _make_fire(d, dr):
         """mu_k <- exp([w]x) mu_k with w the rotation increment (geometry's exp map)."""
         geo.exp_map(mu, k, w, e1, e2, ax, mu, d, False)
 
+    @njit(cache=True, inline="always")
+    def move_one(pos, mu, vel, dt, k, e1, e2, wbuf, om, ax):
+        """Particle k: x += dt v; rotation by dt omega, omega carried into the new tangent basis
+        (3D)."""
+        for p in range(d):
+            pos[k, p] += dt * vel[k, p]
+        for u in range(dr):
+            wbuf[u] = dt * vel[k, d + u]
+        if d == 3:
+            geo.tangent_of(mu, k, e1, e2)
+            for p in range(3):
+                om[p] = vel[k, 3] * e1[p] + vel[k, 4] * e2[p]
+            rotate(mu, k, wbuf, e1, e2, ax)
+            geo.tangent_of(mu, k, e1, e2)
+            vel[k, 3] = om[0] * e1[0] + om[1] * e1[1] + om[2] * e1[2]
+            vel[k, 4] = om[0] * e2[0] + om[1] * e2[1] + om[2] * e2[2]
+        else:
+            rotate(mu, k, wbuf, e1, e2, ax)
+
     @njit(cache=True)
     def move(pos, mu, vel, dt, e1, e2, wbuf, om, ax):
         """x += dt v; rotations by dt omega, carrying omega into the new tangent basis (3D)."""
-        N = pos.shape[0]
-        for k in range(N):
-            for p in range(d):
-                pos[k, p] += dt * vel[k, p]
-            for u in range(dr):
-                wbuf[u] = dt * vel[k, d + u]
-            if d == 3:
-                geo.tangent_of(mu, k, e1, e2)
-                for p in range(3):
-                    om[p] = vel[k, 3] * e1[p] + vel[k, 4] * e2[p]
-                rotate(mu, k, wbuf, e1, e2, ax)
-                geo.tangent_of(mu, k, e1, e2)
-                vel[k, 3] = om[0] * e1[0] + om[1] * e1[1] + om[2] * e1[2]
-                vel[k, 4] = om[0] * e2[0] + om[1] * e2[1] + om[2] * e2[2]
-            else:
-                rotate(mu, k, wbuf, e1, e2, ax)
+        for k in range(pos.shape[0]):
+            move_one(pos, mu, vel, dt, k, e1, e2, wbuf, om, ax)
 
     @njit(cache=True)
     def workspace(N):
@@ -122,10 +127,11 @@ def _make_fire(d, dr):
                 np.empty(3), np.empty(3))
 
     @njit(cache=True)
-    def max_residual(F, semi):
-        """max_i max(|F_i|, |T_i| / B_i)."""
+    def max_residual_rows(F, semi, rows):
+        """max over i in rows of max(|F_i|, |T_i| / B_i)."""
         res = 0.0
-        for k in range(F.shape[0]):
+        for r in range(rows.shape[0]):
+            k = rows[r]
             ft = 0.0
             for p in range(d):
                 ft += F[k, p] ** 2
@@ -136,6 +142,11 @@ def _make_fire(d, dr):
             if r1 > res:
                 res = r1
         return res
+
+    @njit(cache=True)
+    def max_residual(F, semi):
+        """max_i max(|F_i|, |T_i| / B_i)."""
+        return max_residual_rows(F, semi, np.arange(F.shape[0]))
 
     @njit(cache=True)
     def moved_far(pos, ref, box, half2):
@@ -165,47 +176,87 @@ def _make_fire(d, dr):
             return MAXSTEPS
         return -1
 
+    # One FIRE step, in three parts that act on the particles `rows` (every particle in one
+    # process; an MPI rank's own ones, fire_step_mpi) between the sums over all particles that
+    # FIRE needs: each sum is taken per particle first and then over the particles in their
+    # order (ordered_sum), so that a rank count only changes who computes a term, never the
+    # order of the additions: the trajectory is bitwise that of one process.
+
     @njit(cache=True)
-    def fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax):
-        """One FIRE step (velocity mixing, dt/alpha update, move).  st: [dt, alpha, npos, steps];
-        prm: [N_min, f_inc, f_dec, alpha0, f_alpha]."""
-        N = pos.shape[0]
-        dt = st[0]
-        alpha = st[1]
-        npos = int(st[2])
-        P = 0.0
-        for k in range(N):
+    def power_rows(F, vel, rows, out):
+        """out[k] = F_k . v_k for k in rows (the terms of P)."""
+        for r in range(rows.shape[0]):
+            k = rows[r]
+            p_ = 0.0
             for m in range(df):
-                P += F[k, m] * vel[k, m]
+                p_ += F[k, m] * vel[k, m]
+            out[k] = p_
+
+    @njit(cache=True)
+    def ordered_sum(x):
+        t = 0.0
+        for k in range(x.shape[0]):
+            t += x[k]
+        return t
+
+    @njit(cache=True)
+    def fire_scalars(P, st, dtmax, prm):
+        """FIRE's dt / alpha / N_pos update from P; st [dt, alpha, npos, ...] updated in place.
+        Returns whether the step is undone by half (P <= 0, FIRE 2.0) and velocities zeroed."""
         if P > 0.0:
-            npos += 1
-            if npos > prm[0]:
-                dt = min(dt * prm[1], dtmax)
-                alpha *= prm[4]
-        else:
-            npos = 0
-            dt = dt * prm[2]
-            alpha = prm[3]
-            move(pos, mu, vel, -0.5 * dt, e1, e2, wbuf, om, ax)   # FIRE 2.0: undo half a step
-            for k in range(N):
+            st[2] += 1
+            if st[2] > prm[0]:
+                st[0] = min(st[0] * prm[1], dtmax)
+                st[1] *= prm[4]
+            return False
+        st[2] = 0
+        st[0] = st[0] * prm[2]
+        st[1] = prm[3]
+        return True
+
+    @njit(cache=True)
+    def kick_rows(pos, mu, vel, F, minv, rows, dt, undo, vn, fn, e1, e2, wbuf, om, ax):
+        """(undo: half a step back, v = 0), then v += dt F / m; vn[k], fn[k] the terms of
+        |v|^2_m and |F|^2_{1/m}, for k in rows."""
+        for r in range(rows.shape[0]):
+            k = rows[r]
+            if undo:
+                move_one(pos, mu, vel, -0.5 * dt, k, e1, e2, wbuf, om, ax)
                 for m in range(df):
                     vel[k, m] = 0.0
-        vn = 0.0
-        fn = 0.0
-        for k in range(N):
+            a = 0.0
+            b = 0.0
             for m in range(df):
                 vel[k, m] += dt * F[k, m] * minv[k, m]
-                vn += vel[k, m] ** 2 / minv[k, m]
-                fn += F[k, m] ** 2 * minv[k, m]
-        if fn > 0.0:
-            c = alpha * np.sqrt(vn / fn)
-            for k in range(N):
+                a += vel[k, m] ** 2 / minv[k, m]
+                b += F[k, m] ** 2 * minv[k, m]
+            vn[k] = a
+            fn[k] = b
+
+    @njit(cache=True)
+    def mix_move_rows(pos, mu, vel, F, minv, rows, alpha, c, mix, dt, e1, e2, wbuf, om, ax):
+        """FIRE's velocity mixing (when `mix`) and the move, for k in rows."""
+        for r in range(rows.shape[0]):
+            k = rows[r]
+            if mix:
                 for m in range(df):
                     vel[k, m] = (1.0 - alpha) * vel[k, m] + c * F[k, m] * minv[k, m]
-        move(pos, mu, vel, dt, e1, e2, wbuf, om, ax)
-        st[0] = dt
-        st[1] = alpha
-        st[2] = npos
+            move_one(pos, mu, vel, dt, k, e1, e2, wbuf, om, ax)
+
+    @njit(cache=True)
+    def fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax, rows, pb, vb,
+                  fb):
+        """One FIRE step of every particle (velocity mixing, dt/alpha update, move).
+        st: [dt, alpha, npos, steps]; prm: [N_min, f_inc, f_dec, alpha0, f_alpha]; rows: every
+        particle; pb, vb, fb: (N,) scratch for the per-particle terms of the sums."""
+        power_rows(F, vel, rows, pb)
+        undo = fire_scalars(ordered_sum(pb), st, dtmax, prm)
+        dt = st[0]
+        kick_rows(pos, mu, vel, F, minv, rows, dt, undo, vb, fb, e1, e2, wbuf, om, ax)
+        vn = ordered_sum(vb)
+        fn = ordered_sum(fb)
+        c = st[1] * np.sqrt(vn / fn) if fn > 0.0 else 0.0
+        mix_move_rows(pos, mu, vel, F, minv, rows, st[1], c, fn > 0.0, dt, e1, e2, wbuf, om, ax)
         st[3] += 1
 
     @njit(cache=True)
@@ -231,6 +282,8 @@ def _make_fire(d, dr):
         fsum = 0.0
         resume = st[4] != 0.0
         st[4] = 0.0
+        rows = np.arange(N)
+        pb, vb, fb = np.empty(N), np.empty(N), np.empty(N)
         while True:
             if resume:
                 E, nc, fsum = st[5], int(st[6]), st[7]
@@ -239,7 +292,7 @@ def _make_fire(d, dr):
                 frames(mu, semi, Q, dQ)
                 E, nc, fsum = forces(pos, box, Q, dQ, d2Q, pairs, lam, model, eps, F, grad, h,
                                      W, V, wf, ALL)
-            res = max_residual(F, semi)
+            res = max_residual_rows(F, semi, rows)
             stop = stop_rule(res, E, st[8], nc, fsum, N, ftol, ftol_rel, vstop, dvtol, st[3],
                              maxsteps)
             if stop >= 0:
@@ -248,7 +301,8 @@ def _make_fire(d, dr):
                     st[4], st[5], st[6], st[7] = 1.0, E, nc, fsum
                 break
             st[8] = E
-            fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
+            fire_step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax, rows, pb, vb,
+                      fb)
             if moved_far(pos, ref, box, half2):     # the Verlet list must be rebuilt
                 status = REBUILD
                 break
@@ -314,9 +368,15 @@ def _make_fire(d, dr):
         st[3] = steps
         return status, E, res, nc
 
-    parts = dict(frames=frames, forces=forces, fire_step=fire_step, max_residual=max_residual,
-                 stop_rule=stop_rule,
-                 moved_far=moved_far, workspace=workspace)
+    @njit(cache=True)
+    def frames_rows(mu, semi, Q, dQ, rows):
+        """Q and dQ of the particles `rows` (bitwise frames' values)."""
+        geo.frames_rows_into(mu, semi, Q, dQ, rows, d)
+
+    parts = dict(frames=frames, frames_rows=frames_rows, forces=forces,
+                 max_residual_rows=max_residual_rows, stop_rule=stop_rule, moved_far=moved_far,
+                 workspace=workspace, power_rows=power_rows, ordered_sum=ordered_sum,
+                 fire_scalars=fire_scalars, kick_rows=kick_rows, mix_move_rows=mix_move_rows)
     return run, run_md, parts
 
 
@@ -398,8 +458,9 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
     eps / (2 B_min)^2 the stiffest contact).
     params: FIRE's (N_min, f_inc, f_dec, alpha0, f_alpha), default Bitzek et al.'s.
     comm: an mpi4py communicator with more than one rank: every rank holds the whole
-      configuration, evaluates the pair forces of the particles of its slab of the box (_Share),
-      and the forces are gathered each step; the integration is replicated, so every rank keeps
+      configuration, computes the frames of the particles of its slab of the box (_Share) and
+      of their ghosts, the pair forces on its particles, and integrates them; the per-particle
+      terms of FIRE's sums and the moved particles are gathered each step, so every rank keeps
       the same configuration, bitwise that of one rank.  Call collectively with the same system
       on every rank.
     progress: called as progress("fire", steps, V/N, residual, (position, orientation)) every
@@ -475,7 +536,7 @@ def _put_rows(src, idx, out):
 
 
 class _Share:
-    """One rank's share of the pair forces under MPI (owner computes).
+    """One rank's share of FIRE under MPI (owner computes and integrates).
 
     The box is cut into `size` slabs along x; a rank owns the particles whose centre lies in
     its slab (at the time of the share, made after every Verlet rebuild) and evaluates every
@@ -498,17 +559,24 @@ class _Share:
         self.lam = system.lam[self.index].copy()
         self.count = (o0[self.index] == rank).astype(np.uint8)
         self.own = np.flatnonzero(owner == rank)
+        # the particles whose frames this rank needs: its own and their partners (ghosts)
+        self.frame_rows = np.unique(self.pairs.reshape(-1)) if len(self.pairs) else self.own
+        self.frame_rows = np.union1d(self.frame_rows, self.own)
         self.order = np.argsort(owner, kind="stable")      # particles in gathered order
-        self.sizes = np.bincount(owner, minlength=size) * system.d_f
+        self.counts = np.bincount(owner, minlength=size)
         self.comm = comm
-        self._buf = np.empty((system.N, system.d_f))
-        self._send = np.empty((len(self.own), system.d_f))
+        self._buf = {}
+        self._send = {}
 
-    def gather(self, F_local, F):
-        """F (N, d_f) on every rank from each rank's rows of its own particles."""
-        _take_rows(F_local, self.own, self._send)
-        self.comm.Allgatherv(self._send, [self._buf, self.sizes])
-        _put_rows(self._buf, self.order, F)
+    def gather(self, local, out):
+        """out (N, k) on every rank from each rank's rows of its own particles in `local`."""
+        k = out.shape[1]
+        if k not in self._buf:
+            self._buf[k] = np.empty((len(self.order), k))
+            self._send[k] = np.empty((len(self.own), k))
+        _take_rows(local, self.own, self._send[k])
+        self.comm.Allgatherv(self._send[k], [self._buf[k], self.counts * k])
+        _put_rows(self._buf[k], self.order, out)
 
     def store_lam(self, system):
         """system.lam of every pair, each from the rank that counts it (the serial values)."""
@@ -522,29 +590,37 @@ class _Share:
 
 def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, dvtol, dtmax, F,
               prm, comm, progress=None):
-    """FIRE with the pair forces shared out over the ranks of `comm` (see fire_minimize, _Share)."""
+    """FIRE shared out over the ranks of `comm` (see fire_minimize, _Share): each rank computes
+    the frames of its particles and their ghosts, the pair forces on its own particles and
+    integrates its own particles; the per-particle terms of FIRE's sums and the new positions
+    and axes are gathered each step, the velocities at each Verlet rebuild.  Every rank ends
+    with the configuration of one process, bitwise."""
     from mpi4py import MPI
     P_ = _PARTS[system.dim]
-    frames, forces, step = P_["frames"], P_["forces"], P_["fire_step"]
-    N = system.N
+    forces = P_["forces"]
+    N, d = system.N, system.dim
     Q, dQ, d2Q, grad, h, W, V, wf, e1, e2, wbuf, om, ax = P_["workspace"](N)
     semi, box = system.semi_axes, system.box
     half2 = (0.5 * system.skin) ** 2
     red = np.empty(3)
+    rmax = np.empty(1)
     status = MAXSTEPS
     E = res = 0.0
     nc = 0
-    F_local = np.empty_like(F)
+    terms = np.empty((N, 1))          # per-particle terms of P, then of |v|^2 and |F|^2
+    terms2 = np.empty((N, 2))
+    vb, fb = np.empty(N), np.empty(N)
+    conf = np.empty((N, 2 * d))       # gathered positions and axes
     share = _Share(system, comm)
     while True:
-        frames(mu, semi, Q, dQ)
+        P_["frames_rows"](mu, semi, Q, dQ, share.frame_rows)
         e, n_c, fsum = forces(pos, box, Q, dQ, d2Q, share.pairs, share.lam, system.model,
-                              system.eps, F_local, grad, h, W, V, wf, share.count)
-        share.gather(F_local, F)
+                              system.eps, F, grad, h, W, V, wf, share.count)
         red[:] = (e, n_c, fsum)
         comm.Allreduce(MPI.IN_PLACE, red, op=MPI.SUM)
-        E, nc, fsum = float(red[0]), int(round(red[1])), float(red[2])
-        res = P_["max_residual"](F, semi)
+        rmax[0] = P_["max_residual_rows"](F, semi, share.own)
+        comm.Allreduce(MPI.IN_PLACE, rmax, op=MPI.MAX)
+        E, nc, fsum, res = float(red[0]), int(round(red[1])), float(red[2]), float(rmax[0])
         status = P_["stop_rule"](res, E, st[8], nc, fsum, N, ftol, ftol_rel, vstop, dvtol, st[3],
                                  maxsteps)
         if status >= 0:
@@ -552,13 +628,32 @@ def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, d
         st[8] = E
         if progress is not None and st[3] > 0 and int(st[3]) % PROGRESS_STEPS == 0:
             progress("fire", int(st[3]), E / N, res, (pos, mu))
-        step(pos, mu, vel, F, minv, st, dtmax, prm, e1, e2, wbuf, om, ax)
+        # one FIRE step (fire_step's parts), the sums over all particles in particle order
+        own = share.own
+        P_["power_rows"](F, vel, own, terms[:, 0])
+        share.gather(terms, terms)
+        undo = P_["fire_scalars"](P_["ordered_sum"](terms[:, 0]), st, dtmax, prm)
+        dt = st[0]
+        P_["kick_rows"](pos, mu, vel, F, minv, own, dt, undo, vb, fb, e1, e2, wbuf, om, ax)
+        terms2[:, 0], terms2[:, 1] = vb, fb
+        share.gather(terms2, terms2)
+        vn = P_["ordered_sum"](np.ascontiguousarray(terms2[:, 0]))
+        fn = P_["ordered_sum"](np.ascontiguousarray(terms2[:, 1]))
+        c = st[1] * np.sqrt(vn / fn) if fn > 0.0 else 0.0
+        P_["mix_move_rows"](pos, mu, vel, F, minv, own, st[1], c, fn > 0.0, dt, e1, e2, wbuf,
+                            om, ax)
+        st[3] += 1
+        conf[:, :d], conf[:, d:] = pos, mu
+        share.gather(conf, conf)
+        pos[:], mu[:] = conf[:, :d], conf[:, d:]
         if P_["moved_far"](pos, system.verlet.position_at_build, box, half2):
+            share.gather(vel, vel)                     # the new owners need the velocities
             share.store_lam(system)
             system.set_configuration(pos % box, mu)     # identical on every rank
             pos = system.position.copy()
             mu = system.orientation.copy()
             share = _Share(system, comm)
+    share.gather(vel, vel)
     share.store_lam(system)
     system.set_configuration(pos % box, mu)
     return status, E, res, nc
