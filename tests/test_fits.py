@@ -374,3 +374,11 @@ def test_a_finite_size_series_gets_rows_of_each_N():
         assert own["a (dphi)"]["N"] == [N]
         assert own["a (dphi)"]["n"] == len(AM1) * 2      # its packings in the dphi range
         assert abs(own["b (alpha-1)"]["ours"] - 0.5) < 0.05
+
+
+def test_pooled_results_files_are_named_apart():
+    from ellipslepc.studies.report import _file_names
+    assert _file_names(["/x/a.h5", "/x/b.h5"]) == ["a.h5", "b.h5"]
+    assert _file_names(["out/paper-2d/results.h5", "out/more/results.h5"]) == \
+        ["paper-2d/results.h5", "more/results.h5"]
+    assert _file_names(["/a/s/r.h5", "/b/s/r.h5"]) == ["a/s/r.h5", "b/s/r.h5"]

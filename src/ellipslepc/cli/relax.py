@@ -48,7 +48,10 @@ def _relax_progress(group, N, every=10.0, checkpoint=None, checkpoint_every=300.
 
     def cb(stage, step, vn, res, config=None):
         now = time.perf_counter()
-        if stage == "newton" or now - last[0] >= every:
+        if stage == "escape":          # relax.stability: res is M's lowest eigenvalue
+            print(f"{group}: escape {step} from a saddle (lowest omega^2 {res:.3e}), "
+                  f"V/N={vn:.6e} [{now - t0:.0f} s]", file=sys.stderr, flush=True)
+        elif stage == "newton" or now - last[0] >= every:
             last[0] = now
             print(f"{group}: {stage} step {step} V/N={vn:.6e} residual={res:.3e} "
                   f"[{now - t0:.0f} s]", file=sys.stderr, flush=True)

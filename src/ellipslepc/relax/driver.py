@@ -66,6 +66,13 @@ POLISH_KICKS = (500, 4000, 32000)
 #: minimised state whose M has negative eigenvalues is moved down along one and minimised again
 ESCAPES = 5
 
+#: whether relax's polish also stops convexified Newton that seems to creep off a saddle
+#: (newton_polish saddle_stop) to move along the unstable mode.  Off: on the perturbed 2D
+#: N = 25,600 tiling the convexified polish was descending (V/N 3.5666e-7 -> 3.5412e-7 in 44
+#: iterations, the residual up and down between 5e-5 and 7e-3), the stop took that for a stall,
+#: and the run took 139 s (5,572 FIRE steps, 69 Newton) instead of about 116 s
+SADDLE_STOP = False
+
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
           minimizer="auto", ktol=1e-20, comm=None, progress=None, stop="floor", vabove=-1.0,
@@ -193,7 +200,7 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                                vabove=vabove if vstop >= 0 else -1.0,
                                comm=comm if vstop < 0 else None,
                                convexify=vstop < 0, floor_stall=vstop < 0,
-                               saddle_stop=vstop < 0 and moves < escapes)
+                               saddle_stop=SADDLE_STOP and vstop < 0 and moves < escapes)
             res = nr.residual
             if nr.status == "above":
                 return _above(r, system, system.forces(), res, t0)

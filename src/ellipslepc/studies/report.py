@@ -147,6 +147,18 @@ def missing_packings(res):
     return out
 
 
+def _file_names(paths):
+    """Short names of results files: their base names, or with as many parent directories as
+    it takes to tell them apart (out/paper-2d/results.h5, out/more/results.h5 ->
+    paper-2d/results.h5, more/results.h5)."""
+    parts = [os.path.normpath(os.path.abspath(p)).split(os.sep) for p in paths]
+    for k in range(1, max(len(x) for x in parts) + 1):
+        names = ["/".join(x[-k:]) for x in parts]
+        if len(set(names)) == len(names):
+            return names
+    return list(paths)
+
+
 def saddle_lines(res):
     """The report's paragraph on the packings left out as saddles of V (fits.without_saddles):
     how many, and which (series, alpha, dphi, seed, unstable modes)."""
@@ -215,7 +227,7 @@ def write_report(res, drawn, path, figdir):
     name = root.get("name", "study")
     partial = bool(int(root.get("partial", 0)))
     L.append(f"# Study `{name}`: results\n")
-    files = [os.path.basename(r.path) for r in res.sources] or [os.path.basename(res.path)]
+    files = _file_names([r.path for r in res.sources] or [res.path])
     L.append(("Results file: " if len(files) == 1 else "Results files (pooled): ")
              + ", ".join(f"`{x}`" for x in files) + f"; {len(res.records)} packings from "
              f"{root.get('n_done')} of {root.get('n_tasks')} tasks"
