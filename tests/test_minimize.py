@@ -327,7 +327,7 @@ def _negative_eigenvalues(s):
 
 
 def test_kept_factorisation_refactorises_to_the_fresh_solutions(monkeypatch):
-    """One _Factorisation over several matrices (newton_polish convexify): the same pattern
+    """One Factorisation over several matrices (newton_polish convexify): the same pattern
     reuses MUMPS's analysis, a new pattern starts afresh; every solution and inertia equals a
     fresh factorisation's (and the dense count of negative eigenvalues)."""
     import scipy.sparse as sp
@@ -341,7 +341,7 @@ def test_kept_factorisation_refactorises_to_the_fresh_solutions(monkeypatch):
     pruned[0, A.shape[0] - 1] = pruned[A.shape[0] - 1, 0] = 1e-3 * scale   # another pattern
     mats = [A, mn._shifted(A, 0, 1e-3 * scale), mn._shifted(A, 0, 1.0 * scale),
             pruned.tocsr(), mn._shifted(pruned.tocsr(), 0, 1e-2 * scale)]
-    kept = mn._Factorisation(ordering=mn.CONVEX_ORDERING)
+    kept = mn.Factorisation(ordering=mn.CONVEX_ORDERING)
     try:
         for B in mats:
             x, neg = mn._solve(B, b, factor=kept)

@@ -67,19 +67,19 @@ def newton_solve(A, b, comm=None):
 def _solve(A, b, comm=None, factor=None):
     """(newton_solve's x, the number of negative eigenvalues of A or -1 where unknown): MUMPS's
     LDL^T counts its negative pivots (INFOG(12), Sylvester's law of inertia); SuperLU does not.
-    factor: a _Factorisation to solve with (kept by the caller between calls), else a new one."""
+    factor: a Factorisation to solve with (kept by the caller between calls), else a new one."""
     if not _distributed(comm) and A.shape[1] < NEWTON_MUMPS_MIN_N:
         return spla.spsolve(A.tocsc(), b), -1
     if factor is not None:
         return factor.solve(A, b)
-    factor = _Factorisation(comm)
+    factor = Factorisation(comm)
     try:
         return factor.solve(A, b)
     finally:
         factor.destroy()
 
 
-class _Factorisation:
+class Factorisation:
     """MUMPS LDL^T (SYM = 2: symmetric indefinite is fine) of a matrix given by this rank's
     contiguous block of rows, kept between calls: a matrix with the same sparsity pattern on
     every rank reuses MUMPS's analysis (ordering, symbolic factorisation) and is only
@@ -292,7 +292,7 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     history = [res]               # residual after each accepted iteration
     # convexify refactorises M + tau I, and M itself changes little from step to step near the
     # floor: one factorisation kept over the polish reuses MUMPS's analysis where it can
-    factor = _Factorisation(comm, ordering=CONVEX_ORDERING) if convexify else None
+    factor = Factorisation(comm, ordering=CONVEX_ORDERING) if convexify else None
     try:
         for it in range(1, maxit + 1):
             F = fr.force.reshape(-1)

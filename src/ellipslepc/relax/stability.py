@@ -28,7 +28,7 @@ import scipy.linalg as sla
 
 from ..mechanics.assembly import assemble, mass_metric
 from .fire import apply_displacement
-from .newton import NEWTON_MUMPS_MIN_N, _Factorisation
+from .newton import NEWTON_MUMPS_MIN_N, Factorisation
 
 #: an eigenvalue of M below -STABLE_REL max|diag M| is negative: 1e-13, some 500 eps (round-off
 #: of M's eigenvalues is a few eps of its norm, itself a few max|diag M|), ten times stricter
@@ -102,7 +102,7 @@ def _weighted(M, rng):
             return Stability(0, float(w[0]))
         return Stability(neg, float(w[0]), V[:, 0] / np.linalg.norm(V[:, 0]))
     rng = np.random.default_rng(0) if rng is None else rng
-    factor = _Factorisation(None)
+    factor = Factorisation(None)
     try:
         b = rng.standard_normal(n)
         neg, _ = _inertia(factor, M, tol, b)
