@@ -764,7 +764,7 @@ def fig20(res, outdir):
     rows = sorted(rows, key=lambda q: q["mode"]) or quartic_rows(r)[:4]
     if rows[0]["free"] is None:
         raise Skip("no free-network response (quartic.free = false)")
-    fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
+    fig, axes = _figure(3, 1, width=3.6, height=3.2)
     notes = []
     for k, q in enumerate(rows):
         kw = dict(ls=STYLES[k], color=COLORS[k], label=f"mode {q['mode']}")
@@ -791,7 +791,7 @@ def fig20(res, outdir):
     axes[2].set_title("(c)")
     for ax in axes:
         ax.set_xlabel("delta")
-        ax.legend(fontsize=6)
+        _legend(ax)
     fig.suptitle(f"2D, N = {r.attrs['N']}, alpha = {a:g}, dphi = {d0:g}")
     return _save(fig, outdir, "fig20"), f"series {r.attrs.get('series')}, alpha = {a:g}, " \
         f"dphi = {d0:g}; {len(early)} of {len(band)} analysed band modes form a new contact " \
