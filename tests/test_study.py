@@ -605,3 +605,25 @@ def test_fig20_draws_the_fig20_series_and_its_early_contact_modes(tmp_path):
     # without the series: the main series, its lowest modes
     files, note = study_figures.fig20(study.Results("x.h5", {}, recs[:1]), str(tmp_path))
     assert "series main" in note and "0 of 3" in note
+
+
+def test_a_packing_whose_analysis_fails_is_left_out_and_the_task_kept(monkeypatch):
+    """The onset packing's zero-mode count can have no clear gap (2D N = 240, alpha = 1.002,
+    seed 16: ratio 5.5e5 against 1e6): that packing is left out, said so, and the ladder's
+    packings stay (the whole task was lost before)."""
+    from ellipslepc.errors import SolveError
+    cfg = study_config.parse_config(BAND)
+    task, = study_config.expand_tasks(cfg)
+    real = study.analyse_packing
+
+    def flaky(pk, *a, **k):
+        if pk.dphi == 0:
+            raise SolveError("zero modes of H: no gap (test)")
+        return real(pk, *a, **k)
+
+    monkeypatch.setattr(study, "analyse_packing", flaky)
+    said = []
+    groups, _, skipped = study.run_task(task, cfg, log=said.append)
+    assert skipped == [0.0]
+    assert sorted(groups) == [f"/{task.name}/dphi{d:.3g}" for d in sorted(task.dphi)]
+    assert any("onset: analysis failed, left out: zero modes of H" in m for m in said)

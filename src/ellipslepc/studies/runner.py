@@ -174,14 +174,22 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
         do_q = task.quartic and any(math.isclose(dphi, x, rel_tol=1e-9, abs_tol=0.0)
                                     or (x == 0.0 and dphi == 0.0) for x in task.quartic_dphi)
         tag = "onset" if dphi == 0 else f"dphi{dphi:.3g}"
-        ds, at = analyse_packing(pk, cfg, info, do_q, spread=task.quartic_spread)
+        try:
+            ds, at = analyse_packing(pk, cfg, info, do_q, spread=task.quartic_spread)
+        except SolveError as e:
+            # one packing whose analysis is not reliable (e.g. no clear gap in the zero-mode
+            # count of H) is left out and said so; the task keeps its other packings
+            skipped.append(dphi)
+            if log is not None:
+                log(f"{tag}: analysis failed, left out: {e}")
+            continue
         at["wall_time_jam"] = float(res.wall_time)
         out[f"/{task.name}/{tag}"] = (ds, at)
         if log is not None:
             log(f"{tag}: phi={pk.phi:.8f} z={at['z']:.3f} N_z={at['n_quartic']} "
                 f"N_iso-N_c={at['n_iso'] - at['n_contacts']} omega_1={at['omega_1']:.3g}"
                 + (f" delta*={at['delta_star_low']:.3g}" if do_q else ""))
-    if not out or skipped and len(skipped) == len(task.dphi):
+    if not out or len([d for d in skipped if d > 0]) == len(task.dphi) > 0:
         raise SolveError(f"minimisation did not converge (or unjammed) at every dphi "
                            f"{skipped}")
     return out, time.perf_counter() - t0, skipped
@@ -370,7 +378,8 @@ def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quie
         write_study_groups(shard, groups, dict(complete=1, task=t.name, wall_time=wall,
                                           skipped_dphi=json.dumps(skipped)))
         if skipped:
-            failed.append((t.name, f"left out dphi {skipped} (not converged or unjammed)"))
+            failed.append((t.name, f"left out dphi {skipped} (not converged, unjammed, or "
+                                   "its analysis failed: see the log)"))
         ran += 1
         say(f"task {t.index + 1}/{len(tasks)} {t.name}: done in {wall:.1f} s")
     if comm is not None:
