@@ -917,17 +917,24 @@ def _same_study(a, b):
 STARTED = r"\] task (\d+)/\d+ \S+: (?:PW|GB) "
 
 
+#: the fault study: FAULT_STUDY with four samples, 12 tasks.  With 6 (two samples) a loaded
+#: CI machine once let the resumed run finish its last two N = 16 tasks and merge between the
+#: 4th shard and the SIGTERM sent on seeing it; with 8 tasks left that cannot happen.
+FAULT_TASKS = 12
+FAULT_STUDY_LONG = FAULT_STUDY.replace("samples = 2", "samples = 4")
+
+
 def study_faults(d, plan=((signal.SIGTERM, 0), (signal.SIGKILL, 2), (signal.SIGTERM, 4),
                           (signal.SIGKILL, 5)), reference=None):
-    """Run a 6-task study, killing it per `plan` [(signal, finished shards before the kill)],
-    each kill in a rerun of the same command (a resume), then a last rerun to the end; compare
-    with an uninterrupted run.  Returns (rows, problems)."""
+    """Run a FAULT_TASKS-task study, killing it per `plan` [(signal, finished shards before the
+    kill)], each kill in a rerun of the same command (a resume), then a last rerun to the end;
+    compare with an uninterrupted run.  Returns (rows, problems)."""
     import re
     from ellipslepc.studies import runner as study
     os.makedirs(d, exist_ok=True)
     cfg = os.path.join(d, "faults.toml")
     with open(cfg, "w") as fh:
-        fh.write(FAULT_STUDY)
+        fh.write(FAULT_STUDY_LONG)
     out = os.path.join(d, "r.h5")
     parts = out + ".parts"
     if reference is None:
@@ -962,7 +969,7 @@ def study_faults(d, plan=((signal.SIGTERM, 0), (signal.SIGKILL, 2), (signal.SIGT
         if os.path.exists(out):
             try:
                 res = study.read_study(out)
-                if int(res.root["partial"]) != 0 or int(res.root["n_done"]) != 6:
+                if int(res.root["partial"]) != 0 or int(res.root["n_done"]) != FAULT_TASKS:
                     prob.append("results file not complete")
             except Exception as e:  # noqa: BLE001
                 prob.append(f"results file corrupt: {e}")
@@ -980,8 +987,9 @@ def study_faults(d, plan=((signal.SIGTERM, 0), (signal.SIGKILL, 2), (signal.SIGT
         redone = sorted(started & {int(f[4:9]) for f in before})
         if redone:
             problems.append(f"study rerun: finished tasks redone: {redone}")
-        if len(started) != 6 - len(before):
-            problems.append(f"study rerun: ran {len(started)} tasks, {6 - len(before)} were left")
+        if len(started) != FAULT_TASKS - len(before):
+            problems.append(f"study rerun: ran {len(started)} tasks, "
+                            f"{FAULT_TASKS - len(before)} were left")
         if os.path.exists(parts) or _tmp_files(d):
             problems.append(f"study rerun: left {os.listdir(parts) if os.path.exists(parts) else ''}"
                             f" {_tmp_files(d)}")
