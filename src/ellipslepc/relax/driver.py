@@ -70,7 +70,7 @@ ESCAPES = 5
 #: (newton_polish saddle_stop) to move along the unstable mode.  Off: on the perturbed 2D
 #: N = 25,600 tiling the convexified polish was descending (V/N 3.5666e-7 -> 3.5412e-7 in 44
 #: iterations, the residual up and down between 5e-5 and 7e-3), the stop took that for a stall,
-#: and the run took 139 s (5,572 FIRE steps, 69 Newton) instead of about 116 s
+#: and the run took 139 s (5,572 FIRE steps, 69 Newton) instead of 107 s without it
 SADDLE_STOP = False
 
 
