@@ -697,12 +697,13 @@ def compute_fits(res) -> List[dict]:
                         rng + (f", dphi={xd[0]:g}" if len(xd) else ""), rr, xa, xd, est,
                         why="" if len(xd) else f"no sets with {drng}")
 
-            def fit_offset(q, law, ss, key, pa, pb, est, pspan=None):
+            def fit_offset(q, law, ss, key, pa, pb, est, pspan=None, where="all dphi > 0"):
+                """a (dphi) and, unless pb is None, b (alpha-1) rows of an offset fit."""
                 y = np.array([s[key] if np.isscalar(s[key]) else s[key][0] for s in ss], float)
                 xd = np.array([s["dphi"] for s in ss])
                 xa = np.array([s["alpha"] - 1 for s in ss])
                 f = fit_loglog_offset(y, xd, xa)
-                note = f"{arng}, all dphi > 0"
+                note = f"{arng}, {where}"
                 if math.isfinite(f["dphi_0"]):
                     note += f", dphi_0 = {f['dphi_0']:.2g}" + (
                         f" ± {f['dphi_0_se']:.1g}" if math.isfinite(f["dphi_0_se"]) else "")
@@ -710,8 +711,9 @@ def compute_fits(res) -> List[dict]:
                 rr = srecs(ss)
                 add(q, law, "a (dphi)", pa, f["coef"][0], f["se"][0], f["n"], note, rr, xa, xd,
                     est, why, paper_span=pspan)
-                add(q, law, "b (alpha-1)", pb, f["coef"][1], f["se"][1], f["n"], note, rr, xa, xd,
-                    est, why)
+                if pb is not None:
+                    add(q, law, "b (alpha-1)", pb, f["coef"][1], f["se"][1], f["n"], note, rr,
+                        xa, xd, est, why)
 
             # omega_1: the ensemble D(omega) peak (main), with an offset, and the band medians
             ens = "low-band peak of the ensemble D(omega) of each (alpha, dphi) set (Sec. III A)"
@@ -792,18 +794,10 @@ def compute_fits(res) -> List[dict]:
                     why="" if len(set(exd)) > 1 else "quartic-band data at fewer than 2 dphi",
                     paper_span=span_w1)
             if len({s["dphi"] for s in e_all}) >= 3 and len({s["alpha"] for s in e_all}) > 1:
-                f = fit_loglog_offset([s["median"] for s in e_all], [s["dphi"] for s in e_all],
-                                      [s["alpha"] - 1 for s in e_all])
-                note = f"{arng}, all dphi > 0 with quartic data"
-                if math.isfinite(f["dphi_0"]):
-                    note += f", dphi_0 = {f['dphi_0']:.2g}" + (
-                        f" ± {f['dphi_0_se']:.1g}" if math.isfinite(f["dphi_0_se"]) else "")
-                add(f"1 - e_0.e_0^DM offset fit ({D})",
-                    "1 - e_0.e_0^DM = A (dphi + dphi_0)^a (alpha-1)^b", "a (dphi)", 2.0,
-                    f["coef"][0], f["se"][0], f["n"], note, srecs(e_all),
-                    np.array([s["alpha"] - 1 for s in e_all]),
-                    np.array([s["dphi"] for s in e_all]), e_est + "; every dphi > 0, dphi_0 fitted",
-                    paper_span=span_w1)
+                fit_offset(f"1 - e_0.e_0^DM offset fit ({D})",
+                           "1 - e_0.e_0^DM = A (dphi + dphi_0)^a (alpha-1)^b", e_all, "median",
+                           2.0, None, e_est + "; every dphi > 0, dphi_0 fitted", pspan=span_w1,
+                           where="all dphi > 0 with quartic data")
             # <T> of the low and intermediate bands at the smallest dphi (Figs. 16b, 17 insets)
             T = np.array([low_mid_T(r) for r in r0]).reshape(-1, 2)
             for j, band in ((0, "low"), (1, "intermediate")):
