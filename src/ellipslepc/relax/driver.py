@@ -66,13 +66,6 @@ POLISH_KICKS = (500, 4000, 32000)
 #: minimised state whose M has negative eigenvalues is moved down along one and minimised again
 ESCAPES = 5
 
-#: whether relax's polish also stops convexified Newton that seems to creep off a saddle
-#: (newton_polish saddle_stop) to move along the unstable mode.  Off: on the perturbed 2D
-#: N = 25,600 tiling the convexified polish was descending (V/N 3.5666e-7 -> 3.5412e-7 in 44
-#: iterations, the residual up and down between 5e-5 and 7e-3), the stop took that for a stall,
-#: and the run took 139 s (5,572 FIRE steps, 69 Newton) instead of 107 s without it
-SADDLE_STOP = False
-
 
 def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps=2_000_000,
           minimizer="auto", ktol=1e-20, comm=None, progress=None, stop="floor", vabove=-1.0,
@@ -194,26 +187,16 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                           progress=progress)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * floor(system))
-        moves = 0
         for cycle in range(len(POLISH_KICKS) + 1):
             nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
                                vabove=vabove if vstop >= 0 else -1.0,
                                comm=comm if vstop < 0 else None,
-                               convexify=vstop < 0, floor_stall=vstop < 0,
-                               saddle_stop=SADDLE_STOP and vstop < 0 and moves < escapes)
+                               convexify=vstop < 0, floor_stall=vstop < 0)
             res = nr.residual
             if nr.status == "above":
                 return _above(r, system, system.forces(), res, t0)
             if res <= target or (vstop >= 0 and system.energy() / N <= vstop):
                 break
-            if nr.status == "saddle":
-                # convexified Newton creeping off a saddle: move down along the unstable mode
-                st = unstable_direction(system, mass, inertia)
-                if st.direction is not None and escape(
-                        system, st.direction, float(system.semi_axes[:, 1].min())) > 0.0:
-                    moves += 1
-                    if progress is not None:
-                        progress("escape", moves, system.energy() / N, st.lowest, None)
             # Newton stalled (a contact opening or closing in the step, or a saddle): let FIRE
             # move on, three decades further or for POLISH_KICKS[cycle] steps, then polish again
             kick = POLISH_KICKS[cycle] if cycle < len(POLISH_KICKS) else maxsteps
@@ -228,7 +211,6 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         r.converged = res <= target or (vstop >= 0 and r.energy / N <= vstop)
         if vstop >= 0 and r.energy / N <= vstop:
             r.status = "energy below vstop"
-        r.escapes = moves
         if vstop < 0 and escapes > 0 and r.converged:
             r = _stabilise(system, mass, inertia, r, escapes, progress,
                            dict(ftol=ftol, ftol_rel=ftol_rel, maxsteps=maxsteps, comm=comm,
@@ -241,7 +223,7 @@ def _stabilise(system, mass, inertia, r, escapes, progress, kwargs):
     """relax's saddle escapes: while M has negative eigenvalues at the minimised state, move
     down along the lowest mode (stability.escape) and relax again (auto, no escapes)."""
     b_min = float(system.semi_axes[:, 1].min())
-    moves = r.escapes
+    moves = 0
     for _ in range(escapes + 1):
         st = unstable_direction(system, mass, inertia)
         r.n_negative = st.n_negative
@@ -255,7 +237,6 @@ def _stabilise(system, mass, inertia, r, escapes, progress, kwargs):
         steps = r.steps
         r = relax(system, mass, inertia, minimizer="auto", escapes=0, **kwargs)
         r.steps += steps
-        moves += r.escapes
         if not r.converged or r.status == "energy below vstop":
             break
     r.escapes = moves

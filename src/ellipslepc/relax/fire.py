@@ -177,7 +177,7 @@ def _make_fire(d, dr):
         return -1
 
     # One FIRE step, in three parts that act on the particles `rows` (every particle in one
-    # process; an MPI rank's own ones, fire_step_mpi) between the sums over all particles that
+    # process; an MPI rank's own ones, _fire_mpi) between the sums over all particles that
     # FIRE needs: each sum is taken per particle first and then over the particles in their
     # order (ordered_sum), so that a rank count only changes who computes a term, never the
     # order of the additions: the trajectory is bitwise that of one process.
@@ -560,8 +560,7 @@ class _Share:
         self.count = (o0[self.index] == rank).astype(np.uint8)
         self.own = np.flatnonzero(owner == rank)
         # the particles whose frames this rank needs: its own and their partners (ghosts)
-        self.frame_rows = np.unique(self.pairs.reshape(-1)) if len(self.pairs) else self.own
-        self.frame_rows = np.union1d(self.frame_rows, self.own)
+        self.frame_rows = np.union1d(self.pairs.reshape(-1), self.own)
         self.order = np.argsort(owner, kind="stable")      # particles in gathered order
         self.counts = np.bincount(owner, minlength=size)
         self.comm = comm

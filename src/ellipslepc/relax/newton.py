@@ -269,9 +269,10 @@ def newton_polish(system, ftol=0.0, maxit=60, shift_rel=1e-12, max_halvings=40, 
     whose contacts do not change) MUMPS's analysis is reused.
     saddle_stop (with convexify): stop with status "saddle" when each of the last STALL_WINDOW
     iterations needed a shift (M indefinite) and the residual has not improved STALL_FACTOR-fold
-    over them: convexified steps creep off a saddle (about 100 iterations of 0.8-1 s on a
-    perturbed 2D N = 25,600 tiling, docs/benchmarks.md), and the caller can move off it along
-    the unstable mode instead (relax.stability).
+    over them: convexified steps creep off a saddle, and the caller can move off it along the
+    unstable mode instead (relax.stability).  relax does not use it: on a perturbed 2D
+    N = 25,600 tiling the polish it stopped was descending, and escaping there made the relax
+    139 s instead of 107 s (docs/benchmarks.md).
     Returns a NewtonResult: (residual max_i max(|F_i|, |T_i|/B_i), iterations), .status.
     """
     if system.N * system.d_f < NEWTON_MUMPS_MIN_N:
