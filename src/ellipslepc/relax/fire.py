@@ -608,7 +608,6 @@ def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, d
     nc = 0
     terms = np.empty((N, 1))          # per-particle terms of P, then of |v|^2 and |F|^2
     terms2 = np.empty((N, 2))
-    vb, fb = np.empty(N), np.empty(N)
     conf = np.empty((N, 2 * d))       # gathered positions and axes
     share = _Share(system, comm)
     while True:
@@ -633,11 +632,11 @@ def _fire_mpi(system, pos, mu, minv, vel, st, maxsteps, ftol, ftol_rel, vstop, d
         share.gather(terms, terms)
         undo = P_["fire_scalars"](P_["ordered_sum"](terms[:, 0]), st, dtmax, prm)
         dt = st[0]
-        P_["kick_rows"](pos, mu, vel, F, minv, own, dt, undo, vb, fb, e1, e2, wbuf, om, ax)
-        terms2[:, 0], terms2[:, 1] = vb, fb
+        P_["kick_rows"](pos, mu, vel, F, minv, own, dt, undo, terms2[:, 0], terms2[:, 1], e1,
+                        e2, wbuf, om, ax)
         share.gather(terms2, terms2)
-        vn = P_["ordered_sum"](np.ascontiguousarray(terms2[:, 0]))
-        fn = P_["ordered_sum"](np.ascontiguousarray(terms2[:, 1]))
+        vn = P_["ordered_sum"](terms2[:, 0])
+        fn = P_["ordered_sum"](terms2[:, 1])
         c = st[1] * np.sqrt(vn / fn) if fn > 0.0 else 0.0
         P_["mix_move_rows"](pos, mu, vel, F, minv, own, st[1], c, fn > 0.0, dt, e1, e2, wbuf,
                             om, ax)

@@ -190,8 +190,8 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
                 f"N_iso-N_c={at['n_iso'] - at['n_contacts']} omega_1={at['omega_1']:.3g}"
                 + (f" delta*={at['delta_star_low']:.3g}" if do_q else ""))
     if not out or len([d for d in skipped if d > 0]) == len(task.dphi) > 0:
-        raise SolveError(f"minimisation did not converge (or unjammed) at every dphi "
-                           f"{skipped}")
+        raise SolveError(f"no packing to keep: not converged, unjammed or not analysable at "
+                         f"dphi {skipped}")
     return out, time.perf_counter() - t0, skipped
 
 
