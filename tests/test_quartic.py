@@ -258,3 +258,65 @@ def test_first_crossing_brackets_the_crossing_in_few_evaluations(below):
     hi = q._first_crossing(fun, np.array([1e-3, 1e-2]), np.array([fun(1e-3), fun(1e-2)]),
                            below=below)
     assert x0 <= hi <= x0 * (1 + 1e-6)
+
+
+def test_scan_gives_each_single_quantity_bitwise(results):
+    """Reference.scan (two kernel passes) returns exactly what the one-quantity methods give."""
+    pk, m, r = results[1.1, 1e-5]
+    ref = q.Reference(pk, reach=0.3 * 2 * pk.semi_axes[:, 1].min())
+    for k in m.nontrivial[:3]:
+        ue = ref.mode_displacement(m.vectors[:, list(m.vector_index).index(k)])
+        for dl in np.array([1e-6, 1e-3, 3e-2]) * ref.delta_unit:
+            u = dl * ue
+            fp, fm, fr, gap, s_open = ref.scan(u)
+            assert fp == ref.energy_change(u, "fixed")
+            assert fm == ref.energy_change(-u, "fixed")
+            assert fr == ref.energy_change(u, "free")
+            assert gap == ref.min_gap_new(u)
+            assert s_open == max(ref.min_s_open(u), ref.min_s_open(-u))
+
+
+@pytest.mark.parametrize("alpha", [1.0, 1.1])
+def test_first_events_are_the_first_crossings_to_1e6(results, alpha):
+    """first_open / first_new_contact: at the value a pair is past s = 1 (opened on either
+    sign, or a new contact), 2e-6 below it none is, on a fine scan of the bracket none is
+    earlier, and each refinement evaluates few pairs (only the pairs crossing)."""
+    pk, m, r = results[alpha, 1e-7]
+    D = r.datasets
+    ref = q.Reference(pk, reach=0.3 * 2 * pk.semi_axes[:, 1].min())
+    col = {int(k): c for c, k in enumerate(m.vector_index)}
+    checked = 0
+    for c, k in enumerate(D["mode_index"]):
+        ue = ref.mode_displacement(m.vectors[:, col[int(k)]] / np.linalg.norm(
+            m.vectors[:, col[int(k)]]))
+        o = D["first_open_delta"][c]
+
+        def s_open(x):
+            return max(ref.min_s_open(x * ue), ref.min_s_open(-x * ue))
+        if np.isfinite(o):
+            assert s_open(o) >= 1.0 and s_open(o * (1 - 2e-6)) < 1.0
+            assert all(s_open(x) < 1.0 for x in np.geomspace(o / 3.2, o * (1 - 2e-6), 40))
+            checked += 1
+        f = D["first_new_contact_delta"][c]
+        if np.isfinite(f):
+            assert ref.min_gap_new(f * ue) < 1.0 <= ref.min_gap_new(f * (1 - 2e-6) * ue)
+            checked += 1
+    assert checked >= 2
+    # the refinement follows only the crossing pairs
+    pairs_seen = []
+    real = ref.delta_s
+
+    def counting(u, sel=None):
+        out = real(u, sel)
+        pairs_seen.append(len(out[3]))
+        return out
+    ref.delta_s = counting
+    k = int(D["mode_index"][0])
+    ue = ref.mode_displacement(m.vectors[:, col[k]] / np.linalg.norm(m.vectors[:, col[k]]))
+    deltas = D["delta"]
+    opens = np.array([ref.scan(x * ue)[4] for x in deltas])
+    pairs_seen.clear()
+    contacts = np.nonzero(ref.contact)[0]
+    got = q._first_event(ref, ue, deltas, opens, contacts, (1.0, -1.0), below=False)
+    assert got == pytest.approx(D["first_open_delta"][0], rel=2e-6)
+    assert len(pairs_seen) >= 3 and max(pairs_seen[2:]) <= max(2, len(contacts) // 4)

@@ -422,7 +422,7 @@ class Reference:
         return ds, s1, err, idx
 
     def energy_change(self, u, network="fixed", eps=1.0):
-        """Delta V for displacement u: (dV, err, n_new, n_broken, detail dict)."""
+        """Delta V for displacement u: (dV, err, n_new, n_broken)."""
         if network == "fixed":
             sel = self.contact
         elif network == "free":
@@ -430,7 +430,10 @@ class Reference:
             sel = None
         else:
             raise InputError(f"network: 'fixed' or 'free', got {network!r}")
-        ds, s1, err, idx = self.delta_s(u, sel)
+        return self._energy_of(*self.delta_s(u, sel), eps=eps)
+
+    def _energy_of(self, ds, s1, err, idx, eps=1.0):
+        """(dV, err, n_new, n_broken) of the pairs idx from their delta_s values."""
         was = self.contact[idx]
         now = s1 < 1.0
         o0 = self.overlap0[idx]
@@ -447,6 +450,26 @@ class Reference:
         errs = np.where(formed, np.abs(o1) * (err + EPS), errs)
         errV = eps * (float(np.sum(errs)) + EPS * float(np.sum(np.abs(e))) * math.log2(len(e) + 2))
         return dV, errV, int(formed.sum()), int(opened.sum())
+
+    def scan(self, u, eps=1.0):
+        """What :func:`analyse` needs of one amplitude, from two kernel passes (every pair at
+        +u, the contacts at -u) instead of one per quantity; the same numbers, bitwise, as
+        energy_change(u, 'fixed'), energy_change(-u, 'fixed'), energy_change(u, 'free'),
+        min_gap_new(u) and max(min_s_open(u), min_s_open(-u)) (every pair's value comes from
+        the same per-pair kernel, and a contact subset keeps the pairs' order).
+        Returns (fixed_plus, fixed_minus, free_plus, min_gap_new, max_s_open)."""
+        self.cover(u)
+        c = self.contact
+        ds, s1, err, idx = self.delta_s(u)
+        fixed_p = self._energy_of(ds[c], s1[c], err[c], idx[c], eps)
+        free_p = self._energy_of(ds, s1, err, idx, eps)
+        rest = s1[~c]
+        gap = float(rest.min()) if len(rest) else math.inf
+        dm = self.delta_s(-np.asarray(u, dtype=float), c)
+        fixed_m = self._energy_of(*dm, eps=eps)
+        opened = np.concatenate([s1[c], dm[1]])
+        s_open = float(opened.max()) if len(opened) else -math.inf
+        return fixed_p, fixed_m, free_p, gap, s_open
 
     def min_gap_new(self, u):
         """min over non-contact pairs of s' (first new contact when < 1)."""
@@ -764,6 +787,40 @@ def _first_crossing(fun, deltas, vals, target=1.0, below=True, iters=60):
     return hi
 
 
+def _first_event(ref, ue, deltas, grid, pairs, signs, below):
+    """The first delta at which a pair of `pairs` (indices into ref.pairs) crosses s = 1 under
+    delta * sign * ue for a sign of `signs` (below: a gap closes, min s < 1; else a contact
+    opens, max s >= 1), refined to 1e-6 by :func:`_first_crossing`.
+
+    grid: that extreme over every pair on the delta grid (Reference.scan).  The refinement
+    follows only the pairs past s = 1 at the first grid point past it: the extreme over every
+    pair is flat where a pair that never crosses holds it and kinks where the crossing pair
+    takes over, which took false position 6-20 evaluations of every pair (3D N = 512 band
+    modes); the extreme of the crossing pairs alone is smooth, and its evaluations are of a few
+    pairs.  nan: no crossing."""
+    grid = np.asarray(grid, dtype=float)
+    hit = (grid < 1.0) if below else (grid >= 1.0)
+    if not hit.any():
+        return math.nan
+    k = int(np.argmax(hit))
+    cands = []
+    for sg in signs:
+        s1 = ref.delta_s(sg * float(deltas[k]) * ue, pairs)[1]
+        past = (s1 < 1.0) if below else (s1 >= 1.0)
+        if past.any():
+            cands.append((sg, pairs[past]))
+
+    def extreme(x):
+        vals = [ref.delta_s(sg * x * ue, sel)[1] for sg, sel in cands]
+        return min(float(v.min()) for v in vals) if below else max(float(v.max()) for v in vals)
+
+    if k == 0:
+        return _first_crossing(extreme, deltas[:1], grid[:1], below=below)
+    lo, hi = float(deltas[k - 1]), float(deltas[k])
+    return _first_crossing(extreme, np.array([lo, hi]), np.array([extreme(lo), grid[k]]),
+                           below=below)
+
+
 def fit_eq22(delta, even, omega2, N, trusted):
     """c4 (and c6) of (even - omega^2 delta^2 / 2) / N = c4 delta^4 + c6 delta^6, relative
     weights, over the `trusted` points.  even = (dV(+d) + dV(-d)) / 2 (totals).
@@ -879,15 +936,16 @@ def analyse(packing, modes: Optional[Modes] = None, select="low", deltas=None,
         e = E[:, c]
         ue = ref.mode_displacement(e)
         vp = None
+        gaps = np.empty(Dn)
+        opens = np.empty(Dn)
         for t, dl in enumerate(deltas):
-            dVp, errp, _, nbf = ref.energy_change(dl * ue, "fixed")
-            dVm, errm, _, nbm = ref.energy_change(-dl * ue, "fixed")
+            (dVp, errp, _, nbf), (dVm, errm, _, nbm), (dVf, _, nn, nb), gaps[t], opens[t] = \
+                ref.scan(dl * ue)
             out["dV_fixed"][c, t] = dVp / N
             out["dV_fixed_neg"][c, t] = dVm / N
             out["dV_error"][c, t] = max(errp, errm) / N
             n_broken_fixed[c, t] = max(nbf, nbm)
             if "free" in networks:
-                dVf, _, nn, nb = ref.energy_change(dl * ue, "free")
                 out["dV_free"][c, t] = dVf / N
                 n_new[c, t] = nn
                 n_broken[c, t] = nb
@@ -898,13 +956,10 @@ def analyse(packing, modes: Optional[Modes] = None, select="low", deltas=None,
                 vp, dVr, _, _ = relax_orthogonal(ref, e, dl, network="fixed", v0=vp)
                 out["dV_relaxed"][c, t] = dVr / N
         # first new contact (free network, +delta) and first opening (fixed, either sign)
-        gaps = np.array([ref.min_gap_new(dl * ue) for dl in deltas])
-        first_new[c] = _first_crossing(lambda x: ref.min_gap_new(x * ue), deltas, gaps)
-        opens = np.array([max(ref.min_s_open(dl * ue), ref.min_s_open(-dl * ue))
-                          for dl in deltas])
-        first_open[c] = _first_crossing(
-            lambda x: max(ref.min_s_open(x * ue), ref.min_s_open(-x * ue)), deltas, opens,
-            below=False)
+        contacts = np.nonzero(ref.contact)[0]        # after the scans (cover may rebuild)
+        noncontacts = np.nonzero(~ref.contact)[0]
+        first_new[c] = _first_event(ref, ue, deltas, gaps, noncontacts, (1.0,), below=True)
+        first_open[c] = _first_event(ref, ue, deltas, opens, contacts, (1.0, -1.0), below=False)
         if progress is not None:
             progress(c, K)
     even = 0.5 * (out["dV_fixed"] + out["dV_fixed_neg"]) * N
