@@ -272,7 +272,8 @@ def test_scan_gives_each_single_quantity_bitwise(results):
             assert fp == ref.energy_change(u, "fixed")
             assert fm == ref.energy_change(-u, "fixed")
             assert fr == ref.energy_change(u, "free")
-            assert gap == ref.min_gap_new(u)
+            g_all = ref.min_gap_new(u)
+            assert (gap < 1.0) == (g_all < 1.0) and (gap == g_all if gap < 1.0 else gap >= 1.0)
             assert s_open == max(ref.min_s_open(u), ref.min_s_open(-u))
 
 
@@ -320,3 +321,53 @@ def test_first_events_are_the_first_crossings_to_1e6(results, alpha):
     got = q._first_event(ref, ue, deltas, opens, contacts, (1.0, -1.0), below=False)
     assert got == pytest.approx(D["first_open_delta"][0], rel=2e-6)
     assert len(pairs_seen) >= 3 and max(pairs_seen[2:]) <= max(2, len(contacts) // 4)
+
+
+@pytest.mark.parametrize("dim, alpha", [(2, 1.5), (3, 1.2), (3, 2.0)])
+def test_pairs_left_out_of_the_free_network_stay_open(dim, alpha):
+    """Reference._closable: every non-contact it leaves out has s >= 1 after the displacement
+    (the gap bound is a bound), over random rigid moves of every size up to a few tenths of
+    B, and it does leave pairs out at small amplitudes (so the free network is cheaper)."""
+    from ellipslepc.core.packing import random_packing
+    pk = random_packing(60, dim, alpha, 0.5 if dim == 2 else 0.35, seed=3)
+    ref = q.Reference(pk, reach=0.5 * 2 * pk.semi_axes[:, 1].min())
+    rng = np.random.default_rng(dim)
+    assert (~ref.contact).sum() > 50
+    b = pk.semi_axes[:, 1].min()
+    left_out = []
+    for scale in np.geomspace(1e-6, 0.4, 12):
+        u = scale * b * rng.standard_normal((pk.N, ref.d_f))
+        u[:, dim:] /= pk.semi_axes[:, :1]           # rotations of the same size at the tip
+        keep = ref._closable(u)
+        out = np.setdiff1d(np.arange(len(ref.pairs)), keep)
+        assert np.all(np.isin(np.nonzero(ref.contact)[0], keep))
+        if len(out):
+            s1 = ref.delta_s(u, out)[1]
+            assert s1.min() >= 1.0, (scale, s1.min())
+        left_out.append(len(out))
+        fixed = ref.energy_change(u, "free")
+        ds, s1, err, idx = ref.delta_s(u)          # every pair: the same energy and counts
+        full = ref._energy_of(ds, s1, err, idx)
+        assert fixed[0] == full[0] and fixed[2:] == full[2:]
+        assert fixed[1] == pytest.approx(full[1], rel=1e-12)
+    assert left_out[0] >= 0.5 * (~ref.contact).sum() and left_out[-1] < left_out[0]
+
+
+def test_gap_bound_is_tight_side_by_side():
+    """The gap bound where it is nearly tight: two ellipses side by side (A = 2, B = 1) a gap
+    g = 1e-3 apart.  Moved together by 1.5 g, or one turned by 0.05 rad (its width grows by
+    about 3.7 g), the pair closes and must be kept; moved by 0.9 g it stays open."""
+    from ellipslepc.core.packing import Packing
+    g = 1e-3
+    pk = Packing(position=np.array([[5.0, 5.0], [5.0, 7.0 + g]]),
+                 orientation=np.array([[1.0, 0.0], [1.0, 0.0]]),
+                 semi_axes=np.array([[2.0, 1.0], [2.0, 1.0]]), box=np.array([20.0, 20.0]))
+    ref = q.Reference(pk, reach=0.5)
+    assert len(ref.pairs) == 1 and not ref.contact[0]
+    for dy, turn, closes in ((0.75 * g, 0.0, True), (0.0, 0.05, True), (0.45 * g, 0.0, False)):
+        u = np.zeros((2, 3))
+        u[0, 1], u[1, 1], u[0, 2] = dy, -dy, turn
+        s1 = ref.delta_s(u)[1][0]
+        assert (s1 < 1.0) == closes, (dy, turn, s1)
+        if closes:
+            assert len(ref._closable(u)) == 1

@@ -382,6 +382,11 @@ class Reference:
         self.s0 = np.sqrt(self.F0)
         self.contact = self.s0 < 1.0
         self.overlap0 = 1.0 - self.s0
+        # a pair at s0 > 1 is at least (s0 - 1)(B_i + B_j) apart (s0 E_i contains E_i grown by
+        # (s0 - 1) B_i, E_i being convex around a ball of radius B_i), so a displacement that
+        # moves no point of i and j further than that in all cannot close it (see _closable)
+        self.gap_bound = np.where(self.contact, -np.inf,
+                                  (self.s0 - 1.0) * (self.semi[i, 1] + self.semi[j, 1]))
 
     def cover(self, u):
         """Make `pairs` hold every pair that can touch under the displacement u (N, d_f): when u
@@ -421,19 +426,37 @@ class Reference:
                         int(self.model), EPS, ds, s1, err)
         return ds, s1, err, idx
 
-    def energy_change(self, u, network="fixed", eps=1.0):
-        """Delta V for displacement u: (dV, err, n_new, n_broken)."""
-        if network == "fixed":
-            sel = self.contact
-        elif network == "free":
-            self.cover(u)
-            sel = None
-        else:
-            raise InputError(f"network: 'fixed' or 'free', got {network!r}")
-        return self._energy_of(*self.delta_s(u, sel), eps=eps)
+    def _closable(self, u):
+        """Index of the pairs that can be in contact under u: the contacts and the non-contacts
+        that u can close.  A rigid motion (t, w) moves no point of particle k further than
+        |t| + |w| A_k; a pair whose gap bound (see _candidates) exceeds 1.001 times the sum of
+        its two particles' moves (plus 1e-12 of B_i + B_j for round-off) stays at s > 1.  Only
+        for the exact contact function (the Gay-Berne s is not the contact scale): otherwise
+        every pair."""
+        if self.model == GB:
+            return np.arange(len(self.pairs))
+        d = self.dim
+        u = np.asarray(u, dtype=float).reshape(self.N, self.d_f)
+        move = np.sqrt(np.sum(u[:, :d] ** 2, axis=1)) \
+            + np.sqrt(np.sum(u[:, d:] ** 2, axis=1)) * self.semi[:, 0]
+        i, j = self.pairs[:, 0], self.pairs[:, 1]
+        slack = 1e-12 * (self.semi[i, 1] + self.semi[j, 1])
+        return np.nonzero(self.gap_bound <= 1.001 * (move[i] + move[j]) + slack)[0]
 
-    def _energy_of(self, ds, s1, err, idx, eps=1.0):
-        """(dV, err, n_new, n_broken) of the pairs idx from their delta_s values."""
+    def energy_change(self, u, network="fixed", eps=1.0):
+        """Delta V for displacement u: (dV, err, n_new, n_broken).  The free network sums over
+        the pairs u can close (:meth:`_closable`); the others add exactly zero."""
+        if network == "fixed":
+            return self._energy_of(*self.delta_s(u, self.contact), eps=eps)
+        if network == "free":
+            self.cover(u)
+            return self._energy_of(*self.delta_s(u, self._closable(u)), eps=eps,
+                                   n_terms=len(self.pairs))
+        raise InputError(f"network: 'fixed' or 'free', got {network!r}")
+
+    def _energy_of(self, ds, s1, err, idx, eps=1.0, n_terms=None):
+        """(dV, err, n_new, n_broken) of the pairs idx from their delta_s values (n_terms: the
+        number of terms the round-off bound counts, default len(idx))."""
         was = self.contact[idx]
         now = s1 < 1.0
         o0 = self.overlap0[idx]
@@ -448,24 +471,26 @@ class Reference:
         dV = eps * _sum_accurate(e)
         errs = np.where(stay, (np.abs(o0) + np.abs(ds)) * err + EPS * np.abs(ds) * 2.0, 0.0)
         errs = np.where(formed, np.abs(o1) * (err + EPS), errs)
-        errV = eps * (float(np.sum(errs)) + EPS * float(np.sum(np.abs(e))) * math.log2(len(e) + 2))
+        n_terms = len(e) if n_terms is None else n_terms
+        errV = eps * (float(np.sum(errs)) + EPS * float(np.sum(np.abs(e))) * math.log2(n_terms + 2))
         return dV, errV, int(formed.sum()), int(opened.sum())
 
     def scan(self, u, eps=1.0):
-        """What :func:`analyse` needs of one amplitude, from two kernel passes (every pair at
-        +u, the contacts at -u) instead of one per quantity; the same numbers, bitwise, as
-        energy_change(u, 'fixed'), energy_change(-u, 'fixed'), energy_change(u, 'free'),
-        min_gap_new(u) and max(min_s_open(u), min_s_open(-u)) (every pair's value comes from
-        the same per-pair kernel, and a contact subset keeps the pairs' order).
+        """What :func:`analyse` needs of one amplitude, from two kernel passes (the pairs u can
+        close at +u, :meth:`_closable`; the contacts at -u) instead of one per quantity; the
+        same numbers, bitwise, as energy_change(u, 'fixed'), energy_change(-u, 'fixed'),
+        energy_change(u, 'free') and max(min_s_open(u), min_s_open(-u)) (every pair's value
+        comes from the same per-pair kernel, and a subset keeps the pairs' order), and
+        min_gap_new(u) where that is below 1 (else a value >= 1: inf when u can close no pair).
         Returns (fixed_plus, fixed_minus, free_plus, min_gap_new, max_s_open)."""
         self.cover(u)
-        c = self.contact
-        ds, s1, err, idx = self.delta_s(u)
+        ds, s1, err, idx = self.delta_s(u, self._closable(u))
+        c = self.contact[idx]
         fixed_p = self._energy_of(ds[c], s1[c], err[c], idx[c], eps)
-        free_p = self._energy_of(ds, s1, err, idx, eps)
+        free_p = self._energy_of(ds, s1, err, idx, eps, n_terms=len(self.pairs))
         rest = s1[~c]
         gap = float(rest.min()) if len(rest) else math.inf
-        dm = self.delta_s(-np.asarray(u, dtype=float), c)
+        dm = self.delta_s(-np.asarray(u, dtype=float), self.contact)
         fixed_m = self._energy_of(*dm, eps=eps)
         opened = np.concatenate([s1[c], dm[1]])
         s_open = float(opened.max()) if len(opened) else -math.inf
