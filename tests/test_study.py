@@ -418,7 +418,43 @@ def test_nz_count_is_also_given_without_the_loose_vtol_packings():
     assert "Without the 5 packings minimised only to a loose V_tol" in text
     assert "the count failing): 9 of 10 (90.00%)" in text
     plain = " ".join(nz_summary(study.Results("r.h5", {}, recs[:8])))
-    assert "7 of 8" in plain and "loose" not in plain
+    assert "7 of 8" in plain and "loose" not in plain and "misses" not in plain
+
+
+def test_packings_without_a_zero_count_are_counted_as_misses(tmp_path):
+    """The failure list and the packings left out at the zero-mode count come from every
+    finished shard, whichever run made it (a resumed study's root listed only its last run's
+    failures: paper-2d lost alpha = 1.001 seed 7 that way), and the report's N_z line says
+    how many such packings there are and what the rate is with them as misses."""
+    import json
+    from ellipslepc.studies.report import nz_summary
+    from ellipslepc.studies.runner import shard_failures, write_study_groups
+    shards = []
+    for k, attrs in enumerate([
+            dict(complete=1, task="a", skipped_dphi="[]", uncounted_dphi="[]"),
+            dict(complete=1, task="b", skipped_dphi="[0.0, 0.001]", uncounted_dphi="[0.0]"),
+            dict(complete=1, task="c", failed="zero modes of H: no gap (ratio 6e4)"),
+            dict(complete=1, task="d", failed="RuntimeError: something else"),
+            dict(complete=1, task="e", skipped_dphi="[1e-07]")]):       # an older shard
+        path = str(tmp_path / f"task{k:05d}.h5")
+        write_study_groups(path, {}, attrs)
+        shards.append(path)
+    failed, uncounted = shard_failures(shards)
+    assert [t for t, _ in failed] == ["b", "c", "d", "e"]
+    assert "dphi [0.001] (not converged or unjammed)" in failed[0][1]
+    assert "dphi [0.0] (its zero-mode count of H had no clear gap)" in failed[0][1]
+    assert uncounted == [["b", 0.0], ["c", None]]
+
+    def rec(ok):
+        return study.Record("g", dict(alpha=1.05, nz_rule=ok, stop="floor", vtol=1e-16))
+    root = dict(uncounted=json.dumps(uncounted))
+    text = " ".join(nz_summary(study.Results("r.h5", root, [rec(True)] * 98)))
+    assert "98 of 98" in text
+    assert "1 packing(s), 1 whole task(s), each counted as one packing" in text
+    assert "b (onset); c (all)" in text and "Counted as misses: 98 of 100 (98.0%)" in text
+    # a file merged before `uncounted` existed: the tasks that failed at the count
+    old = dict(failed=json.dumps([["c", "zero modes of H: no gap"], ["d", "other"]]))
+    assert "98 of 99 (99.0%)" in " ".join(nz_summary(study.Results("r.h5", old, [rec(True)] * 98)))
 
 
 def test_quartic_modes_band_and_fit_ranges_in_the_schema():
@@ -482,7 +518,7 @@ delta_max = 1e-2
 def band_task():
     cfg = study_config.parse_config(BAND)
     task, = study_config.expand_tasks(cfg)
-    groups, _, skipped = study.run_task(task, cfg)
+    groups, _, skipped, _ = study.run_task(task, cfg)
     assert not skipped
     return task, groups
 
@@ -559,7 +595,7 @@ def test_paper_2d_studies_have_the_fig20_series(name):
 def test_spread_task_analyses_modes_across_the_band():
     cfg = study_config.parse_config(SPREAD)
     task = [t for t in study_config.expand_tasks(cfg) if t.series == "fig20"][0]
-    groups, _, skipped = study.run_task(task, cfg)
+    groups, _, skipped, _ = study.run_task(task, cfg)
     assert not skipped
     ds, at = groups["/" + task.name + "/dphi1e-06"]
     nq = int(at["n_quartic"])
@@ -623,7 +659,7 @@ def test_a_packing_whose_analysis_fails_is_left_out_and_the_task_kept(monkeypatc
 
     monkeypatch.setattr(study, "analyse_packing", flaky)
     said = []
-    groups, _, skipped = study.run_task(task, cfg, log=said.append)
-    assert skipped == [0.0]
+    groups, _, skipped, uncounted = study.run_task(task, cfg, log=said.append)
+    assert skipped == [0.0] and uncounted == [0.0]
     assert sorted(groups) == [f"/{task.name}/dphi{d:.3g}" for d in sorted(task.dphi)]
     assert any("onset: analysis failed, left out: zero modes of H" in m for m in said)

@@ -1,6 +1,7 @@
 """Markdown report of a study: every number in it is computed from the results file at hand."""
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -112,6 +113,19 @@ def nz_summary(res):
          "non-trivial zero modes of H (rattlers removed, zero threshold at the largest "
          "spectral gap).  Disks/spheres (alpha = 1) are left out: their rotations are "
          "trivial and the ellipse count N_iso does not apply (n/a below).\n"]
+    unc = uncounted_packings(res)
+    if unc:
+        n_task = sum(1 for _, d in unc if d is None)
+        n_pk = len(unc) - n_task
+        what = ", ".join(([f"{n_pk} packing(s)"] if n_pk else [])
+                         + ([f"{n_task} whole task(s), each counted as one packing"]
+                            if n_task else []))
+        names = "; ".join(f"{t} ({'all' if d is None else ('onset' if d == 0 else f'dphi {d:g}')})"
+                          for t, d in unc[:20]) + ("; ..." if len(unc) > 20 else "")
+        L.append(f"Not in these numbers: {what} left out of the study because the zero-mode "
+                 f"count of H had no clear spectral gap ({names}). Counted as misses: "
+                 f"{sum(nz)} of {len(nz) + len(unc)} "
+                 f"({100 * sum(nz) / (len(nz) + len(unc)):.1f}%).\n")
     tight = [bool(r.attrs["nz_rule"]) for r in res.records
              if r.attrs["alpha"] > 1 and not loose_vtol(r)]
     if len(tight) < len(nz):
@@ -120,6 +134,28 @@ def nz_summary(res):
                  f"the count failing): {sum(tight)} of {len(tight)} "
                  f"({100 * np.mean(tight) if tight else 0:.2f}%).\n")
     return L
+
+
+def uncounted_packings(res):
+    """[task, dphi] of every ellipse/ellipsoid packing the study left out because its
+    zero-mode count of H had no clear gap (the results' `uncounted`, runner.shard_failures;
+    dphi None: a whole task lost at the count).  A file merged before `uncounted` existed:
+    the tasks of its `failed` list that failed at the count."""
+    if res.sources:
+        return [u for r in res.sources for u in uncounted_packings(r)]
+    try:
+        if "uncounted" in res.root:
+            got = [list(u) for u in json.loads(res.root["uncounted"])]
+        else:
+            got = [[t, None] for t, msg in json.loads(res.root.get("failed", "[]"))
+                   if str(msg).startswith("zero modes of H")]
+    except (TypeError, ValueError):
+        return []
+    try:
+        alpha = {t.name: t.alpha for t in expand_tasks(res.config)}
+    except Exception:
+        alpha = {}
+    return [u for u in got if alpha.get(u[0], 2.0) > 1]
 
 
 def missing_packings(res):

@@ -155,7 +155,10 @@ def _quartic(pk, m, cfg: StudyConfig, progress=None, spread=None):
 
 
 def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
-    """All packing groups of one task: {group: (datasets, attrs)}."""
+    """All packing groups of one task: ({group: (datasets, attrs)}, wall time, skipped dphi,
+    uncounted dphi).  skipped: every dphi left out (0 for the onset); uncounted: those of them
+    whose analysis failed (the zero-mode count of H without a clear gap), which the report
+    counts against the N_z rule."""
     v = task.variant
     t0 = time.perf_counter()
     res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v.contact,
@@ -163,6 +166,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
     out = {}
     info = variant_info(v, task.series, task.name, alpha=task.alpha)
     skipped = []
+    uncounted = []
     for dphi, pk in sorted(res.packings.items()):
         if dphi > 0 and not pk.extra_attrs.get("converged", 1):
             # keep the other packings of the ladder; this one is left out (and said so)
@@ -180,6 +184,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
             # one packing whose analysis is not reliable (e.g. no clear gap in the zero-mode
             # count of H) is left out and said so; the task keeps its other packings
             skipped.append(dphi)
+            uncounted.append(dphi)
             if log is not None:
                 log(f"{tag}: analysis failed, left out: {e}")
             continue
@@ -192,7 +197,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
     if not out or len([d for d in skipped if d > 0]) == len(task.dphi) > 0:
         raise SolveError(f"no packing to keep: not converged, unjammed or not analysable at "
                          f"dphi {skipped}")
-    return out, time.perf_counter() - t0, skipped
+    return out, time.perf_counter() - t0, skipped, uncounted
 
 
 # ------------------------------------------------------------------------------- files
@@ -264,6 +269,41 @@ def _complete(out, digest):
 
 def shard_path(parts, task):
     return os.path.join(parts, f"task{task.index:05d}.h5")     # PartsDir(out).shard(...)
+
+
+def _left_out(skipped, uncounted):
+    """The failure-list message of a task that kept some of its packings."""
+    other = [d for d in skipped if d not in uncounted]
+    return "; ".join(([f"left out dphi {other} (not converged or unjammed)"] if other else [])
+                     + ([f"left out dphi {uncounted} ({UNCOUNTED})"] if uncounted else []))
+
+
+#: why a packing or task is in a study's `uncounted` list
+UNCOUNTED = "its zero-mode count of H had no clear gap"
+
+
+def shard_failures(shards):
+    """(failed, uncounted) over the finished shards of a study, whichever run made them:
+    failed, [task, message] for every task that failed or left packings out; uncounted,
+    [task, dphi] for every packing whose zero-mode count had no gap, with dphi None for a task
+    that failed whole at the count (runs before packings were left out one by one)."""
+    failed, uncounted = [], []
+    for p in shards:
+        with h5py.File(p, "r") as f:
+            a = {k: plain_value(f.attrs[k]) for k in ("task", "failed", "skipped_dphi",
+                                                       "uncounted_dphi") if k in f.attrs}
+        task = a.get("task", os.path.basename(p))
+        if "failed" in a:
+            failed.append([task, a["failed"]])
+            if str(a["failed"]).startswith("zero modes of H"):
+                uncounted.append([task, None])
+            continue
+        skipped = json.loads(a.get("skipped_dphi", "[]"))
+        unc = json.loads(a.get("uncounted_dphi", "[]"))
+        if skipped:
+            failed.append([task, _left_out(skipped, unc)])
+        uncounted.extend([task, d] for d in unc)
+    return failed, uncounted
 
 
 def _shard_ok(path):
@@ -364,7 +404,7 @@ def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quie
                 what = f"dphi={step:.1e} done" if k < 0 else f"step {k}"
                 say(f"task {t.index + 1}/{len(tasks)}: {what} phi={phi:.10f} V/N={vn:.3e}")
         try:
-            groups, wall, skipped = run_task(t, cfg, progress=None if quiet else prog,
+            groups, wall, skipped, uncounted = run_task(t, cfg, progress=None if quiet else prog,
                                     log=lambda m, t=t: say(f"task {t.index + 1}/{len(tasks)} "
                                                            + m))
         except Exception as e:  # noqa: BLE001 - one bad task must not hang the other ranks
@@ -376,10 +416,10 @@ def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quie
             ran += 1
             continue
         write_study_groups(shard, groups, dict(complete=1, task=t.name, wall_time=wall,
-                                          skipped_dphi=json.dumps(skipped)))
+                                          skipped_dphi=json.dumps(skipped),
+                                          uncounted_dphi=json.dumps(uncounted)))
         if skipped:
-            failed.append((t.name, f"left out dphi {skipped} (not converged, unjammed, or "
-                                   "its analysis failed: see the log)"))
+            failed.append((t.name, _left_out(skipped, uncounted)))
         ran += 1
         say(f"task {t.index + 1}/{len(tasks)} {t.name}: done in {wall:.1f} s")
     if comm is not None:
@@ -395,10 +435,13 @@ def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quie
         if slice_ is not None:
             complete = False           # the slices of a job array: a plain run merges
         if complete or (partial and done and slice_ is None and not _complete(out, digest)):
+            # the failures of every run that made the shards, not only of this one
+            every_failed, uncounted = shard_failures(done)
             _merge(out, done, dict(format=FORMAT, format_version=FORMAT_VERSION, config=text,
                                    config_digest=digest, name=cfg.name, n_tasks=len(tasks),
                                    n_done=n_done, partial=np.int8(not complete),
-                                   failed=json.dumps(failed),
+                                   failed=json.dumps(every_failed),
+                                   uncounted=json.dumps(uncounted),
                                    wall_time=time.perf_counter() - t_start))
             merged = True
         if complete and not partial:   # --partial only reads: a plain run removes them
