@@ -7,7 +7,8 @@ delta grid (--per-decade points a decade from 1e-9 to 1e-1 b_s sqrt(m)), after t
 
 The packing: --packing FILE [--group G] (a packing file or a study's results file or shard:
 its groups hold the packing), or made here with --dim/--n/--alpha/--dphi/--seed (relax.jam).
---save OUT.npz keeps the datasets (to compare two versions of the code bitwise).
+--save OUT.npz keeps the datasets (to compare two versions of the code bitwise; an
+existing file only with --force).
 Prints one line per stage, the wall times, the per-mode cost, the load average and peak RSS.
 """
 import argparse
@@ -20,6 +21,7 @@ import numpy as np
 
 from ellipslepc import spectra
 from ellipslepc.analysis import quartic as q
+from ellipslepc.errors import EllipslepcError
 from ellipslepc.io import read_packing
 from ellipslepc.relax import jam
 
@@ -36,7 +38,20 @@ def main(argv=None):
     ap.add_argument("--modes", type=int, default=0, help="0: the whole band")
     ap.add_argument("--per-decade", type=int, default=2)
     ap.add_argument("--save")
+    ap.add_argument("--force", action="store_true", help="replace an existing --save file")
     a = ap.parse_args(argv)
+    if a.packing is None and a.group is not None:
+        ap.error("--group needs --packing")
+    if a.save and os.path.exists(a.save) and not a.force:
+        ap.error(f"--save {a.save} exists (--force replaces it)")
+    try:
+        return run(a)
+    except EllipslepcError as e:
+        print(f"quartic_band: {e}", file=sys.stderr)
+        return 2
+
+
+def run(a):
     t0 = time.perf_counter()
     if a.packing:
         pk = read_packing(a.packing, a.group)
