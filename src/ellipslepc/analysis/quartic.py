@@ -250,6 +250,18 @@ def _inv_into(C, G, d):
 
 
 @njit(cache=True)
+def _shape_change_into(mu, dmu, g, dQ):
+    """dQ_k = g_k (dmu_k mu_k^T + mu_k dmu_k^T + dmu_k dmu_k^T): the change of the shape matrix
+    Q = B^2 I + (A^2 - B^2) mu mu^T when mu turns by dmu (g = A^2 - B^2; the sums in this
+    order, the order numpy's broadcast expression used)."""
+    for k in range(mu.shape[0]):
+        for p in range(mu.shape[1]):
+            for q in range(mu.shape[1]):
+                dQ[k, p, q] = g[k] * (dmu[k, p] * mu[k, q] + mu[k, p] * dmu[k, q]
+                                      + dmu[k, p] * dmu[k, q])
+
+
+@njit(cache=True)
 def _delta_s_kernel(idx, pairs, r_all, u, Q, dQ, lam0_all, a0_all, F0_all, s0_all, model, eps,
                     ds, s1, err):
     """Reference.delta_s for the pairs idx, one pair at a time (the formulas of the module
@@ -415,14 +427,13 @@ class Reference:
         u = np.ascontiguousarray(np.asarray(u, dtype=float).reshape(self.N, self.d_f))
         idx = np.arange(len(self.pairs)) if sel is None else np.arange(len(self.pairs))[sel]
         dmu = rotation_delta(self.mu, u[:, d:])
-        g = (self.semi[:, 0] ** 2 - self.semi[:, 1] ** 2)[:, None, None]
-        dQ = g * (dmu[:, :, None] * self.mu[:, None, :] + self.mu[:, :, None] * dmu[:, None, :]
-                  + dmu[:, :, None] * dmu[:, None, :])
+        dQ = np.empty((self.N, d, d))
+        _shape_change_into(self.mu, dmu, self.semi[:, 0] ** 2 - self.semi[:, 1] ** 2, dQ)
         # the per-pair formulas (and their round-off bound: a few ulps of every product, the
         # brackets losing relative accuracy only through their own terms) in one compiled loop
         ds, s1, err = np.empty(len(idx)), np.empty(len(idx)), np.empty(len(idx))
         _delta_s_kernel(idx.astype(np.int64), self.pairs, self.r, u, self.Q,
-                        np.ascontiguousarray(dQ), self.lam0, self.a0, self.F0, self.s0,
+                        dQ, self.lam0, self.a0, self.F0, self.s0,
                         int(self.model), EPS, ds, s1, err)
         return ds, s1, err, idx
 
