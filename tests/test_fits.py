@@ -382,3 +382,17 @@ def test_pooled_results_files_are_named_apart():
     assert _file_names(["out/paper-2d/results.h5", "out/more/results.h5"]) == \
         ["paper-2d/results.h5", "more/results.h5"]
     assert _file_names(["/a/s/r.h5", "/b/s/r.h5"]) == ["a/s/r.h5", "b/s/r.h5"]
+
+
+@pytest.mark.parametrize("dim, want", [(2, 1e-7), (3, 1e-6)])
+def test_characteristic_dphi_is_the_papers_when_the_study_has_it(dim, want):
+    """<T> and omega_2/omega_3 are read at the paper's dphi (Figs. 9a/10a: 1e-8 / 1e-6;
+    Figs. 16/17: 1e-7 / 1e-6) when the study has it, else at its smallest."""
+    assert fits.paper_or_smallest([1e-8, 1e-7, 1e-6, 1e-5], want) == want
+    assert fits.paper_or_smallest([1e-8, want * (1 + 1e-9), 1e-4], want) == want * (1 + 1e-9)
+    assert fits.paper_or_smallest([3e-6, 1e-5], want) == 3e-6
+    assert fits.PAPER_DPHI_AT["T"][dim] == want
+    assert fits.PAPER_DPHI_AT["omega_23"] == {2: 1e-8, 3: 1e-6}
+    sets = [dict(N=240, dphi=want), dict(N=512, dphi=want), dict(N=512, dphi=want)]
+    assert [s["N"] for s in fits.at_paper_n(sets, 512)] == [512, 512]
+    assert len(fits.at_paper_n(sets, 1024)) == 3            # the paper's N absent: all of them

@@ -45,6 +45,14 @@ DPHI_RTOL = 1e-6
 #: 1e-7 ... 1e-2) and Fig. 10b (3D, 1e-6 ... 1e-4)
 PAPER_DPHI_RANGE = {2: (1e-7, 1e-2), 3: (1e-6, 1e-4)}
 
+#: the compression at which the paper reads omega_2, omega_3 (Fig. 9a: 2D at 1e-8; Fig. 10a: 3D
+#: at 1e-6) and <T> (Fig. 16: 2D at 1e-7; Fig. 17: 3D at 1e-6); a study without that dphi is
+#: fitted at its smallest
+PAPER_DPHI_AT = {"omega_23": {2: 1e-8, 3: 1e-6}, "T": {2: 1e-7, 3: 1e-6}}
+#: ... and the N of those figures (Figs. 9a, 10a: N = 240; Fig. 16: 240; Fig. 17: 512): a row
+#: that pools several N keeps only that N when the study has it
+PAPER_N_AT = {"omega_23": {2: 240, 3: 240}, "T": {2: 240, 3: 512}}
+
 #: the paper's system sizes (Figs. 6, 9: N = 240 ellipses; Figs. 7, 10b: N = 512 ellipsoids)
 PAPER_N = {2: 240, 3: 512}
 
@@ -593,6 +601,20 @@ def _decades(x):
 #: magnitude in alpha - 1 and five orders of magnitude in dphi")
 PAPER_DECADES = {"alpha": 2.0, "dphi": 5.0}
 
+
+def at_paper_n(sets, n):
+    """The sets whose packings have N = n, or all of them when none has."""
+    got = [s for s in sets if int(s["N"]) == n]
+    return got or list(sets)
+
+
+def paper_or_smallest(dphis, want):
+    """The dphi among `dphis` equal to the paper's `want` (to DPHI_RTOL), else the smallest."""
+    for d in sorted(set(dphis)):
+        if math.isclose(d, want, rel_tol=DPHI_RTOL, abs_tol=0.0):
+            return d
+    return min(dphis)
+
 #: an exponent is reproduced when it is within 2 s.e. of the paper's or within this fraction of
 #: it (the paper quotes simple fractions read off log-log plots)
 VERDICT_RTOL = 0.1
@@ -674,8 +696,10 @@ def compute_fits(res) -> List[dict]:
             drng = f"{dlo:g} <= dphi <= {dhi:g}"
             sets = ensemble_table(pk, bins)
             in_d = [s for s in sets if dphi_in_range(s["dphi"], dlo, dhi)]
-            d0 = min(s["dphi"] for s in sets)
-            at_d0 = [s for s in sets if s["dphi"] == d0]
+            d0 = paper_or_smallest([s["dphi"] for s in sets], PAPER_DPHI_AT["omega_23"][dim])
+            at_d0 = at_paper_n([s for s in sets if s["dphi"] == d0],
+                               PAPER_N_AT["omega_23"][dim])
+            dT = paper_or_smallest([s["dphi"] for s in sets], PAPER_DPHI_AT["T"][dim])
 
             def srecs(ss):
                 return [r for s in ss for r in s["records"]]
@@ -741,7 +765,7 @@ def compute_fits(res) -> List[dict]:
                 a, se, n, _ = fit_loglog(bm[:, 0], xa)
                 add(f"omega_1 band median ({D})", "median_low ~ (alpha-1)^b", "b (alpha-1)", 0.5,
                     a[0], se[0], n, f"{arng}, {drng}", med, xa, xd, est)
-            # omega_2, omega_3 at the smallest dphi (Figs. 9a, 10a), where omega_2 < omega_3
+            # omega_2, omega_3 at the paper's dphi (Figs. 9a, 10a), where omega_2 < omega_3
             tracked = [s for s in at_d0 if np.isfinite(s["omega_2"]) and np.isfinite(s["omega_3"])
                        and s["omega_2"] < s["omega_3"]]
             xa = np.array([s["alpha"] - 1 for s in tracked])
@@ -798,13 +822,15 @@ def compute_fits(res) -> List[dict]:
                            "1 - e_0.e_0^DM = A (dphi + dphi_0)^a (alpha-1)^b", e_all, "median",
                            2.0, None, e_est + "; every dphi > 0, dphi_0 fitted", pspan=span_w1,
                            where="all dphi > 0 with quartic data")
-            # <T> of the low and intermediate bands at the smallest dphi (Figs. 16b, 17 insets)
-            T = np.array([low_mid_T(r) for r in r0]).reshape(-1, 2)
+            # <T> of the low and intermediate bands at the paper's dphi (Figs. 16b, 17 insets)
+            rT = srecs(at_paper_n([s for s in sets if s["dphi"] == dT], PAPER_N_AT["T"][dim]))
+            xT = np.array([r.attrs["alpha"] - 1 for r in rT])
+            T = np.array([low_mid_T(r) for r in rT]).reshape(-1, 2)
             for j, band in ((0, "low"), (1, "intermediate")):
-                a, se, n, _ = fit_loglog(T[:, j], xa)
+                a, se, n, _ = fit_loglog(T[:, j], xT)
                 add(f"<T> {band} band ({D})", "<T> ~ (alpha-1)^b", "b (alpha-1)",
-                    1.5 if dim == 2 else 1.25, a[0], se[0], n, f"{arng}, dphi={d0:g}", r0, xa,
-                    [d0], f"mean translational content of the {band} band, per packing",
+                    1.5 if dim == 2 else 1.25, a[0], se[0], n, f"{arng}, dphi={dT:g}", rT, xT,
+                    [dT], f"mean translational content of the {band} band, per packing",
                     paper_span=_decades([1e-3, 5e-2]))           # Figs. 16b, 17: 1.001..1.05
             # Fig. 12 insets: low band H ~ dphi^2, intermediate/high band -S ~ dphi
             a_ = nearest(values_of(pk, "alpha"), 1.05)
