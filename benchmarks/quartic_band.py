@@ -24,6 +24,8 @@ from ellipslepc.analysis import quartic as q
 from ellipslepc.errors import EllipslepcError
 from ellipslepc.io import read_packing
 from ellipslepc.relax import jam
+from ellipslepc.studies.config import QuarticConfig
+from ellipslepc.studies.runner import quartic_deltas
 
 
 def main(argv=None):
@@ -70,9 +72,9 @@ def run(a):
     idx = band if a.modes <= 0 or a.modes >= nq else \
         band[np.linspace(0, nq - 1, a.modes).astype(int)]
     t2 = time.perf_counter()
-    unit = q.Reference(pk, reach=1e-300).delta_unit
-    n = max(2, 8 * a.per_decade + 1)
-    deltas = np.logspace(-9, -1, n) * unit
+    # the study's grid ([quartic] delta_min .. delta_max, per_decade points a decade)
+    deltas = quartic_deltas(q.Reference(pk, reach=1e-300).delta_unit,
+                            QuarticConfig(per_decade=a.per_decade))
     r = q.analyse(pk, modes=modes, select=idx, deltas=deltas, networks=("fixed", "free"),
                   model=pk.contact_model)
     t3 = time.perf_counter()

@@ -47,6 +47,8 @@ from ..linalg import slepc as ss
 from ..mechanics.assembly import contact_jacobian, contact_order
 from ..parallel import block_range, init
 
+#: how every SolveError of the count begins (a study tells such failures from others by it)
+COUNT_ERROR = "zero modes of H"
 #: the gap ratio below which the count is refused
 GAP_MIN = 1e6
 #: the zero-mode attributes a modes file stores from :func:`h_zero_modes` (docs/format.md)
@@ -107,7 +109,7 @@ def gap_count(eigenvalues, scale, n_rows=None, what="G = B B^T"):
     if a[-1] <= zmax:
         if m < n_rows:
             return None
-        raise SolveError(f"zero modes of H: no gap in the eigenvalues of {what}: all {m} lie "
+        raise SolveError(f"{COUNT_ERROR}: no gap in the eigenvalues of {what}: all {m} lie "
                          f"below {ZERO_REL:g} ||G|| = {zmax:.3g}: the null-space count is not "
                          "reliable for this packing")
     r = np.where(valid, ratios, 0.0)
@@ -116,7 +118,7 @@ def gap_count(eigenvalues, scale, n_rows=None, what="G = B B^T"):
     if r[k] < GAP_MIN or len(strong) > 1:
         why = (f"largest ratio {r[k]:.3g} < {GAP_MIN:g}" if r[k] < GAP_MIN else
                f"{len(strong)} ratios above {GAP_MIN:g}, at k = {', '.join(map(str, strong))}")
-        raise SolveError(f"zero modes of H: no gap in the lowest eigenvalues of {what} ({why}; "
+        raise SolveError(f"{COUNT_ERROR}: no gap in the lowest eigenvalues of {what} ({why}; "
                          f"lowest {', '.join(f'{x:.3g}' for x in a[:6])}, ||G|| = {scale:.3g}): "
                          "the null-space count is not reliable for this packing")
     return k, float(r[k]), float(math.sqrt(zeros[k] * a[k]))
@@ -236,7 +238,7 @@ def _count_slepc(packing, system, pairs, lam, keep, comm, what, stats):
                 stats["t_total_solve"] = time.perf_counter() - t0
                 return (*got, w, scale)
             if mm >= nc - 1:
-                raise SolveError(f"zero modes of H: the lowest {mm} eigenvalues of {what} are "
+                raise SolveError(f"{COUNT_ERROR}: the lowest {mm} eigenvalues of {what} are "
                                  "all zeros: the null-space count is not reliable")
             m *= 2
     finally:

@@ -11,7 +11,9 @@ import numpy as np
 from ..io import atomic
 from .config import expand_tasks
 from ..spectra import NEGATIVE_REL
-from .fits import (ALPHA_ATOL, PAPER_DPHI_RANGE, PAPER_N, VERDICT_RTOL, alpha_range,
+from ..spectra.nullspace import COUNT_ERROR
+from .fits import (ALPHA_ATOL, PAPER_DPHI_AT, PAPER_DPHI_RANGE, PAPER_N, PAPER_N_AT,
+                   VERDICT_RTOL, alpha_range,
                    compute_fits, dos_bins, dphi_range, ensemble_table, main, mean_sem,
                    n_unstable, rattler_fraction, values_of)
 
@@ -148,7 +150,7 @@ def uncounted_packings(res):
             got = [list(u) for u in json.loads(res.root["uncounted"])]
         else:
             got = [[t, None] for t, msg in json.loads(res.root.get("failed", "[]"))
-                   if str(msg).startswith("zero modes of H")]
+                   if str(msg).startswith(COUNT_ERROR)]
     except (TypeError, ValueError):
         return []
     try:
@@ -214,6 +216,11 @@ def saddle_lines(res):
             "paper: " + "; ".join(desc[:60]) + ("; ..." if len(desc) > 60 else "") + ".\n"]
 
 
+def _in_dims(by_dim):
+    """'1e-08 in 2D, 1e-06 in 3D' of a {dim: value} table."""
+    return ", ".join(f"{v:g} in {d}D" for d, v in sorted(by_dim.items()))
+
+
 def _fits_method(res, lo, hi):
     """The paragraph above the scaling table: estimators, fit ranges and the verdict rule."""
     d2, d3 = dphi_range(res, 2), dphi_range(res, 3)
@@ -238,11 +245,12 @@ def _fits_method(res, lo, hi):
         "V/N ~ 1e-16 already carries a compression of order 1e-8 that bends a plain fit at "
         "small dphi.  The **offset fit** rows fit instead y = A (dphi + dphi_0)^a "
         "(alpha-1)^b over every dphi > 0, with a and dphi_0 free (dphi_0 in the range "
-        "column).  omega_2 and omega_3 are fitted at the paper's dphi (Figs. 9a, 10a: 1e-8 in 2D, "
-        "1e-6 in 3D) over the aspect ratios where omega_2 < omega_3 (Sec. III A); <T> at the "
-        "paper's dphi (Figs. 16, 17: 1e-7 in 2D, 1e-6 in 3D); a study without that dphi at its "
-        "smallest.  Where these rows pool several N they keep the N of the paper's figure (N = "
-        "240 for omega_2, omega_3 and 2D <T>, 512 for 3D <T>) when the study has it.\n"
+        "column).  omega_2 and omega_3 are fitted at the paper's dphi (Figs. 9a, 10a: "
+        f"{_in_dims(PAPER_DPHI_AT['omega_23'])}) over the aspect ratios where omega_2 < omega_3 "
+        f"(Sec. III A); <T> at the paper's dphi (Figs. 16, 17: {_in_dims(PAPER_DPHI_AT['T'])}); "
+        "a study without that dphi at its smallest.  Where these rows pool several N they keep "
+        f"the N of the paper's figure (omega_2, omega_3: {_in_dims(PAPER_N_AT['omega_23'])}; "
+        f"<T>: {_in_dims(PAPER_N_AT['T'])}) when the study has it.\n"
         "* **delta\\*** is <delta*>, the mean of delta* over every analysed mode of the quartic "
         "band of every packing of a set (Sec. III C; modes with c4 <= 0 have none).\n"
         "* **1 - e_0.e_0^DM** (Sec. I: ~ dphi^2, no figure in the paper): e_0^DM a "

@@ -30,6 +30,7 @@ import numpy as np
 from .. import spectra
 from ..analysis import quartic
 from ..errors import SolveError
+from ..spectra.nullspace import COUNT_ERROR
 from ..io import atomic
 from ..io.packings import plain_value
 from ..io.results import write_groups
@@ -295,7 +296,7 @@ def shard_failures(shards):
         task = a.get("task", os.path.basename(p))
         if "failed" in a:
             failed.append([task, a["failed"]])
-            if str(a["failed"]).startswith("zero modes of H"):
+            if str(a["failed"]).startswith(COUNT_ERROR):
                 uncounted.append([task, None])
             continue
         skipped = json.loads(a.get("skipped_dphi", "[]"))
