@@ -435,19 +435,22 @@ def test_packings_without_a_zero_count_are_counted_as_misses(tmp_path):
             dict(complete=1, task="b", skipped_dphi="[0.0, 0.001]", uncounted_dphi="[0.0]"),
             dict(complete=1, task="c", failed="zero modes of H: no gap (ratio 6e4)"),
             dict(complete=1, task="d", failed="RuntimeError: something else"),
-            dict(complete=1, task="e", skipped_dphi="[1e-07]")]):       # an older shard
+            dict(complete=1, task="e", skipped_dphi="[1e-07]"),       # an older shard
+            # nothing kept: the onset unjammed rungs aside, its two packings left at the count
+            dict(complete=1, task="f", failed="no packing to keep: ... at dphi [0.0, 1e-07]",
+                 skipped_dphi="[0.0, 1e-07]", uncounted_dphi="[0.0, 1e-07]")]):
         path = str(tmp_path / f"task{k:05d}.h5")
         write_study_groups(path, {}, attrs)
         shards.append(path)
     failed, uncounted = shard_failures(shards)
-    assert [t for t, _ in failed] == ["b", "c", "d", "e"]
+    assert [t for t, _ in failed] == ["b", "c", "d", "e", "f"]
     assert "dphi [0.001] (not converged or unjammed)" in failed[0][1]
     assert "dphi [0.0] (its zero-mode count of H had no clear gap)" in failed[0][1]
-    assert uncounted == [["b", 0.0], ["c", None]]
+    assert uncounted == [["b", 0.0], ["c", None], ["f", 0.0], ["f", 1e-07]]
 
     def rec(ok):
         return study.Record("g", dict(alpha=1.05, nz_rule=ok, stop="floor", vtol=1e-16))
-    root = dict(uncounted=json.dumps(uncounted))
+    root = dict(uncounted=json.dumps(uncounted[:2]))
     text = " ".join(nz_summary(study.Results("r.h5", root, [rec(True)] * 98)))
     assert "98 of 98" in text
     assert "1 packing(s), 1 whole task(s), each counted as one packing" in text
@@ -663,3 +666,30 @@ def test_a_packing_whose_analysis_fails_is_left_out_and_the_task_kept(monkeypatc
     assert skipped == [0.0] and uncounted == [0.0]
     assert sorted(groups) == [f"/{task.name}/dphi{d:.3g}" for d in sorted(task.dphi)]
     assert any("onset: analysis failed, left out: zero modes of H" in m for m in said)
+
+
+def test_a_task_with_no_packing_left_keeps_its_uncounted_packings(monkeypatch, tmp_path):
+    """Every packing of a task failing at the zero-mode count fails the task ("no packing to
+    keep"); its shard still says which packings those were, so the root's `uncounted` (and the
+    report's N_z rate with them as misses) counts them (before, the task's only trace was
+    its failure message)."""
+    import h5py
+    from ellipslepc.errors import SolveError
+    from ellipslepc.studies.runner import NothingToKeep
+    cfg = study_config.parse_config(BAND)
+    task, = study_config.expand_tasks(cfg)
+
+    def never(pk, *a, **k):
+        raise SolveError("zero modes of H: no gap (test)")
+
+    monkeypatch.setattr(study, "analyse_packing", never)
+    with pytest.raises(NothingToKeep, match="no packing to keep") as e:
+        study.run_task(task, cfg)
+    assert e.value.uncounted == e.value.skipped == [0.0] + sorted(task.dphi)
+    out = str(tmp_path / "r.h5")
+    r = study.run_study(cfg, BAND, out, quiet=True)
+    assert r["n_done"] == 1 and r["merged"]
+    with h5py.File(out, "r") as f:
+        failed, uncounted = (json.loads(f.attrs[k]) for k in ("failed", "uncounted"))
+    assert [t for t, _ in failed] == [task.name]
+    assert uncounted == [[task.name, d] for d in [0.0] + sorted(task.dphi)]

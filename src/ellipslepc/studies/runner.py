@@ -196,9 +196,18 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
                 f"N_iso-N_c={at['n_iso'] - at['n_contacts']} omega_1={at['omega_1']:.3g}"
                 + (f" delta*={at['delta_star_low']:.3g}" if do_q else ""))
     if not out or len([d for d in skipped if d > 0]) == len(task.dphi) > 0:
-        raise SolveError(f"no packing to keep: not converged, unjammed or not analysable at "
-                         f"dphi {skipped}")
+        raise NothingToKeep(f"no packing to keep: not converged, unjammed or not analysable at "
+                            f"dphi {skipped}", skipped, uncounted)
     return out, time.perf_counter() - t0, skipped, uncounted
+
+
+class NothingToKeep(SolveError):
+    """run_task's failure when no packing of the task is kept: carries its skipped and
+    uncounted dphi, which the task's shard keeps (shard_failures counts the uncounted ones)."""
+
+    def __init__(self, message, skipped, uncounted):
+        super().__init__(message)
+        self.skipped, self.uncounted = list(skipped), list(uncounted)
 
 
 # ------------------------------------------------------------------------------- files
@@ -286,8 +295,9 @@ UNCOUNTED = "its zero-mode count of H had no clear gap"
 def shard_failures(shards):
     """(failed, uncounted) over the finished shards of a study, whichever run made them:
     failed, [task, message] for every task that failed or left packings out; uncounted,
-    [task, dphi] for every packing whose zero-mode count had no gap, with dphi None for a task
-    that failed whole at the count (runs before packings were left out one by one)."""
+    [task, dphi] for every packing whose zero-mode count had no gap, also of a task that kept
+    no packing at all (its shard's uncounted_dphi), with dphi None for a task that failed whole
+    at the count (runs before packings were left out one by one)."""
     failed, uncounted = [], []
     for p in shards:
         with h5py.File(p, "r") as f:
@@ -296,7 +306,9 @@ def shard_failures(shards):
         task = a.get("task", os.path.basename(p))
         if "failed" in a:
             failed.append([task, a["failed"]])
-            if str(a["failed"]).startswith(COUNT_ERROR):
+            if "uncounted_dphi" in a:        # nothing kept (run_task's NothingToKeep)
+                uncounted.extend([task, d] for d in json.loads(a["uncounted_dphi"]))
+            elif str(a["failed"]).startswith(COUNT_ERROR):
                 uncounted.append([task, None])
             continue
         skipped = json.loads(a.get("skipped_dphi", "[]"))
@@ -408,12 +420,16 @@ def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quie
             groups, wall, skipped, uncounted = run_task(t, cfg, progress=None if quiet else prog,
                                     log=lambda m, t=t: say(f"task {t.index + 1}/{len(tasks)} "
                                                            + m))
-        except Exception as e:  # noqa: BLE001 - one bad task must not hang the other ranks
-            e = f"{type(e).__name__}: {e}" if not isinstance(e, RuntimeError) else str(e)
+        except Exception as err:  # noqa: BLE001 - one bad task must not hang the other ranks
+            e = f"{type(err).__name__}: {err}" if not isinstance(err, RuntimeError) else str(err)
             failed.append((t.name, str(e)))
             say(f"task {t.index + 1}/{len(tasks)} {t.name}: FAILED: {e}")
             # a failed task is recorded as done (no packings) so that resuming does not loop
-            write_study_groups(shard, {}, dict(complete=1, failed=str(e), task=t.name))
+            more = {}
+            if isinstance(err, NothingToKeep):
+                more = dict(skipped_dphi=json.dumps(err.skipped),
+                            uncounted_dphi=json.dumps(err.uncounted))
+            write_study_groups(shard, {}, dict(complete=1, failed=str(e), task=t.name, **more))
             ran += 1
             continue
         write_study_groups(shard, groups, dict(complete=1, task=t.name, wall_time=wall,
