@@ -33,10 +33,14 @@ the command's own; NUMBA_NUM_THREADS, OPENBLAS_NUM_THREADS, OMP_NUM_THREADS = 1 
                                  1e-8 .. 1e-2 of paper-2d.toml; A defaults to 1.05), with FIRE and
                                  Newton counted and timed: where the protocol's time goes, and
                                  its cost per particle (issue 15 item 4: 3D against 2D)
-  newton --packing FILE [--tile K]
+  newton --packing FILE [--tile K] [--krylov] [--handover]
                                  one Newton step's linear solve on the M of a relaxed packing
                                  (tiled K x K): MUMPS LDL^T against SuperLU (SuperLU skipped
-                                 above n = 1e5)
+                                 above n = 1e5); --krylov: against PETSc Krylov solvers
+                                 (KRYLOV: CG / MINRES with GAMG, Jacobi, ICC) on Newton's own
+                                 right-hand side F, their iterations, time and error against
+                                 MUMPS; --handover: M and F of the state where relax hands FIRE
+                                 over to Newton (FIRE to 1e-4 of the mean contact force first)
 
 Each run appends a JSON record to benchmarks/out/large.jsonl and prints it.
 """
@@ -167,6 +171,48 @@ def protocol_child(dim, n, alpha, seed):
     return 0
 
 
+#: the Krylov solvers of `newton --krylov`: (KSP type, PC type, relative tolerance)
+KRYLOV = (("cg", "gamg", 1e-2), ("cg", "gamg", 1e-4), ("cg", "gamg", 1e-8),
+          ("minres", "gamg", 1e-4), ("cg", "jacobi", 1e-4), ("cg", "icc", 1e-4))
+
+
+def krylov_rows(A, b, x_direct, dim):
+    """One row per KRYLOV solver on A x = b (one rank, at most 5000 iterations): iterations,
+    PETSc's converged reason (negative: failed; -10 / -8: an indefinite matrix or
+    preconditioner), seconds (the preconditioner's set-up included), the error against the
+    direct solution x_direct and F.x / F.x_direct (Newton's decrement, 1 when exact)."""
+    import numpy as np
+    from ellipslepc.parallel import init
+    PETSc = init()
+    P = PETSc.Mat().createAIJ(size=A.shape, comm=PETSc.COMM_SELF,
+                              csr=(A.indptr.astype(PETSc.IntType),
+                                   A.indices.astype(PETSc.IntType), A.data))
+    P.setBlockSize(3 if dim == 2 else 5)       # one block per particle for GAMG
+    P.assemble()
+    rhs, sol = P.createVecLeft(), P.createVecRight()
+    rhs.setArray(b)
+    rows = []
+    for kind, pc, rtol in KRYLOV:
+        ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+        ksp.setOperators(P)
+        ksp.setType(kind)
+        ksp.getPC().setType(pc)
+        ksp.setTolerances(rtol=rtol, max_it=5000)
+        sol.set(0.0)
+        t0 = time.perf_counter()
+        ksp.solve(rhs, sol)
+        dt = time.perf_counter() - t0
+        y = sol.getArray().copy()
+        rows.append(dict(ksp=kind, pc=pc, rtol=rtol, iterations=ksp.getIterationNumber(),
+                         reason=int(ksp.getConvergedReason()), seconds=dt,
+                         error=float(np.linalg.norm(y - x_direct) / np.linalg.norm(x_direct)),
+                         decrement_ratio=float((b @ y) / (b @ x_direct))))
+        print(json.dumps(rows[-1]), flush=True)
+        ksp.destroy()
+    P.destroy()
+    return rows
+
+
 def load():
     return os.getloadavg()[0]
 
@@ -193,6 +239,8 @@ def main(argv=None):
     ap.add_argument("--ranks", type=int, default=1)
     ap.add_argument("--packing", default=None)
     ap.add_argument("--tile", type=int, default=1)
+    ap.add_argument("--krylov", action="store_true")
+    ap.add_argument("--handover", action="store_true")
     ap.add_argument("--workdir", default=None, help="keep the files here (default: a temp dir)")
     ap.add_argument("--minimizer", default="auto")
     ap.add_argument("--start", choices=("random", "tiled", "tile256"), default="random")
@@ -325,18 +373,34 @@ def main(argv=None):
         pk = list(read_packings(a.packing).values())[0]
         if a.tile > 1:
             pk = tile_packing(pk, a.tile)
-        M = assemble(system_from_packing(pk), which=("M",))["M"]
+        system = system_from_packing(pk)
+        fire_steps = 0
+        if a.handover:
+            from ellipslepc.relax.driver import SKIN
+            from ellipslepc.relax.fire import fire_minimize
+            system = system_from_packing(pk, skin=SKIN * float(pk.semi_axes[:, 1].min()))
+            fire_steps = fire_minimize(system, pk.mass, pk.inertia, ftol=1e-12,
+                                       ftol_rel=1e-4).steps
+        M = assemble(system, which=("M",))["M"]
         n = M.shape[0]
         A = (M + 1e-12 * abs(M.diagonal()).max() * sp.identity(n)).tocsr()
-        b = np.random.default_rng(0).standard_normal(n)
+        A.sort_indices()
+        if a.krylov or a.handover:
+            b = system.forces().force.reshape(-1)      # Newton's own right-hand side
+        else:
+            b = np.random.default_rng(0).standard_normal(n)
         mn.NEWTON_MUMPS_MIN_N = 0
         t0 = time.perf_counter()
-        x = newton_solve(A, b)
+        x, neg = mn._solve(A, b)
         t_mumps = time.perf_counter() - t0
         rec = dict(part="newton", N=pk.N, n=n, nnz=int(A.nnz), mumps_s=t_mumps,
                    mumps_rel_residual=float(np.linalg.norm(A @ x - b) / np.linalg.norm(b)),
+                   negative_pivots=int(neg), handover=bool(a.handover), fire_steps=fire_steps,
                    threshold=NEWTON_MUMPS_MIN_N, load=[load0])
-        if n <= 100_000:
+        if a.krylov:
+            rec["krylov"] = krylov_rows(A, b, x, pk.dim)
+            rec["load"].append(load())
+        elif n <= 100_000:
             t0 = time.perf_counter()
             y = spla.spsolve(A.tocsc(), b)
             rec.update(superlu_s=time.perf_counter() - t0,
