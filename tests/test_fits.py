@@ -396,3 +396,29 @@ def test_characteristic_dphi_is_the_papers_when_the_study_has_it(dim, want):
     sets = [dict(N=240, dphi=want), dict(N=512, dphi=want), dict(N=512, dphi=want)]
     assert [s["N"] for s in fits.at_paper_n(sets, 512)] == [512, 512]
     assert len(fits.at_paper_n(sets, 1024)) == 3            # the paper's N absent: all of them
+
+
+def test_rows_of_a_series_with_several_N_keep_the_papers_N():
+    """A finite-size series pools N: the rows without an N in their name are the paper's rows
+    and are read at the paper's N (2D: 240, Fig. 9) when the study has it; the rows named with
+    an N give each N alone.  Here N = 240 follows the paper's omega_1 ~ (alpha-1)^1/2 and
+    N = 60 goes as (alpha-1)^1: pooled, the main row would come out in between."""
+    recs = []
+    for a in AM1:
+        for d in (1e-7, 1e-6, 1e-5, 1e-4):
+            for s in (1, 2):
+                recs.append(synth(1 + a, d, s, N=240, w1=0.3 * math.sqrt(d * a), w2=3 * a))
+                recs.append(synth(1 + a, d, s, N=60, w1=3.0 * math.sqrt(d) * a, w2=3 * a))
+    rows = fits.compute_fits(Results("fs.h5", dict(config=TOML, n_done=1, n_tasks=1,
+                                                    partial=0), recs))
+    main_b = rows_of(rows, "omega_1 (2D)")["b (alpha-1)"]
+    assert main_b["N"] == [240] and abs(main_b["ours"] - 0.5) < 0.05
+    assert rows_of(rows, "omega_1 band median (2D)")["b (alpha-1)"]["N"] == [240]
+    assert abs(rows_of(rows, "omega_1 (2D, N = 60)")["b (alpha-1)"]["ours"] - 1.0) < 0.05
+    assert rows_of(rows, "omega_1 (2D, N = 240)")["b (alpha-1)"]["ours"] == main_b["ours"]
+    # a study without the paper's N: every N together, as before
+    rows = fits.compute_fits(Results("fs.h5", dict(config=TOML, n_done=1, n_tasks=1, partial=0),
+                                     [r for r in recs if r.attrs["N"] == 60]
+                                     + [synth(1 + a, 1e-6, 3, N=120, w1=3.0 * math.sqrt(1e-6) * a,
+                                              w2=3 * a) for a in AM1]))
+    assert rows_of(rows, "omega_1 (2D)")["b (alpha-1)"]["N"] == [60, 120]

@@ -53,7 +53,9 @@ PAPER_DPHI_AT = {"omega_23": {2: 1e-8, 3: 1e-6}, "T": {2: 1e-7, 3: 1e-6}}
 #: that pools several N keeps only that N when the study has it
 PAPER_N_AT = {"omega_23": {2: 240, 3: 240}, "T": {2: 240, 3: 512}}
 
-#: the paper's system sizes (Figs. 6, 9: N = 240 ellipses; Figs. 7, 10b: N = 512 ellipsoids)
+#: the paper's system sizes (Figs. 6, 9: N = 240 ellipses; Figs. 7, 10b: N = 512 ellipsoids):
+#: the N of every other row (omega_1, delta*, 1 - e_0.e_0^DM, H and -S) of a series that pools
+#: several N, when the study has it
 PAPER_N = {2: 240, 3: 512}
 
 #: D(omega) bins of the ensemble estimator when the study file does not say ([spectra] bins)
@@ -603,8 +605,11 @@ PAPER_DECADES = {"alpha": 2.0, "dphi": 5.0}
 
 
 def at_paper_n(sets, n):
-    """The sets whose packings have N = n, or all of them when none has."""
-    got = [s for s in sets if int(s["N"]) == n]
+    """The sets (dicts with "N", or records) whose packings have N = n, or all of them when
+    none has."""
+    def N_of(s):
+        return int(s["N"] if isinstance(s, dict) else s.attrs["N"])
+    got = [s for s in sets if N_of(s) == n]
     return got or list(sets)
 
 
@@ -688,18 +693,23 @@ def compute_fits(res) -> List[dict]:
         for D, recs in groups:
             if not recs:
                 continue
-            pk = [r for r in recs if r.attrs["dphi"] > 0]
-            if not pk:
+            pk_all = [r for r in recs if r.attrs["dphi"] > 0]
+            if not pk_all:
                 continue
             dlo, dhi = dphi_range(res, dim)
             arng = f"{lo:g} < alpha-1 <= {hi:g}"
             drng = f"{dlo:g} <= dphi <= {dhi:g}"
-            sets = ensemble_table(pk, bins)
-            in_d = [s for s in sets if dphi_in_range(s["dphi"], dlo, dhi)]
-            d0 = paper_or_smallest([s["dphi"] for s in sets], PAPER_DPHI_AT["omega_23"][dim])
-            at_d0 = at_paper_n([s for s in sets if s["dphi"] == d0],
+            sets_all = ensemble_table(pk_all, bins)
+            d0 = paper_or_smallest([s["dphi"] for s in sets_all],
+                                   PAPER_DPHI_AT["omega_23"][dim])
+            at_d0 = at_paper_n([s for s in sets_all if s["dphi"] == d0],
                                PAPER_N_AT["omega_23"][dim])
-            dT = paper_or_smallest([s["dphi"] for s in sets], PAPER_DPHI_AT["T"][dim])
+            dT = paper_or_smallest([s["dphi"] for s in sets_all], PAPER_DPHI_AT["T"][dim])
+            # every other row at the paper's N (Figs. 9b, 10b, 12, 15) where the rows pool
+            # several N and the study has it; the rows of each N alone follow
+            pk = at_paper_n(pk_all, PAPER_N[dim])
+            sets = at_paper_n(sets_all, PAPER_N[dim])
+            in_d = [s for s in sets if dphi_in_range(s["dphi"], dlo, dhi)]
 
             def srecs(ss):
                 return [r for s in ss for r in s["records"]]
@@ -823,7 +833,8 @@ def compute_fits(res) -> List[dict]:
                            2.0, None, e_est + "; every dphi > 0, dphi_0 fitted", pspan=span_w1,
                            where="all dphi > 0 with quartic data")
             # <T> of the low and intermediate bands at the paper's dphi (Figs. 16b, 17 insets)
-            rT = srecs(at_paper_n([s for s in sets if s["dphi"] == dT], PAPER_N_AT["T"][dim]))
+            rT = srecs(at_paper_n([s for s in sets_all if s["dphi"] == dT],
+                                  PAPER_N_AT["T"][dim]))
             xT = np.array([r.attrs["alpha"] - 1 for r in rT])
             T = np.array([low_mid_T(r) for r in rT]).reshape(-1, 2)
             for j, band in ((0, "low"), (1, "intermediate")):
