@@ -75,7 +75,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
     floor (FIRE alone slows down badly near onset, along the flat quartic directions; Newton
     converges in a few iterations from 1e-4); where Newton stops above its target, FIRE runs
-    POLISH_KICKS[c] steps (then uncapped) before the next polish.  Outside the protocol
+    POLISH_KICKS[c] steps (then uncapped) before the next polish, and the last FIRE is
+    polished too.  Outside the protocol
     (vstop < 0) the polish is convexified (M + tau I where M has negative eigenvalues: down
     from a saddle, not onto it) and stops at the round-off floor once ten steps in a row
     changed V by less than its round-off (newton_polish convexify, floor_stall); fire: FIRE alone to 1e-9 of
@@ -187,7 +188,7 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                           progress=progress)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * floor(system))
-        for cycle in range(len(POLISH_KICKS) + 1):
+        for cycle in range(len(POLISH_KICKS) + 2):
             nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
                                vabove=vabove if vstop >= 0 else -1.0,
                                comm=comm if vstop < 0 else None,
@@ -197,15 +198,17 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                 return _above(r, system, system.forces(), res, t0)
             if res <= target or (vstop >= 0 and system.energy() / N <= vstop):
                 break
+            if cycle > len(POLISH_KICKS):
+                break           # the polish after the last, uncapped FIRE failed too: give up
             # Newton stalled (a contact opening or closing in the step, or a saddle): let FIRE
             # move on, three decades further or for POLISH_KICKS[cycle] steps, then polish again
+            # (also after the last, uncapped FIRE: a perturbed 2D N = 4096 tiling ended there
+            # at a residual of 9.7e-7, unpolished, and relax failed after 260 s)
             kick = POLISH_KICKS[cycle] if cycle < len(POLISH_KICKS) else maxsteps
             more = fire_minimize(system, mass, inertia, ftol=max(1e-3 * res, ftol), ftol_rel=0.0,
                                  maxsteps=min(kick, maxsteps), comm=comm, vstop=vstop,
                                  progress=progress)
             r.steps += more.steps
-        else:
-            res = residual(system)[0]       # every polish failed: the state after the last FIRE
         r.residual = res
         r.energy = system.energy()
         r.converged = res <= target or (vstop >= 0 and r.energy / N <= vstop)
