@@ -458,6 +458,12 @@ def test_packings_without_a_zero_count_are_counted_as_misses(tmp_path):
     # a file merged before `uncounted` existed: the tasks that failed at the count
     old = dict(failed=json.dumps([["c", "zero modes of H: no gap"], ["d", "other"]]))
     assert "98 of 99 (99.0%)" in " ".join(nz_summary(study.Results("r.h5", old, [rec(True)] * 98)))
+    # Fig. 18a's loose-V_tol packings aside, the uncounted ones still count as misses there
+    loose = study.Record("g", dict(alpha=1.05, nz_rule=False, stop="vtol", vtol=1e-8))
+    text = " ".join(nz_summary(study.Results("r.h5", root, [rec(True)] * 98 + [loose] * 3)))
+    assert "98 of 101 ellipse/ellipsoid packings (97.0%)" in text and "Without the 3 packings" in text
+    assert "98 of 98 (100.00%); with the 2 left out at the count as misses: 98 of 100 (98.00%)" \
+        in text
 
 
 def test_quartic_modes_band_and_fit_ranges_in_the_schema():

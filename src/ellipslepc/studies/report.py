@@ -131,11 +131,29 @@ def nz_summary(res):
     tight = [bool(r.attrs["nz_rule"]) for r in res.records
              if r.attrs["alpha"] > 1 and not loose_vtol(r)]
     if len(tight) < len(nz):
-        L.append(f"Without the {len(nz) - len(tight)} packings minimised only to a loose V_tol "
-                 f"(stop = \"vtol\" with V_tol > {STRICT_VTOL:g}, Fig. 18a, where the paper shows "
-                 f"the count failing): {sum(tight)} of {len(tight)} "
-                 f"({100 * np.mean(tight) if tight else 0:.2f}%).\n")
+        line = (f"Without the {len(nz) - len(tight)} packings minimised only to a loose V_tol "
+                f"(stop = \"vtol\" with V_tol > {STRICT_VTOL:g}, Fig. 18a, where the paper shows "
+                f"the count failing): {sum(tight)} of {len(tight)} "
+                f"({100 * np.mean(tight) if tight else 0:.2f}%)")
+        variants = task_variants(res)
+        unc_tight = [u for u in unc if u[0] not in variants
+                     or not (variants[u[0]].stop == "vtol" and variants[u[0]].vtol > STRICT_VTOL)]
+        if unc_tight:
+            n = len(tight) + len(unc_tight)
+            line += (f"; with the {len(unc_tight)} left out at the count as misses: "
+                     f"{sum(tight)} of {n} ({100 * sum(tight) / n:.2f}%)")
+        L.append(line + ".\n")
     return L
+
+
+def task_variants(res):
+    """{task name: its Variant} over the configuration of every pooled study."""
+    if res.sources:
+        return {k: v for r in res.sources for k, v in task_variants(r).items()}
+    try:
+        return {t.name: t.variant for t in expand_tasks(res.config)}
+    except Exception:  # noqa: BLE001 - a file without a usable configuration
+        return {}
 
 
 def uncounted_packings(res):
