@@ -464,6 +464,14 @@ def test_packings_without_a_zero_count_are_counted_as_misses(tmp_path):
     assert "98 of 101 ellipse/ellipsoid packings (97.0%)" in text and "Without the 3 packings" in text
     assert "98 of 98 (100.00%); with the 2 left out at the count as misses: 98 of 100 (98.00%)" \
         in text
+    # ... but not those of a loose-V_tol variant themselves (the study's configuration says)
+    cfg = ('name = "t"\n[study]\ndims = [2]\nN = [30]\nalpha = [1.05]\ndphi = [1e-7]\n'
+           'samples = 1\nvariants = [{ minimizer = "fire", stop = "vtol", vtol = 1e-8 }, {}]\n')
+    names = [t.name for t in study_config.expand_tasks(study_config.parse_config(cfg))]
+    assert len(names) == 2 and "_v0_" in names[0]
+    root = dict(config=cfg, uncounted=json.dumps([[n, 0.0] for n in names]))
+    text = " ".join(nz_summary(study.Results("r.h5", root, [rec(True)] * 98 + [loose] * 3)))
+    assert "with the 1 left out at the count as misses: 98 of 99 (98.99%)" in text
 
 
 def test_quartic_modes_band_and_fit_ranges_in_the_schema():

@@ -75,9 +75,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     auto: FIRE to ftol_rel of the mean contact force, then Newton on the exact Hessian to the
     floor (FIRE alone slows down badly near onset, along the flat quartic directions; Newton
     converges in a few iterations from 1e-4); where Newton stops above its target, FIRE runs
-    POLISH_KICKS[c] steps (then uncapped) before the next polish, and the last FIRE is
-    polished too.  Outside the protocol
-    (vstop < 0) the polish is convexified (M + tau I where M has negative eigenvalues: down
+    POLISH_KICKS[c] steps (then uncapped) before the next polish, the last FIRE included.
+    Outside the protocol (vstop < 0) the polish is convexified (M + tau I where M has negative eigenvalues: down
     from a saddle, not onto it) and stops at the round-off floor once ten steps in a row
     changed V by less than its round-off (newton_polish convexify, floor_stall); fire: FIRE alone to 1e-9 of
     the contact force; cg / newton: TAO bncg / bnls; md: damped MD to K/N < ktol or to the

@@ -100,9 +100,11 @@ STRICT_VTOL = 1e-16
 
 
 def loose_vtol(r):
-    """Whether the packing record r was minimised only to a loose V_tol (Fig. 18a's variants:
-    stop = "vtol" with V_tol > STRICT_VTOL)."""
-    return r.attrs.get("stop") == "vtol" and float(r.attrs.get("vtol", 0.0)) > STRICT_VTOL
+    """Whether the packing record r (or a study Variant) was minimised only to a loose V_tol
+    (Fig. 18a's variants: stop = "vtol" with V_tol > STRICT_VTOL)."""
+    stop, vtol = ((r.stop, r.vtol) if hasattr(r, "stop")
+                  else (r.attrs.get("stop"), r.attrs.get("vtol", 0.0)))
+    return stop == "vtol" and float(vtol) > STRICT_VTOL
 
 
 def nz_summary(res):
@@ -135,9 +137,8 @@ def nz_summary(res):
                 f"(stop = \"vtol\" with V_tol > {STRICT_VTOL:g}, Fig. 18a, where the paper shows "
                 f"the count failing): {sum(tight)} of {len(tight)} "
                 f"({100 * np.mean(tight) if tight else 0:.2f}%)")
-        variants = task_variants(res)
-        unc_tight = [u for u in unc if u[0] not in variants
-                     or not (variants[u[0]].stop == "vtol" and variants[u[0]].vtol > STRICT_VTOL)]
+        tasks = study_tasks(res)
+        unc_tight = [u for u in unc if u[0] not in tasks or not loose_vtol(tasks[u[0]].variant)]
         if unc_tight:
             n = len(tight) + len(unc_tight)
             line += (f"; with the {len(unc_tight)} left out at the count as misses: "
@@ -146,12 +147,13 @@ def nz_summary(res):
     return L
 
 
-def task_variants(res):
-    """{task name: its Variant} over the configuration of every pooled study."""
+def study_tasks(res):
+    """{task name: Task} of the configuration of every pooled study ({} for a file without a
+    usable configuration)."""
     if res.sources:
-        return {k: v for r in res.sources for k, v in task_variants(r).items()}
+        return {k: t for r in res.sources for k, t in study_tasks(r).items()}
     try:
-        return {t.name: t.variant for t in expand_tasks(res.config)}
+        return {t.name: t for t in expand_tasks(res.config)}
     except Exception:  # noqa: BLE001 - a file without a usable configuration
         return {}
 
@@ -171,11 +173,8 @@ def uncounted_packings(res):
                    if str(msg).startswith(COUNT_ERROR)]
     except (TypeError, ValueError):
         return []
-    try:
-        alpha = {t.name: t.alpha for t in expand_tasks(res.config)}
-    except Exception:
-        alpha = {}
-    return [u for u in got if alpha.get(u[0], 2.0) > 1]
+    tasks = study_tasks(res)
+    return [u for u in got if u[0] not in tasks or tasks[u[0]].alpha > 1]
 
 
 def missing_packings(res):
