@@ -9,7 +9,8 @@ the command's own; NUMBA_NUM_THREADS, OPENBLAS_NUM_THREADS, OMP_NUM_THREADS = 1 
                                  bench tiled k x k (k = round(sqrt(N / 1024))) with every
                                  position moved by X B_min and every angle by X rad (Gaussian,
                                  seed 1), or (--start tile256, the scale issue's 1-vs-2-rank
-                                 scene) jam(256, 2, 1.5, dphis=(1e-3,), seed=1) tiled k x k
+                                 scene) jam(256, 2, 1.5, dphis=(1e-3,), seed=1), kept in
+                                 benchmarks/data/tile256-base.h5, tiled k x k
                                  (k = round(sqrt(N / 256))) and perturbed likewise (--noise
                                  0.02 in the issue), then `ellipslepc relax` to the default
                                  target or to --ftol
@@ -86,13 +87,18 @@ def perturbed(pk, noise, seed=1):
     return pk
 
 
+#: the scale issue's N = 256 packing, jam(256, 2, 1.5, dphis=(1e-3,), seed=1) as c10a0eb made
+#: it (phi_J = 0.8878984451, z = 5.586): kept, because jam's output changes with the code (the
+#: one of 2026-12-16 had phi_J = 0.88941) and so would the scene (docs/benchmarks.md)
+TILE256_BASE = os.path.join(ROOT, "benchmarks", "data", "tile256-base.h5")
+
+
 def tile256_start(path, n, noise):
-    """The scale issue's start: jam(256, 2, 1.5, dphis=(1e-3,), seed=1) tiled k x k
-    (k = round(sqrt(n / 256))), then perturbed(noise)."""
+    """The scale issue's start: TILE256_BASE tiled k x k (k = round(sqrt(n / 256))), then
+    perturbed(noise)."""
     from ellipslepc.core.packing import tile_packing
-    from ellipslepc.io import write_packings
-    from ellipslepc.relax import jam
-    seed = jam(256, 2, 1.5, dphis=(1e-3,), seed=1).packings[1e-3]
+    from ellipslepc.io import read_packings, write_packings
+    seed, = read_packings(TILE256_BASE).values()
     k = max(1, int(round((n / 256) ** 0.5)))
     write_packings(path, {"/tiled": perturbed(tile_packing(seed, (k, k)), noise)},
                    overwrite=True)
