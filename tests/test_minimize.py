@@ -382,40 +382,11 @@ def test_convexified_newton_leaves_a_saddle_that_plain_newton_converges_onto():
     assert _negative_eigenvalues(s)[0] == 0
 
 
-def test_stalled_polish_kicks_fire_in_growing_bursts(monkeypatch):
-    """When the Newton polish stops above its target, relax runs FIRE for POLISH_KICKS[c] steps
-    before polishing again (uncapped only after the last), and still reaches the floor."""
+def _stalling_polishes(monkeypatch, stalls):
+    """relax's FIRE kicks and Newton polishes, recorded: the first `stalls` polishes "stall"
+    at once (residual 1, no step); returns (the kicks' step caps, the polish calls)."""
     from ellipslepc.relax import driver
     from ellipslepc.relax.newton import NewtonResult
-    pk, s = config(2)
-    caps, polishes = [], []
-    real_fire, real_newton = driver.fire_minimize, driver.newton_polish
-
-    def fire(*a, **k):
-        if k.get("ftol_rel") == 0.0:
-            caps.append(k["maxsteps"])
-        return real_fire(*a, **k)
-
-    def newton(*a, **k):             # the first three polishes "stall" at once
-        polishes.append(1)
-        if len(polishes) <= len(driver.POLISH_KICKS):
-            return NewtonResult(1.0, 1, "floor")
-        return real_newton(*a, **k)
-    monkeypatch.setattr(driver, "fire_minimize", fire)
-    monkeypatch.setattr(driver, "newton_polish", newton)
-    r = driver.relax(s, pk.mass, pk.inertia)
-    assert caps == list(driver.POLISH_KICKS)
-    assert r.converged and r.residual < 1e-13
-
-
-@pytest.mark.parametrize("stalls", [4, 5])
-def test_the_last_uncapped_fire_is_polished_too(monkeypatch, stalls):
-    """After the last, uncapped FIRE relax polishes once more (a perturbed 2D N = 4096 tiling
-    ended unpolished at a residual of 9.7e-7 there, and relax failed); when that polish stalls
-    as well, relax gives up without another FIRE."""
-    from ellipslepc.relax import driver
-    from ellipslepc.relax.newton import NewtonResult
-    pk, s = config(2)
     caps, polishes = [], []
     real_fire, real_newton = driver.fire_minimize, driver.newton_polish
 
@@ -431,6 +402,28 @@ def test_the_last_uncapped_fire_is_polished_too(monkeypatch, stalls):
         return real_newton(*a, **k)
     monkeypatch.setattr(driver, "fire_minimize", fire)
     monkeypatch.setattr(driver, "newton_polish", newton)
+    return caps, polishes
+
+
+def test_stalled_polish_kicks_fire_in_growing_bursts(monkeypatch):
+    """When the Newton polish stops above its target, relax runs FIRE for POLISH_KICKS[c] steps
+    before polishing again (uncapped only after the last), and still reaches the floor."""
+    from ellipslepc.relax import driver
+    pk, s = config(2)
+    caps, _ = _stalling_polishes(monkeypatch, len(driver.POLISH_KICKS))
+    r = driver.relax(s, pk.mass, pk.inertia)
+    assert caps == list(driver.POLISH_KICKS)
+    assert r.converged and r.residual < 1e-13
+
+
+@pytest.mark.parametrize("stalls", [4, 5])
+def test_the_last_uncapped_fire_is_polished_too(monkeypatch, stalls):
+    """After the last, uncapped FIRE relax polishes once more (a perturbed 2D N = 4096 tiling
+    ended unpolished at a residual of 9.7e-7 there, and relax failed); when that polish stalls
+    as well, relax gives up without another FIRE."""
+    from ellipslepc.relax import driver
+    pk, s = config(2)
+    caps, polishes = _stalling_polishes(monkeypatch, stalls)
     r = driver.relax(s, pk.mass, pk.inertia, maxsteps=100_000)
     assert caps == list(driver.POLISH_KICKS) + [100_000]
     assert len(polishes) == len(driver.POLISH_KICKS) + 2
