@@ -372,7 +372,7 @@ def main(argv=None):
         import scipy.sparse.linalg as spla
         from ellipslepc.mechanics.assembly import assemble
         from ellipslepc.io import read_packings
-        from ellipslepc.relax.newton import newton_solve, NEWTON_MUMPS_MIN_N
+        from ellipslepc.relax.newton import NEWTON_MUMPS_MIN_N
         from ellipslepc.core.packing import tile_packing
         from ellipslepc.mechanics.potential import system_from_packing
         import ellipslepc.relax.newton as mn
