@@ -49,14 +49,13 @@ PAPER_DPHI_RANGE = {2: (1e-7, 1e-2), 3: (1e-6, 1e-4)}
 #: at 1e-6) and <T> (Fig. 16: 2D at 1e-7; Fig. 17: 3D at 1e-6); a study without that dphi is
 #: fitted at its smallest
 PAPER_DPHI_AT = {"omega_23": {2: 1e-8, 3: 1e-6}, "T": {2: 1e-7, 3: 1e-6}}
-#: ... and the N of those figures (Figs. 9a, 10a: N = 240; Fig. 16: 240; Fig. 17: 512): a row
-#: that pools several N keeps only that N when the study has it
-PAPER_N_AT = {"omega_23": {2: 240, 3: 240}, "T": {2: 240, 3: 512}}
-
 #: the paper's system sizes (Figs. 6, 9: N = 240 ellipses; Figs. 7, 10b: N = 512 ellipsoids):
-#: the N of every other row (omega_1, delta*, 1 - e_0.e_0^DM, H and -S) of a series that pools
-#: several N, when the study has it
+#: the N of every row but omega_2 and omega_3 of a series that pools several N, when the
+#: study has it
 PAPER_N = {2: 240, 3: 512}
+#: ... and the N of the figures read at PAPER_DPHI_AT (Figs. 9a, 10a: N = 240 in both; Figs.
+#: 16, 17: PAPER_N): a row that pools several N keeps only that N when the study has it
+PAPER_N_AT = {"omega_23": {2: 240, 3: 240}, "T": PAPER_N}
 
 #: D(omega) bins of the ensemble estimator when the study file does not say ([spectra] bins)
 DEFAULT_BINS = 50
