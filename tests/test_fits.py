@@ -422,3 +422,36 @@ def test_rows_of_a_series_with_several_N_keep_the_papers_N():
                                      + [synth(1 + a, 1e-6, 3, N=120, w1=3.0 * math.sqrt(1e-6) * a,
                                               w2=3 * a) for a in AM1]))
     assert rows_of(rows, "omega_1 (2D)")["b (alpha-1)"]["N"] == [60, 120]
+
+
+def test_fig12_rows_fit_the_papers_dphi_range_and_an_offset():
+    """H of the low band ~ dphi^2 and -S of the upper bands ~ dphi (Fig. 12 insets) are read
+    over the paper's 1e-6 <= dphi <= 1e-3 (the onset's own compression dphi_0 = 1e-8 flattens
+    both below it), and the offset fit rows recover the exponents from every dphi."""
+    recs = []
+    for d in DPHI:
+        for s in (1, 2, 3):
+            r = synth(1.05, d, s, N=60)
+            nq = int(r.attrs["n_quartic"])
+            h = np.array(r.data["h_projection"], float)
+            sp = np.array(r.data["s_projection"], float)
+            jitter = np.exp(0.02 * np.random.default_rng(s).normal(size=len(h)))
+            h[2:2 + nq] = 5.0 * (d + DPHI0) ** 2 * jitter[2:2 + nq]
+            sp[2 + nq:] = 0.6 * (d + DPHI0) * jitter[2 + nq:]
+            r.data.update(h_projection=h, s_projection=sp)
+            recs.append(r)
+    rows = fits.compute_fits(Results("f12.h5", dict(config=TOML, n_done=1, n_tasks=1,
+                                                     partial=0), recs))
+    H = rows_of(rows, "H_i low band (2D, alpha=1.05)")["a (dphi)"]
+    S = rows_of(rows, "-S_i upper bands (2D, alpha=1.05)")["a (dphi)"]
+    assert abs(H["ours"] - 2.0) < 0.03 and abs(S["ours"] - 1.0) < 0.02
+    assert "1e-06 <= dphi <= 0.001" in H["note"] and H["n"] == 4 * 3
+    assert H["verdict"].startswith("reproduced")
+    Ho = rows_of(rows, "H_i low band offset fit (2D, alpha=1.05)")["a (dphi)"]
+    So = rows_of(rows, "-S_i upper bands offset fit (2D, alpha=1.05)")["a (dphi)"]
+    assert Ho["n"] == len(DPHI) * 3 and abs(Ho["ours"] - 2.0) < 0.03
+    assert abs(So["ours"] - 1.0) < 0.02
+    # over every dphi without the offset the exponent would be well below 2 (why the range)
+    x = np.array([r.attrs["dphi"] for r in recs])
+    y = np.array([5.0 * (d + DPHI0) ** 2 for d in x])
+    assert fits.fit_loglog(y, x)[0][0] < 1.95

@@ -45,6 +45,11 @@ DPHI_RTOL = 1e-6
 #: 1e-7 ... 1e-2) and Fig. 10b (3D, 1e-6 ... 1e-4)
 PAPER_DPHI_RANGE = {2: (1e-7, 1e-2), 3: (1e-6, 1e-4)}
 
+#: the compression range of the paper's Fig. 12 (2D N = 240, alpha = 1.05: dphi = 1e-6, 1e-5,
+#: 1e-4, 1e-3), over which its insets show H ~ dphi^2 (low band) and -S ~ dphi (upper bands);
+#: below it the onset's own compression (~1e-8) flattens both, above it the bands' shapes change
+PAPER_DPHI_FIG12 = (1e-6, 1e-3)
+
 #: the compression at which the paper reads omega_2, omega_3 (Fig. 9a: 2D at 1e-8; Fig. 10a: 3D
 #: at 1e-6) and <T> (Fig. 16: 2D at 1e-7; Fig. 17: 3D at 1e-6); a study without that dphi is
 #: fitted at its smallest
@@ -842,31 +847,41 @@ def compute_fits(res) -> List[dict]:
                     1.5 if dim == 2 else 1.25, a[0], se[0], n, f"{arng}, dphi={dT:g}", rT, xT,
                     [dT], f"mean translational content of the {band} band, per packing",
                     paper_span=_decades([1e-3, 5e-2]))           # Figs. 16b, 17: 1.001..1.05
-            # Fig. 12 insets: low band H ~ dphi^2, intermediate/high band -S ~ dphi
+            # Fig. 12 insets: low band H ~ dphi^2, intermediate/high band -S ~ dphi, per
+            # packing at alpha = 1.05, fitted over the paper's Fig. 12 range and again over every
+            # dphi > 0 with an offset (the onset's own compression)
             a_ = nearest(values_of(pk, "alpha"), 1.05)
             rr = sel(pk, alpha=a_) if a_ is not None else []
-            if len({r.attrs["dphi"] for r in rr}) >= 3:
-                Hl, Sh, xs, used = [], [], [], []
-                for r in rr:
-                    nt = ~np.asarray(r["trivial"], dtype=bool)
-                    nq = int(r.attrs["n_quartic"])
-                    if nq < 1:
-                        continue
-                    u2 = float(r.attrs["omega_unit"]) ** 2
-                    hp = np.asarray(r["h_projection"])[nt] * u2
-                    spj = np.asarray(r["s_projection"])[nt] * u2
-                    Hl.append(np.median(hp[:nq]))
-                    Sh.append(np.median(spj[nq:]))
-                    xs.append(r.attrs["dphi"])
-                    used.append(r)
-                if len(xs) >= 3:
-                    est = "median over the band's modes, per packing"
-                    a, se, n, _ = fit_loglog(Hl, xs)
-                    add(f"H_i low band ({D}, alpha={a_:g})", "H ~ dphi^a (median)", "a (dphi)", 2.0,
-                        a[0], se[0], n, f"alpha={a_:g}, all dphi > 0", used, [], xs, est,
-                        paper_span=3.0)                          # Fig. 12: 1e-6..1e-3
-                    a, se, n, _ = fit_loglog(Sh, xs)
-                    add(f"-S_i upper bands ({D}, alpha={a_:g})", "-S ~ dphi^a (median)",
-                        "a (dphi)", 1.0, a[0], se[0], n, f"alpha={a_:g}, all dphi > 0", used, [],
-                        xs, est, paper_span=3.0)
+            Hl, Sh, xs, used = [], [], [], []
+            for r in rr:
+                nq = int(r.attrs["n_quartic"])
+                if nq < 1:
+                    continue
+                nt = ~np.asarray(r["trivial"], dtype=bool)
+                u2 = float(r.attrs["omega_unit"]) ** 2
+                Hl.append(np.median(np.asarray(r["h_projection"])[nt][:nq] * u2))
+                Sh.append(np.median(np.asarray(r["s_projection"])[nt][nq:] * u2))
+                xs.append(r.attrs["dphi"])
+                used.append(r)
+            Hl, Sh, xs = np.array(Hl, float), np.array(Sh, float), np.array(xs, float)
+            f12 = np.array([dphi_in_range(d, *PAPER_DPHI_FIG12) for d in xs], bool)
+            if len(set(xs)) >= 3:
+                est = "median over the band's modes, per packing"
+                span12 = _decades(PAPER_DPHI_FIG12)
+                r12 = [r for r, k in zip(used, f12) if k]
+                rng12 = f"alpha={a_:g}, {PAPER_DPHI_FIG12[0]:g} <= dphi <= {PAPER_DPHI_FIG12[1]:g}"
+                for q, law, paper, y in (("H_i low band", "H ~ dphi^a (median)", 2.0, Hl),
+                                         ("-S_i upper bands", "-S ~ dphi^a (median)", 1.0, Sh)):
+                    a, se, n, _ = fit_loglog(y[f12], xs[f12])
+                    add(f"{q} ({D}, alpha={a_:g})", law, "a (dphi)", paper, a[0], se[0], n,
+                        rng12, r12, [], xs[f12], est + "; the paper's dphi range (Fig. 12)",
+                        why=f"fewer than 2 dphi in {rng12}", paper_span=span12)
+                    f = fit_loglog_offset(y, xs)
+                    note = f"alpha={a_:g}, all dphi > 0"
+                    if math.isfinite(f["dphi_0"]):
+                        note += f", dphi_0 = {f['dphi_0']:.2g}"
+                    add(f"{q} offset fit ({D}, alpha={a_:g})",
+                        law.replace("dphi^a", "(dphi + dphi_0)^a"), "a (dphi)", paper,
+                        f["coef"][0], f["se"][0], f["n"], note, used, [], xs,
+                        est + "; every dphi > 0, dphi_0 fitted", paper_span=span12)
     return rows
