@@ -572,3 +572,31 @@ def test_relax_stops_where_the_packing_unjams(monkeypatch):
         relax(s, q.mass, q.inertia, vgone=vgone)
         out.append((s.position.copy(), s.orientation.copy()))
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+
+
+def test_a_creeping_onset_is_polished_to_the_floor():
+    """A near-sphere onset (3D N = 240, alpha = 1.005, seed 2, kept as the protocol's polish
+    left it before ONSET_ROUNDS): relative residual 2.4e-2, and its zero-mode count of H had no
+    clear gap.  One default Newton polish creeps (the shifted step along the soft directions);
+    the rounds reach the round-off floor, the V/N stays in the onset window, and the count
+    then has its gap."""
+    from ellipslepc import spectra
+    from ellipslepc.relax.driver import measured_residual
+    from ellipslepc.relax.fire import floor
+    from ellipslepc.relax.newton import newton_polish
+    from ellipslepc.relax.protocol import V_TOL, newton_rounds
+    from ellipslepc.io import read_packing
+    path = os.path.join(os.path.dirname(__file__), "data", "onset3d-N240-a1.005-s2.h5")
+    pk = read_packing(path)
+    s = system_from_packing(pk)
+    ftol, target = 1e-15 * s.semi_axes[:, 1].min(), 10 * floor(s)
+    res0, rel0 = measured_residual(s)
+    assert rel0 > 1e-2 and res0 > 1e4 * target
+    creep = newton_polish(system_from_packing(pk), ftol=ftol).residual      # 60 iterations
+    assert creep > 0.2 * res0
+    res = newton_rounds(s, res0, ftol, target)
+    assert res <= target and measured_residual(s)[0] <= target
+    assert V_TOL < s.energy() / pk.N < 2 * V_TOL
+    pk.position[:], pk.orientation[:] = s.position, s.orientation
+    m = spectra.analyse(pk, solver="dense", vectors=False, dos=False, zero_count="require")
+    assert m.attrs["n_quartic"] == m.attrs["n_iso"] - m.attrs["n_contacts"]

@@ -33,6 +33,13 @@ V_TOL = 1e-16
 #: the onset packing's last polish: at most ONSET_KICKS rounds of ONSET_KICK_STEPS FIRE steps
 #: and Newton while its residual is above 10x the floor scale (find_onset)
 ONSET_KICKS, ONSET_KICK_STEPS = 4, 500
+#: ... and then, still above it, Newton in rounds of ONSET_ROUND_ITS iterations for as long as
+#: each round divides the residual by at least ONSET_ROUND_GAIN (at most ONSET_ROUNDS rounds):
+#: at a near-sphere onset the shifted Newton step creeps along the soft directions (3D N = 240,
+#: alpha = 1.005, seed 2: the residual fell 1.8x in the first 100 iterations, then about 4x per
+#: 100, and reached the floor after 700, with V/N 1.104e-16 -> 1.068e-16; after the kicks
+#: alone its relative residual was 2.4e-2)
+ONSET_ROUND_ITS, ONSET_ROUNDS, ONSET_ROUND_GAIN = 100, 20, 1.25
 
 
 @dataclass
@@ -105,6 +112,46 @@ def _next_guided(lo, hi, phi_t, vn_hi, vtol, unjammed_in_a_row):
         return lo + 0.5 * width
     x = lo + width * np.sqrt(GUIDED_TARGET * vtol / vn_hi)
     return min(max(x, lo + 1e-3 * width), hi - 1e-3 * width)
+
+
+def polish_onset(system, mass, inertia, comm=None):
+    """Polish a protocol step in the onset window to the round-off floor, in place: relax, then
+    while the residual is above 10x the floor scale (relax.fire.floor) at most ONSET_KICKS
+    rounds of ONSET_KICK_STEPS FIRE steps and Newton, then Newton in rounds of ONSET_ROUND_ITS
+    iterations while each round divides the residual by ONSET_ROUND_GAIN.  Returns relax's result with the
+    residual and energy of the polished state.  The Newton polishes run replicated on every
+    rank (the protocol's decisions are one-rank decisions); FIRE takes `comm`."""
+    ftol = 1e-15 * system.semi_axes[:, 1].min()
+    r = relax(system, mass, inertia, ftol=ftol)
+    target = 10 * floor(system)
+    for _ in range(ONSET_KICKS):
+        if r.residual <= target:
+            break
+        # Newton can stop (no step accepted) well above the floor at onset, where V/N is at
+        # its own round-off: 2D N = 256 seed 12 stopped at 170x the floor scale; a few hundred
+        # FIRE steps move it on, and Newton then reaches the floor
+        fire_minimize(system, mass, inertia, ftol=target, ftol_rel=0.0,
+                      maxsteps=ONSET_KICK_STEPS, comm=comm)
+        r.residual = newton_polish(system, ftol=ftol).residual
+        r.energy = system.energy()
+    if not r.residual <= target:
+        r.residual = newton_rounds(system, r.residual, ftol, target)
+        r.energy = system.energy()
+    return r
+
+
+def newton_rounds(system, residual, ftol, target):
+    """Newton in rounds of ONSET_ROUND_ITS iterations (at most ONSET_ROUNDS) while the residual
+    is above `target` and each round divides it by ONSET_ROUND_GAIN; returns the last residual.  For the
+    creep of the shifted Newton step along a near-sphere onset's soft directions."""
+    for _ in range(ONSET_ROUNDS):
+        if residual <= target:
+            break
+        before = residual
+        residual = newton_polish(system, ftol=ftol, maxit=ONSET_ROUND_ITS).residual
+        if not residual * ONSET_ROUND_GAIN <= before:
+            break
+    return residual
 
 
 def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
@@ -197,18 +244,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
             # of the contact force, relax's chunked protocol step): the onset packing is stored,
             # so polish it to the round-off floor, and decide on the polished V/N (replicated
             # on every rank, as the protocol steps: the decision is the one-rank decision)
-            r = relax(system, pk.mass, pk.inertia, ftol=1e-15 * semi[:, 1].min())
-            target = 10 * floor(system)
-            for _ in range(ONSET_KICKS):
-                if r.residual <= target:
-                    break
-                # Newton can stop (no step accepted) well above the floor at onset, where V/N
-                # is at its own round-off: 2D N = 256 seed 12 stopped at 170x the floor scale;
-                # a few hundred FIRE steps move it on, and Newton then reaches the floor
-                fire_minimize(system, pk.mass, pk.inertia, ftol=target, ftol_rel=0.0,
-                              maxsteps=ONSET_KICK_STEPS, comm=comm)
-                r.residual = newton_polish(system, ftol=1e-15 * semi[:, 1].min()).residual
-                r.energy = system.energy()
+            r = polish_onset(system, pk.mass, pk.inertia, comm=comm)
             vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
         history.append((phi, vn, direction, step))
