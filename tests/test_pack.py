@@ -600,3 +600,50 @@ def test_a_creeping_onset_is_polished_to_the_floor():
     pk.position[:], pk.orientation[:] = s.position, s.orientation
     m = spectra.analyse(pk, solver="dense", vectors=False, dos=False, zero_count="require")
     assert m.attrs["n_quartic"] == m.attrs["n_iso"] - m.attrs["n_contacts"]
+
+
+@pytest.mark.parametrize("gains, rounds", [([1.3, 2.0, 4.0, 4.0, 40.0, 40.0], 6),
+                                           ([1.3, 1.1], 2)])
+def test_polish_onset_runs_the_rounds_only_while_they_gain(monkeypatch, gains, rounds):
+    """polish_onset: relax, then the FIRE kicks, then Newton rounds of ONSET_ROUND_ITS
+    iterations while each divides the residual by at least ONSET_ROUND_GAIN, until the target
+    (10x the floor scale); the energy returned is the polished state's.  Stubs stand in for the
+    minimisers: relax and every kick stop at 1e4 x the target."""
+    from types import SimpleNamespace
+    from ellipslepc.relax import protocol
+    from ellipslepc.relax.newton import NewtonResult
+    target = 1.0
+    calls = dict(fire=0, newton=[])
+    state = dict(res=1e4, energy=5.0)
+
+    class Sys:
+        semi_axes = np.ones((4, 2))
+
+        def energy(self):
+            return state["energy"]
+
+    def relax(*a, **k):
+        return SimpleNamespace(residual=state["res"], energy=7.0)
+
+    def fire(*a, **k):
+        calls["fire"] += 1
+
+    def newton(system, ftol=0.0, maxit=60, **k):
+        calls["newton"].append(maxit)
+        if maxit == protocol.ONSET_ROUND_ITS:      # a round: the next gain
+            g = gains[len(calls["newton"]) - 1 - protocol.ONSET_KICKS]
+            state["res"] /= g
+            state["energy"] -= 0.1
+        return NewtonResult(state["res"], maxit, "maxit")
+    monkeypatch.setattr(protocol, "relax", relax)
+    monkeypatch.setattr(protocol, "fire_minimize", fire)
+    monkeypatch.setattr(protocol, "newton_polish", newton)
+    monkeypatch.setattr(protocol, "floor", lambda s: target / 10)
+    r = protocol.polish_onset(Sys(), None, None)
+    assert calls["fire"] == protocol.ONSET_KICKS
+    got = calls["newton"][protocol.ONSET_KICKS:]
+    assert got == [protocol.ONSET_ROUND_ITS] * rounds
+    assert r.residual == pytest.approx(1e4 / np.prod(gains[:rounds]))
+    assert r.energy == state["energy"] == pytest.approx(5.0 - 0.1 * rounds)
+    if rounds == 6:
+        assert r.residual <= target
