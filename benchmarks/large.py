@@ -10,7 +10,8 @@ the command's own; NUMBA_NUM_THREADS, OPENBLAS_NUM_THREADS, OMP_NUM_THREADS = 1 
                                  position moved by X B_min and every angle by X rad (Gaussian,
                                  seed 1), or (--start tile256, the scale issue's 1-vs-2-rank
                                  scene) jam(256, 2, 1.5, dphis=(1e-3,), seed=1), kept in
-                                 benchmarks/data/tile256-base.h5, tiled k x k
+                                 benchmarks/data/tile256-base.h5 (as made on 2026-12-16;
+                                 --base c10a0eb: as c10a0eb made it), tiled k x k
                                  (k = round(sqrt(N / 256))) and perturbed likewise (--noise
                                  0.02 in the issue), then `ellipslepc relax` to the default
                                  target or to --ftol
@@ -87,18 +88,24 @@ def perturbed(pk, noise, seed=1):
     return pk
 
 
-#: the scale issue's N = 256 packing, jam(256, 2, 1.5, dphis=(1e-3,), seed=1) as c10a0eb made
-#: it (phi_J = 0.8878984451, z = 5.586): kept, because jam's output changes with the code (the
-#: one of 2026-12-16 had phi_J = 0.88941) and so would the scene (docs/benchmarks.md)
+#: the scale issue's N = 256 packing, jam(256, 2, 1.5, dphis=(1e-3,), seed=1) as the code of
+#: 2026-12-16 made it (phi_J = 0.8894118118, z = 5.617; recovered from that day's perturbed
+#: 10 x 10 tiling; re-made, that start has the same centres modulo the box and axes within
+#: 8e-16): every 1-vs-2-rank row of the scale issue
+#: was measured on its tilings.  Kept, because jam's output changes with the code; c10a0eb's
+#: jam gave another packing (TILE256_C10A0EB, phi_J = 0.8878984451, z = 5.586), whose perturbed
+#: tilings rearrange far (docs/benchmarks.md): `--base c10a0eb` tiles that one
 TILE256_BASE = os.path.join(ROOT, "benchmarks", "data", "tile256-base.h5")
+TILE256_C10A0EB = os.path.join(ROOT, "benchmarks", "data", "tile256-base-c10a0eb.h5")
+TILE256_BASES = {"20261216": TILE256_BASE, "c10a0eb": TILE256_C10A0EB}
 
 
-def tile256_start(path, n, noise):
-    """The scale issue's start: TILE256_BASE tiled k x k (k = round(sqrt(n / 256))), then
-    perturbed(noise)."""
+def tile256_start(path, n, noise, base=TILE256_BASE):
+    """The scale issue's start: `base` (TILE256_BASE) tiled k x k (k = round(sqrt(n / 256))),
+    then perturbed(noise)."""
     from ellipslepc.core.packing import tile_packing
     from ellipslepc.io import read_packings, write_packings
-    seed, = read_packings(TILE256_BASE).values()
+    seed, = read_packings(base).values()
     k = max(1, int(round((n / 256) ** 0.5)))
     write_packings(path, {"/tiled": perturbed(tile_packing(seed, (k, k)), noise)},
                    overwrite=True)
@@ -252,6 +259,8 @@ def main(argv=None):
     ap.add_argument("--start", choices=("random", "tiled", "tile256"), default="random")
     ap.add_argument("--ftol", type=float, default=None)
     ap.add_argument("--noise", type=float, default=0.1)
+    ap.add_argument("--base", choices=sorted(TILE256_BASES), default="20261216",
+                    help="--start tile256: the N = 256 packing tiled (default: 2026-12-16's)")
     a = ap.parse_args(argv)
     env = dict(os.environ)
     for var in ("NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
@@ -263,10 +272,11 @@ def main(argv=None):
     work = a.workdir or tempfile.mkdtemp(prefix="bench-large-")
     os.makedirs(work, exist_ok=True)
     load0 = load()
+    base_tag = "" if a.base == "20261216" else f"-{a.base}"   # a start file per base
     if a.part == "fire":
-        raw = os.path.join(work, f"r{a.n}-tile256-{a.noise:g}.h5")
+        raw = os.path.join(work, f"r{a.n}-tile256{base_tag}-{a.noise:g}.h5")
         if not os.path.exists(raw):
-            tile256_start(raw, a.n, a.noise)
+            tile256_start(raw, a.n, a.noise, TILE256_BASES[a.base])
         cmd = py[:-2] + [os.path.abspath(__file__), "_fire", raw, str(a.steps)]
         rc, so, se, wall, cpu, rss = timed(cmd, env)
         m = re.search(r"FIRE (\d+) steps in ([0-9.]+) s, digest (\w+)", so)
@@ -288,9 +298,10 @@ def main(argv=None):
         rec["load"] = [load0, load()]
         record(rec)
     elif a.part == "relax":
-        raw = os.path.join(work, f"r{a.n}-{a.start}-{a.noise:g}.h5")
+        raw = os.path.join(work, f"r{a.n}-{a.start}{base_tag if a.start == 'tile256' else ''}"
+                                 f"-{a.noise:g}.h5")
         if a.start == "tile256" and not os.path.exists(raw):
-            tile256_start(raw, a.n, a.noise)
+            tile256_start(raw, a.n, a.noise, TILE256_BASES[a.base])
         elif a.start == "tiled" and not os.path.exists(raw):
 
             import numpy as np
