@@ -118,8 +118,8 @@ def polish_onset(system, mass, inertia, comm=None):
     """Polish a protocol step in the onset window to the round-off floor, in place: relax, then
     while the residual is above 10x the floor scale (relax.fire.floor) at most ONSET_KICKS
     rounds of ONSET_KICK_STEPS FIRE steps and Newton, then Newton in rounds of ONSET_ROUND_ITS
-    iterations while each round divides the residual by ONSET_ROUND_GAIN.  Returns relax's result with the
-    residual and energy of the polished state.  The Newton polishes run replicated on every
+    iterations while each round divides the residual by ONSET_ROUND_GAIN.  Returns relax's
+    result with the residual and energy of the polished state.  The Newton polishes run replicated on every
     rank (the protocol's decisions are one-rank decisions); FIRE takes `comm`."""
     ftol = 1e-15 * system.semi_axes[:, 1].min()
     r = relax(system, mass, inertia, ftol=ftol)
@@ -142,8 +142,8 @@ def polish_onset(system, mass, inertia, comm=None):
 
 def newton_rounds(system, residual, ftol, target):
     """Newton in rounds of ONSET_ROUND_ITS iterations (at most ONSET_ROUNDS) while the residual
-    is above `target` and each round divides it by ONSET_ROUND_GAIN; returns the last residual.  For the
-    creep of the shifted Newton step along a near-sphere onset's soft directions."""
+    is above `target` and each round divides it by ONSET_ROUND_GAIN; returns the last residual.
+    For the creep of the shifted Newton step along a near-sphere onset's soft directions."""
     for _ in range(ONSET_ROUNDS):
         if residual <= target:
             break
