@@ -431,3 +431,56 @@ def test_the_last_uncapped_fire_is_polished_too(monkeypatch, stalls):
         assert r.converged and r.residual < 1e-13
     else:
         assert not r.converged
+
+
+@pytest.mark.parametrize("drops, polishes", [
+    # V keeps falling by 10 % per polish, converging at the 9th: relax goes on past the schedule
+    ([0.9] * 8 + ["ok"], 9),
+    # V stops falling after the last uncapped FIRE: relax gives up as before
+    ([0.9, 0.9, 0.9, 0.9, 1.0], 5),
+    # V falls by less than DESCENT_REL of it: give up
+    ([0.9, 0.9, 0.9, 0.9, 1 - 1e-4], 5)])
+def test_relax_goes_on_while_a_stalled_polish_still_descends(monkeypatch, drops, polishes):
+    """Outside the protocol, after the polish that follows the last, uncapped FIRE, relax runs
+    more uncapped cycles while each lowers V by DESCENT_REL at least (a perturbed tiling that
+    rearranges far); the FIRE of such a cycle goes at least to the handover tolerance.  Stubs
+    stand in for FIRE and Newton: every polish "stalls" at residual 1 until 'ok'."""
+    from ellipslepc.relax import driver
+    from ellipslepc.relax.fire import MinResult
+    from ellipslepc.relax.newton import NewtonResult
+    state = dict(v=1.0, polish=0)
+    fire_tols = []
+
+    class Sys:
+        N = 4
+        lam = np.zeros(3)
+
+        def energy(self):
+            return state["v"]
+
+        def forces(self):
+            return None
+
+    def fire(system, mass, inertia, ftol=0.0, ftol_rel=0.0, maxsteps=0, **k):
+        fire_tols.append(ftol)
+        return MinResult("converged", True, 10, state["v"], 1.0, 5, 0, 0.0)
+
+    def newton(system, **k):
+        d = drops[state["polish"]]
+        state["polish"] += 1
+        if d == "ok":
+            return NewtonResult(1e-14, 3, "ftol")
+        state["v"] *= d
+        return NewtonResult(1.0, 60, "maxit")
+    monkeypatch.setattr(driver, "fire_minimize", fire)
+    monkeypatch.setattr(driver, "newton_polish", newton)
+    monkeypatch.setattr(driver, "floor", lambda s: 1e-16)
+    monkeypatch.setattr(driver, "_fmean", lambda s, fr: 1e-2)
+    r = driver.relax(Sys(), None, None, ftol=1e-12, escapes=0)
+    assert state["polish"] == polishes
+    assert r.converged == (drops[-1] == "ok")
+    k = len(driver.POLISH_KICKS)
+    # the first stage, the kicks and the first uncapped FIRE: three decades of the residual
+    assert fire_tols[1:k + 2] == [1e-3] * (k + 1)
+    # the descent cycles: FIRE's handover tolerance, ftol_rel x the mean contact force
+    assert fire_tols[k + 2:] == [pytest.approx(1e-4 * 1e-2)] * (polishes - k - 2)

@@ -61,6 +61,12 @@ PROTOCOL_NEWTON_MAXIT = 8
 #: hundred steps usually unstick Newton, while FIRE run to 1e-3 of the residual near onset took
 #: 178,910 steps on one protocol step of 3D N = 128 (alpha = 1.05, seed 1, phi = 0.655071838)
 POLISH_KICKS = (500, 4000, 32000)
+#: outside the protocol, after the polish that follows the last, uncapped FIRE: more uncapped
+#: cycles (FIRE to FIRE's handover tolerance, then the polish), at most DESCENT_CYCLES, while
+#: each lowers V by at least DESCENT_REL of it: the state is still rearranging (a perturbed
+#: 10 x 10 tiling of an N = 256 packing went from V/N = 3.55e-7 to 7.5e-8 through all the
+#: kicks, and relax gave up after 23 min at a residual of 4.8e-4)
+DESCENT_CYCLES, DESCENT_REL = 20, 1e-3
 
 #: saddle escapes of relax (auto and lbfgs, outside the protocol): at most this many times a
 #: minimised state whose M has negative eigenvalues is moved down along one and minimised again
@@ -187,7 +193,10 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                           progress=progress)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * floor(system))
-        for cycle in range(len(POLISH_KICKS) + 2):
+        n_kicks = len(POLISH_KICKS)
+        v_before = math.inf
+        cycle = 0
+        while True:
             nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
                                vabove=vabove if vstop >= 0 else -1.0,
                                comm=comm if vstop < 0 else None,
@@ -197,17 +206,28 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                 return _above(r, system, system.forces(), res, t0)
             if res <= target or (vstop >= 0 and system.energy() / N <= vstop):
                 break
-            if cycle > len(POLISH_KICKS):
-                break           # the polish after the last, uncapped FIRE failed too: give up
+            v_now = _energy_aside(system) if vstop < 0 and cycle >= n_kicks else math.inf
+            if cycle > n_kicks:
+                # the polish after the last, uncapped FIRE failed too: give up, unless the
+                # state is still descending outside the protocol (DESCENT_CYCLES)
+                if not (vstop < 0 and cycle <= n_kicks + DESCENT_CYCLES
+                        and v_now < (1.0 - DESCENT_REL) * v_before):
+                    break
             # Newton stalled (a contact opening or closing in the step, or a saddle): let FIRE
             # move on, three decades further or for POLISH_KICKS[cycle] steps, then polish again
             # (also after the last, uncapped FIRE: a perturbed 2D N = 4096 tiling ended there
-            # at a residual of 9.7e-7, unpolished, and relax failed after 260 s)
-            kick = POLISH_KICKS[cycle] if cycle < len(POLISH_KICKS) else maxsteps
-            more = fire_minimize(system, mass, inertia, ftol=max(1e-3 * res, ftol), ftol_rel=0.0,
+            # at a residual of 9.7e-7, unpolished, and relax failed after 260 s); the FIRE of a
+            # descent cycle goes at least to FIRE's handover tolerance (ftol_rel)
+            kick = POLISH_KICKS[cycle] if cycle < n_kicks else maxsteps
+            fire_tol = max(1e-3 * res, ftol)
+            if cycle > n_kicks:
+                fire_tol = max(min(fire_tol, ftol_rel * _fmean(system, system.forces())), ftol)
+            more = fire_minimize(system, mass, inertia, ftol=fire_tol, ftol_rel=0.0,
                                  maxsteps=min(kick, maxsteps), comm=comm, vstop=vstop,
                                  progress=progress)
             r.steps += more.steps
+            v_before = v_now
+            cycle += 1
         r.residual = res
         r.energy = system.energy()
         r.converged = res <= target or (vstop >= 0 and r.energy / N <= vstop)
@@ -219,6 +239,16 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
                                 progress=progress, vgone=vgone))
     r.wall_time = time.perf_counter() - t0
     return r
+
+
+def _energy_aside(system):
+    """V of `system` without touching its warm-started lambdas: an energy evaluation moves them
+    by round-off, and so FIRE's and Newton's later steps, which would change the path of every
+    relax that gets here (the descent test of DESCENT_CYCLES only reads V)."""
+    lam = system.lam.copy()
+    v = system.energy()
+    system.lam[:] = lam
+    return v
 
 
 def _stabilise(system, mass, inertia, r, escapes, progress, kwargs):
