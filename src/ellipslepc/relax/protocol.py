@@ -119,8 +119,9 @@ def polish_onset(system, mass, inertia, comm=None):
     while the residual is above 10x the floor scale (relax.fire.floor) at most ONSET_KICKS
     rounds of ONSET_KICK_STEPS FIRE steps and Newton, then Newton in rounds of ONSET_ROUND_ITS
     iterations while each round divides the residual by ONSET_ROUND_GAIN.  Returns relax's
-    result with the residual and energy of the polished state.  The Newton polishes run replicated on every
-    rank (the protocol's decisions are one-rank decisions); FIRE takes `comm`."""
+    result with the residual and energy of the polished state.  The Newton polishes run
+    replicated on every rank (the protocol's decisions are one-rank decisions); FIRE takes
+    `comm`."""
     ftol = 1e-15 * system.semi_axes[:, 1].min()
     r = relax(system, mass, inertia, ftol=ftol)
     target = 10 * floor(system)
