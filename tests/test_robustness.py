@@ -960,7 +960,8 @@ def study_faults(d, plan=((signal.SIGTERM, 0), (signal.SIGKILL, 2), (signal.SIGT
             prob.append(f"status {rc}: {se.strip()[-200:]}")
         lost = _lost_or_rewritten(before, after)
         if lost:
-            prob.append(f"finished shards lost or rewritten: {lost}")
+            prob.append(f"finished shards lost or rewritten: {lost} (status {rc}, "
+                        f"signal sent: {sent}, {len(before)} shards before)")
         if redone:
             prob.append(f"finished tasks redone: {redone}")
         for f in after:

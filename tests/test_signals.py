@@ -75,3 +75,90 @@ def test_sigterm_ends_a_long_fire_run_within_a_second():
         p.kill()
     assert p.returncode == 143 and out.split()[0] == "stopped", (out, err)
     assert float(out.split()[1]) - sent < 1.0, (out, sent)
+
+
+SWALLOW = r'''
+import importlib, os, signal, sys, time
+m = importlib.import_module("ellipslepc.cli.main")
+from ellipslepc.studies import runner
+real = runner.run_task
+calls = []
+
+def run_task(task, *a, **kw):
+    calls.append(task.index)
+    if len(calls) == 2:                 # a library that catches everything and carries on
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.5)
+        except BaseException:
+            pass
+    return real(task, *a, **kw)
+
+runner.run_task = run_task
+sys.exit(m.main(["study", sys.argv[1], "--out", sys.argv[2], "--no-figures"]))
+'''
+
+STUDY = """name = "swallow"
+[study]
+dims = [2]
+N = [16]
+alpha = [1.05, 1.5]
+dphi = [1e-5]
+samples = 2
+quartic = false
+"""
+
+
+def test_a_swallowed_sigterm_still_ends_the_study_and_commits_nothing_more(tmp_path):
+    """SIGTERM lands in a task and a library swallows its exception: the task goes on, but
+    neither its shard nor the results file is written, the study stops before the next task
+    with status 143, and a rerun resumes from the first task's shard."""
+    import os
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(STUDY)
+    out = tmp_path / "r.h5"
+    parts = tmp_path / "r.h5.parts"
+    p = subprocess.run([sys.executable, "-c", SWALLOW, str(cfg), str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 143, p.stderr[-2000:]
+    assert p.stderr.strip().splitlines()[-1].startswith("ellipslepc: terminated (SIGTERM)")
+    assert "task 3/4" not in p.stderr
+    assert not out.exists()
+    shards = sorted(f for f in os.listdir(parts) if f.endswith(".h5"))
+    assert shards == ["task00000.h5"], shards
+    assert not [f for f in os.listdir(parts) if ".tmp-" in f]
+    r = subprocess.run([sys.executable, "-m", "ellipslepc", "study", str(cfg), "--out", str(out),
+                        "--no-figures", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and out.exists(), r.stderr[-2000:]
+
+
+def test_the_atomic_writers_commit_nothing_after_a_swallowed_sigterm(tmp_path):
+    code = r'''
+import importlib, os, signal, sys, time
+m = importlib.import_module("ellipslepc.cli.main")
+from ellipslepc.io import atomic
+m._install_signals()
+try:
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(0.5)
+except BaseException:
+    pass
+try:
+    atomic.write_text(sys.argv[1], "x")
+except m.Terminated:
+    print("refused")
+with open(sys.argv[2], "w") as fh:
+    fh.write("old")
+try:
+    with atomic.staged() as s:
+        with open(s.file(sys.argv[2]), "w") as fh:
+            fh.write("new")
+except m.Terminated:
+    print("refused")
+'''
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    p = subprocess.run([sys.executable, "-c", code, str(a), str(b)], capture_output=True,
+                       text=True, timeout=120)
+    assert p.stdout.split() == ["refused", "refused"], p.stderr
+    assert not a.exists() and b.read_text() == "old"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["b.txt"]

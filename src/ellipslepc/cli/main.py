@@ -23,6 +23,8 @@ import sys
 
 import numba
 
+from .. import interrupt
+from ..interrupt import Terminated
 from ..version import __version__
 from ..errors import EllipslepcError, ResourceError
 from ..parallel import world
@@ -58,10 +60,6 @@ def cmd_default(petsc_args):
     os.makedirs(os.path.dirname(out_dir), exist_ok=True)
     with output_lock(out_dir):        # out/default.lock: one default run per directory
         return default_scene(petsc_args, out_dir=out_dir)
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (or SIGHUP) received: unwinds like Ctrl-C so temporary files are removed."""
 
 
 def _one_line(msg):
@@ -105,7 +103,9 @@ def _install_signals():
     old = {}
 
     def term(signum, frame):
-        raise Terminated(signal.Signals(signum).name)
+        name = signal.Signals(signum).name
+        interrupt.request(name)     # stands even if a library swallows the exception below
+        raise Terminated(name)
     sys.unraisablehook = _unraisable
     try:
         for sig, handler in ((getattr(signal, "SIGXFSZ", None), signal.SIG_IGN),
@@ -121,8 +121,14 @@ def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     old = _install_signals()
     try:
-        return _main(argv)
+        status = _main(argv)
+        if interrupt.requested() is not None and status == 0:
+            # the signal's exception was swallowed on the way (ellipslepc.interrupt)
+            status = _fail(f"ellipslepc: terminated ({interrupt.requested()}); finished "
+                           "results are kept, rerun to resume", 143)
+        return status
     finally:
+        interrupt.clear()
         for sig, handler in old.items():
             try:
                 signal.signal(sig, handler)

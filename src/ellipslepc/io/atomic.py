@@ -22,6 +22,9 @@ time the same path is written, when their process no longer exists.
   place; on any failure every temporary is removed and nothing is replaced.
 * :func:`nbytes` -- the size estimate of an HDF5 file holding some arrays.
 
+Once the process has been asked to end (SIGTERM, :mod:`ellipslepc.interrupt`), nothing more is
+committed, even where a library swallowed the signal's exception.
+
 No writer here replaces anything that is not a regular file: a directory, FIFO, device, socket
 or symbolic link found at the target when a file is committed is left alone (an OSError).
 """
@@ -39,6 +42,8 @@ from typing import Iterator, Optional
 
 import h5py
 import numpy as np
+
+from .. import interrupt
 
 __all__ = ["IN_MEMORY_MAX", "temporary_name", "commit", "atomic_path", "write_bytes",
            "write_text", "h5_file", "nbytes", "space_check", "remove_stale", "replaceable",
@@ -72,7 +77,9 @@ def replaceable(path: str) -> None:
 
 
 def commit(tmp: str, path: str) -> None:
-    """Flush ``tmp`` to disk and rename it over ``path`` (then fsync the directory)."""
+    """Flush ``tmp`` to disk and rename it over ``path`` (then fsync the directory); nothing is
+    committed once the process has been asked to end (:func:`ellipslepc.interrupt.check`)."""
+    interrupt.check()
     _fsync(tmp)
     replaceable(path)
     os.replace(tmp, path)
@@ -235,6 +242,7 @@ class Staging:
         return moves + [(t, p) for t, p in self.files if os.path.exists(t)]
 
     def commit(self) -> None:
+        interrupt.check()
         moves = self._moves()
         for tmp, path in moves:           # everything is on disk before anything is replaced
             _fsync(tmp)

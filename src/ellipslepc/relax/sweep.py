@@ -10,6 +10,7 @@ import os
 import sys
 import time
 
+from .. import interrupt
 from ..errors import InputError, SolveError
 from ..io.packings import list_packings, read_packings, write_packings
 from ..io.resume import PartsDir
@@ -85,6 +86,7 @@ def run_sweep(out, seeds, N, dim, alpha, dphis, comm=None, quiet=False, **jam_kw
     shared = comm is not None and size > 1 and len(seeds) == 1
     mine = seeds if shared else seeds[rank::size]
     for seed in mine:
+        interrupt.check()     # a SIGTERM whose exception was swallowed: no more seeds
         shard = os.path.join(parts, f"seed{seed}.h5")
         if os.path.exists(shard):
             if not quiet and (rank == 0 or not shared):

@@ -27,7 +27,7 @@ from typing import Dict, List, Optional
 import h5py
 import numpy as np
 
-from .. import spectra
+from .. import interrupt, spectra
 from ..analysis import quartic
 from ..errors import SolveError
 from ..spectra.nullspace import COUNT_ERROR
@@ -400,6 +400,7 @@ def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quie
                     os.unlink(claim)
         run_id = comm.bcast(run_id, root=0)
     for t in mine:
+        interrupt.check()     # a SIGTERM whose exception was swallowed: no more tasks
         shard = shard_path(parts, t)
         if os.path.exists(shard) and _shard_ok(shard):
             continue
