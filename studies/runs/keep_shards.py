@@ -1,7 +1,8 @@
 """Keep a long study's finished shards in the repository, gzip-compressed, so that it resumes
 in a later checkout (out/ is not in git).
 
-    ./run py studies/runs/keep_shards.py out/paper-3d/results.h5.parts studies/runs/paper-3d/results.h5.parts
+    ./run py studies/runs/keep_shards.py out/paper-3d/results.h5.parts \
+        studies/runs/paper-3d/results.h5.parts
 
 Copies params.json and every finished task<k>.h5 not yet kept (same groups, datasets and
 attributes; datasets of more than 64 elements gzip level 6 with shuffle), then reads each copy
