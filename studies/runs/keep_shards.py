@@ -4,24 +4,26 @@ in a later checkout (out/ is not in git).
     ./run py studies/runs/keep_shards.py out/paper-3d/results.h5.parts \
         studies/runs/paper-3d/results.h5.parts
 
-Copies params.json and every finished task<k>.h5 not yet kept (same groups, datasets and
-attributes; datasets of more than 64 elements gzip level 6 with shuffle), then reads each copy
-back and compares it with its source (NaNs equal).  Resume with
+Copies params.json (refused if the kept one is another study's) and every finished task<k>.h5
+not yet kept; a kept shard is never replaced.  A copy has the same groups, datasets and
+attributes (datasets of more than 64 elements gzip level 6 with shuffle); it is compared with
+its source (NaNs equal) before it is committed under its name.  Resume with
 
     mkdir -p out/paper-3d && cp -r studies/runs/paper-3d/results.h5.parts out/paper-3d/
     ./run mpi 2 -m ellipslepc study studies/paper-3d.toml --out out/paper-3d/results.h5 --no-figures
 """
 import glob
 import os
-import shutil
 import sys
 
 import h5py
 import numpy as np
 
+from ellipslepc.io import atomic
+
 
 def copy(src, dst):
-    with h5py.File(src, "r") as fi, h5py.File(dst + ".tmp", "w") as fo:
+    with h5py.File(src, "r") as fi, h5py.File(dst, "w") as fo:
         def rec(gi, go):
             for k, v in gi.attrs.items():
                 go.attrs[k] = v
@@ -35,7 +37,6 @@ def copy(src, dst):
                 for k, v in obj.attrs.items():
                     d.attrs[k] = v
         rec(fi, fo)
-    os.replace(dst + ".tmp", dst)
 
 
 def same(v, w):
@@ -58,17 +59,26 @@ def differences(a_path, b_path):
 
 
 def main(src, dst):
-    os.makedirs(dst, exist_ok=True)
-    shutil.copy2(os.path.join(src, "params.json"), os.path.join(dst, "params.json"))
+    with open(os.path.join(src, "params.json"), "rb") as fh:
+        params = fh.read()
+    kept = os.path.join(dst, "params.json")
+    if os.path.exists(kept):
+        with open(kept, "rb") as fh:
+            if fh.read() != params:
+                sys.exit(f"keep_shards: {kept} is the manifest of another study than {src}; "
+                         "nothing copied")
+    else:
+        os.makedirs(dst, exist_ok=True)
+        atomic.write_bytes(kept, params)
     for p in sorted(glob.glob(os.path.join(src, "task*.h5"))):
         q = os.path.join(dst, os.path.basename(p))
-        if os.path.exists(q):
+        if os.path.exists(q):           # kept already: never replaced
             continue
-        copy(p, q)
-        bad = differences(p, q)
-        if bad:
-            os.remove(q)
-            sys.exit(f"keep_shards: {q} differs from {p}: {bad[:3]}")
+        with atomic.atomic_path(q) as tmp:
+            copy(p, tmp)
+            bad = differences(p, tmp)
+            if bad:                     # the temporary is removed, nothing kept
+                sys.exit(f"keep_shards: the copy of {p} differs from it: {bad[:3]}")
         print(f"{os.path.basename(p)}: {os.path.getsize(p)} -> {os.path.getsize(q)} bytes")
 
 
