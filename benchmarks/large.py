@@ -61,18 +61,33 @@ OUT = os.path.join(ROOT, "benchmarks", "out")
 
 
 def timed(cmd, env):
-    """Run cmd under /usr/bin/time -v: (returncode, stdout, stderr, wall s, cpu s, peak RSS MB)."""
+    """Run cmd under /usr/bin/time -v: (returncode, stdout, stderr, wall s, cpu s, peak RSS MB).
+    Its stderr (the progress lines) is echoed as it comes, so that a run stopped by a timeout
+    still shows where its time went."""
     t0 = time.perf_counter()
-    p = subprocess.run(["/usr/bin/time", "-v", *cmd], env=env, capture_output=True, text=True)
+    with tempfile.TemporaryFile(mode="w+") as out:
+        p = subprocess.Popen(["/usr/bin/time", "-v", *cmd], env=env, stdout=out,
+                             stderr=subprocess.PIPE, text=True)
+        lines, echo = [], True
+        for line in p.stderr:
+            lines.append(line)
+            if "Command being timed:" in line:
+                echo = False                # /usr/bin/time's own report follows: kept quiet
+            elif echo:
+                sys.stderr.write("  | " + line)
+                sys.stderr.flush()
+        returncode = p.wait()
+        out.seek(0)
+        stdout = out.read()
     wall = time.perf_counter() - t0
-    err = p.stderr
+    err = "".join(lines)
 
     def field(name):
         m = re.search(rf"{re.escape(name)}: *([0-9.]+)", err)
         return float(m.group(1)) if m else float("nan")
     cpu = field("User time (seconds)") + field("System time (seconds)")
     rss = field("Maximum resident set size (kbytes)") / 1024.0
-    return p.returncode, p.stdout, err, wall, cpu, rss
+    return returncode, stdout, err, wall, cpu, rss
 
 
 def perturbed(pk, noise, seed=1):
