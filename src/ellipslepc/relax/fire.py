@@ -411,6 +411,19 @@ def inverse_masses(mass, inertia, dim):
     return minv
 
 
+def _dynamics(system, mass, inertia):
+    """(mass, inertia, per-DOF inverse masses, contact time 2 B_min sqrt(m_min / eps)) of FIRE
+    and damped MD: unit masses and the default moments of inertia where mass / inertia are
+    None."""
+    if mass is None:
+        mass = np.ones(system.N)
+    if inertia is None:
+        inertia = default_inertia(mass, system.semi_axes, system.dim)
+    minv = inverse_masses(mass, inertia, system.dim)
+    tc = 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
+    return mass, inertia, minv, tc
+
+
 #: default dt_max of FIRE in units of the stiffest contact's time 2 B_min sqrt(m_min / eps).
 #: 0.1 was the first choice; a scan on 2D N = 1e3 / 1e4 random overlapping starts at phi = 0.92
 #: (to 1e-4 of the mean contact force) took 25,433 / 37,231 steps at 0.1 and 3,520 / 15,577
@@ -468,13 +481,9 @@ def fire_minimize(system, mass=None, inertia=None, ftol=1e-13, ftol_rel=0.0, vst
     """
     t0 = time.perf_counter()
     N, dim = system.N, system.dim
-    if mass is None:
-        mass = np.ones(N)
-    if inertia is None:
-        inertia = default_inertia(mass, system.semi_axes, dim)
-    minv = inverse_masses(mass, inertia, dim)
+    mass, inertia, minv, tc = _dynamics(system, mass, inertia)
     if dtmax is None:
-        dtmax = DT_MAX * 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
+        dtmax = DT_MAX * tc
     prm = np.array((N_MIN, F_INC, F_DEC, ALPHA0, F_ALPHA) if params is None else params,
                    dtype=float)
     st = np.array([dtmax / 10.0 if dt0 is None else dt0, prm[3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
@@ -721,12 +730,7 @@ def md_minimize(system, mass=None, inertia=None, ktol=1e-20, gamma=None, dt=None
     """
     t0 = time.perf_counter()
     N, dim = system.N, system.dim
-    if mass is None:
-        mass = np.ones(N)
-    if inertia is None:
-        inertia = default_inertia(mass, system.semi_axes, dim)
-    minv = inverse_masses(mass, inertia, dim)
-    tc = 2.0 * system.semi_axes[:, 1].min() * np.sqrt(np.min(mass) / system.eps)
+    mass, inertia, minv, tc = _dynamics(system, mass, inertia)
     dt = 0.05 * tc if dt is None else dt
     window = 0
     if gamma is None:
