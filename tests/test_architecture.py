@@ -21,7 +21,7 @@ SRC = pathlib.Path(__file__).resolve().parents[1] / "src" / "ellipslepc"
 #: layer of each module or subpackage, bottom (0) to top; a module may import its own layer
 #: and anything lower.  linalg sits beside relax (neither imports the other).
 LAYERS = {
-    "errors": 0, "interrupt": 0, "parallel": 0, "version": 0,
+    "errors": 0, "interrupt": 0, "jitcache": 0, "parallel": 0, "version": 0,
     "core": 1, "memory": 1,
     "io": 2,
     "mechanics": 3,

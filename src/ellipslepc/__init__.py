@@ -9,6 +9,7 @@ lower layers:
 The names below are the public API, re-exported from the subpackages.
 """
 from .version import __version__  # noqa: E402
+from . import jitcache  # noqa: E402,F401  (before any kernel: Numba's cache per source version)
 
 from . import analysis, core, io, linalg, mechanics, relax, spectra, studies  # noqa: E402
 from .analysis import quartic  # noqa: E402

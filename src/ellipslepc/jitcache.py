@@ -1,0 +1,69 @@
+"""Where Numba keeps the package's compiled kernels: one directory per version of their sources.
+
+Contract: importing this module (the package's ``__init__`` does so before any kernel is
+defined) points ``numba.config.CACHE_DIR`` at ``BASE/ellipslepc-<digest>``, where BASE is
+``$NUMBA_CACHE_DIR`` if set (``./run`` sets it to the checkout's ``.numba_cache``), else
+``$XDG_CACHE_HOME/ellipslepc/numba`` (``~/.cache/ellipslepc/numba``), and <digest> is
+:func:`source_digest` of the package.  ``ELLIPSLEPC_NUMBA_CACHE=off`` leaves Numba's own
+setting alone.
+
+Why: Numba checks a cached function against its own file only.  A kernel whose callees live in
+another file (assembly's Hessian fill calls core's contact derivatives) is loaded from the cache
+unchanged after those callees are edited, so a pulled or edited contact function would leave
+H and M computed by the old one (docs/robustness.md, "Numba's cache").  Every source of the
+package that mentions numba enters the digest, so any change to a kernel or to what it calls
+gives a fresh directory, compiled once; editing a module without kernels keeps the cache.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import pathlib
+
+PACKAGE = pathlib.Path(__file__).resolve().parent
+#: name prefix of the per-digest directories under the cache base
+PREFIX = "ellipslepc-"
+
+
+def kernel_sources(root=PACKAGE):
+    """The package's .py files that mention numba (the only ones a kernel can call into), in a
+    fixed order: paths relative to `root`."""
+    out = []
+    for p in sorted(pathlib.Path(root).rglob("*.py")):
+        if "numba" in p.read_text(encoding="utf-8", errors="replace"):
+            out.append(p)
+    return out
+
+
+def source_digest(root=PACKAGE):
+    """A 16-hex-digit digest of the path (relative to `root`) and contents of every kernel
+    source (kernel_sources) and of numba's version."""
+    import numba
+    h = hashlib.sha256(numba.__version__.encode())
+    for p in kernel_sources(root):
+        h.update(str(p.relative_to(root)).encode() + b"\0")
+        h.update(p.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def cache_base(environ=os.environ):
+    """$NUMBA_CACHE_DIR, else $XDG_CACHE_HOME/ellipslepc/numba (default ~/.cache)."""
+    base = environ.get("NUMBA_CACHE_DIR")
+    if base:
+        return base
+    xdg = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(xdg, "ellipslepc", "numba")
+
+
+def configure(environ=os.environ):
+    """Point numba.config.CACHE_DIR at this source version's directory (module contract);
+    returns it, or None when ELLIPSLEPC_NUMBA_CACHE=off."""
+    if environ.get("ELLIPSLEPC_NUMBA_CACHE", "").lower() == "off":
+        return None
+    import numba
+    path = os.path.join(cache_base(environ), PREFIX + source_digest())
+    numba.config.CACHE_DIR = path
+    return path
+
+
+CACHE_DIR = configure()
