@@ -25,14 +25,18 @@ PACKAGE = pathlib.Path(__file__).resolve().parent
 PREFIX = "ellipslepc-"
 
 
-def kernel_sources(root=PACKAGE):
-    """The package's .py files that mention numba (the only ones a kernel can call into), in a
-    fixed order: paths relative to `root`."""
-    out = []
+def _kernel_texts(root):
+    """(path, bytes) of the package's .py files under `root` that mention numba (the only ones
+    a kernel can call into), in a fixed order; each file is read once."""
     for p in sorted(pathlib.Path(root).rglob("*.py")):
-        if "numba" in p.read_text(encoding="utf-8", errors="replace"):
-            out.append(p)
-    return out
+        data = p.read_bytes()
+        if b"numba" in data:
+            yield p, data
+
+
+def kernel_sources(root=PACKAGE):
+    """The paths of the package's .py files that mention numba, in a fixed order."""
+    return [p for p, _ in _kernel_texts(root)]
 
 
 def source_digest(root=PACKAGE):
@@ -40,9 +44,9 @@ def source_digest(root=PACKAGE):
     source (kernel_sources) and of numba's version."""
     import numba
     h = hashlib.sha256(numba.__version__.encode())
-    for p in kernel_sources(root):
+    for p, data in _kernel_texts(root):
         h.update(str(p.relative_to(root)).encode() + b"\0")
-        h.update(p.read_bytes() + b"\0")
+        h.update(data + b"\0")
     return h.hexdigest()[:16]
 
 
