@@ -707,3 +707,51 @@ def test_a_task_with_no_packing_left_keeps_its_uncounted_packings(monkeypatch, t
         failed, uncounted = (json.loads(f.attrs[k]) for k in ("failed", "uncounted"))
     assert [t for t, _ in failed] == [task.name]
     assert uncounted == [[task.name, d] for d in [0.0] + sorted(task.dphi)]
+
+
+def test_a_task_stopped_in_its_onset_search_resumes_from_its_checkpoint(tmp_path, monkeypatch):
+    """A study stopped inside a task's onset search keeps the protocol state in OUT.parts
+    (taskNNNNN.jam.onset.ckpt); the rerun goes on from there (its first protocol step is not
+    step 0), marks the shard resumed, removes the checkpoint, and gives the packings of an
+    uninterrupted study bit for bit."""
+    text = TINY.replace("alpha = [1.05, 2.0]", "alpha = [1.3, 1.5]")
+    cfg = _cfg(tmp_path, text)
+    ref = str(tmp_path / "ref.h5")
+    assert main(["study", cfg, "--out", ref, "--no-figures", "--quiet"]) == 0
+
+    class Halt(BaseException):
+        pass
+
+    real = study.jam
+    first = []
+
+    def jam(*a, progress=None, checkpoint=None, **kw):
+        def cb(k, *rest):
+            if not first:
+                first.append(k)
+            if halt and k == 12:
+                raise Halt
+        return real(*a, progress=cb, checkpoint=checkpoint, checkpoint_every=0.0, **kw)
+
+    monkeypatch.setattr(study, "jam", jam)
+    out = str(tmp_path / "r.h5")
+    halt = True
+    with pytest.raises(Halt):
+        study.run_study(study_config.parse_config(text), text, out, quiet=True)
+    parts = out + ".parts"
+    assert "task00000.jam.onset.ckpt" in os.listdir(parts)
+    assert "task00000.h5" not in os.listdir(parts)
+    halt, first[:] = False, []
+    r = study.run_study(study_config.parse_config(text), text, out, quiet=True, max_tasks=1)
+    assert r["n_done"] == 1 and first == [12]       # the step after the last checkpoint
+    import h5py
+    with h5py.File(os.path.join(parts, "task00000.h5"), "r") as f:
+        assert int(f.attrs["resumed"]) == 1
+    assert not [f for f in os.listdir(parts) if ".ckpt" in f]
+    assert main(["study", cfg, "--out", out, "--no-figures", "--quiet"]) == 0
+    a, b = study.read_study(ref), study.read_study(out)
+    assert [r.group for r in a.records] == [r.group for r in b.records] and a.records
+    for ra, rb in zip(a.records, b.records):
+        for k in ("position", "orientation", "semi_axes", "eigenvalues"):
+            assert np.array_equal(ra.data[k], rb.data[k]), (ra.group, k)
+        assert ra.attrs["phi_J"] == rb.attrs["phi_J"]

@@ -283,6 +283,18 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                        f"(phi = {phi:.10f}, V/N = {history[-1][1]:.3e})")
 
 
+#: the checkpoint files of jam(checkpoint=PREFIX): PREFIX + each of these
+CHECKPOINT_TAILS = (".onset.ckpt", ".ladder.ckpt")
+
+
+def remove_checkpoints(prefix):
+    """Remove jam's checkpoint files of `prefix` (CHECKPOINT_TAILS), once its result is
+    stored."""
+    for tail in CHECKPOINT_TAILS:
+        if os.path.exists(prefix + tail):
+            os.remove(prefix + tail)
+
+
 def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
         model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto",
         ktol=1e-20, comm=None, checkpoint=None, checkpoint_every=60.0,
@@ -299,7 +311,7 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     checkpoint: a path prefix for resumable state: PREFIX.onset.ckpt (see find_onset) and
     PREFIX.ladder.ckpt (the packings finished so far, rewritten after each dphi).  A call with
     the same arguments and prefix resumes where the last one stopped, with the same result;
-    the caller removes the files once it has stored the result.
+    the caller removes the files (remove_checkpoints) once it has stored the result.
     """
     check_stop(stop, minimizer)
     t0 = time.perf_counter()

@@ -14,7 +14,7 @@ from .. import interrupt
 from ..errors import InputError, SolveError
 from ..io.packings import list_packings, read_packings, write_packings
 from ..io.resume import PartsDir
-from .protocol import jam
+from .protocol import jam, remove_checkpoints
 
 
 #: the files a sweep keeps in OUT.parts/: one shard per finished seed and the protocol's
@@ -113,9 +113,7 @@ def run_sweep(out, seeds, N, dim, alpha, dphis, comm=None, quiet=False, **jam_kw
         if rank == 0 or not shared:
             write_packings(shard, {group_name(alpha, seed, d): pk
                                    for d, pk in res.packings.items()}, overwrite=True)
-            for tail in (".onset.ckpt", ".ladder.ckpt"):
-                if os.path.exists(ckpt + tail):
-                    os.remove(ckpt + tail)
+            remove_checkpoints(ckpt)
         if talk:
             print(f"[rank {rank}] seed {seed}: phi_J = {res.onset.phi_J:.10f}, "
                   f"{len(res.packings)} packings, {res.wall_time:.1f} s", file=sys.stderr,

@@ -2,11 +2,13 @@
 
 A study is a TOML file (docs/studies.md).  It expands into *tasks*, one per (series, dim, N,
 alpha, variant, seed); a variant is a contact model / minimiser / tolerance choice.  A task makes
-the onset packing and the dphi ladder (jamming.jam), the modes of every packing
+the onset packing and the dphi ladder (relax.protocol.jam), the modes of every packing
 (spectra.analyse, with eigenvectors) and the quartic response of the lowest modes at the chosen
-dphi (quartic.analyse).  Tasks go to MPI ranks round robin (COMM_WORLD); each finished task is
-written atomically to its own shard OUT.parts/task<k>.h5, so a killed study restarts where it
-stopped.  When every task is done one rank merges the shards into OUT (atomically).
+dphi (quartic.analyse).  The MPI ranks (COMM_WORLD) take the tasks as they come; each finished
+task is written atomically to its own shard OUT.parts/task<k>.h5, and a task in progress keeps
+its protocol state in OUT.parts/task<k>.jam.*.ckpt (rewritten every minute), so a killed study
+restarts where it stopped, the task it was in included.  When every task is done one rank
+merges the shards into OUT (atomically).
 
 Results file (format "ellipslepc-study", version 1): root attrs format, format_version, config
 (the TOML text), config_digest, n_tasks, n_done, partial, wall_time; one group per packing
@@ -35,7 +37,7 @@ from ..io import atomic
 from ..io.packings import plain_value
 from ..io.results import write_groups
 from ..io.resume import LockedError, PartsDir, ResumeError, RunLock
-from ..relax.protocol import jam
+from ..relax.protocol import CHECKPOINT_TAILS, jam, remove_checkpoints
 from .config import (QuarticConfig, StudyConfig, StudyError, Task, Variant, config_digest,
                      expand_tasks, parse_config)
 
@@ -155,15 +157,19 @@ def _quartic(pk, m, cfg: StudyConfig, progress=None, spread=None):
     return r.datasets, r.attrs
 
 
-def run_task(task: Task, cfg: StudyConfig, progress=None, log=None):
+def run_task(task: Task, cfg: StudyConfig, progress=None, log=None, checkpoint=None):
     """All packing groups of one task: ({group: (datasets, attrs)}, wall time, skipped dphi,
     uncounted dphi).  skipped: every dphi left out (0 for the onset); uncounted: those of them
     whose analysis failed (the zero-mode count of H without a clear gap), which the report
-    counts against the N_z rule."""
+    counts against the N_z rule.  checkpoint: jam's path prefix of resumable protocol state
+    (relax.protocol.jam; the caller removes it once the task's shard is written), so that a
+    task stopped in its onset search or ladder goes on from there, with the same packings.
+    The wall time is that of this call."""
     v = task.variant
     t0 = time.perf_counter()
     res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v.contact,
-              vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress, stop=v.stop)
+              vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress, stop=v.stop,
+              checkpoint=checkpoint)
     out = {}
     info = variant_info(v, task.series, task.name, alpha=task.alpha)
     skipped = []
@@ -242,9 +248,11 @@ def _merge(out, shards, root_attrs):
                     fi.copy(fi[g], fo[parent], name=g.rsplit("/", 1)[1])
 
 
-#: the files a study keeps in OUT.parts/: one shard per finished task (io.resume.PartsDir
-#: refuses anything else there)
-SHARD_NAMES = (r"task[0-9]{5,}[.]h5", r"task[0-9]{5,}[.]claim")
+#: the files a study keeps in OUT.parts/: one shard per finished task, the claims of the ranks
+#: and the protocol checkpoints of the tasks in progress (io.resume.PartsDir refuses anything
+#: else there)
+SHARD_NAMES = (r"task[0-9]{5,}[.]h5", r"task[0-9]{5,}[.]claim",
+               r"task[0-9]{5,}[.]jam[.](?:onset|ladder)[.]ckpt")
 
 
 def _claim(parts, task, run_id):
@@ -279,6 +287,11 @@ def _complete(out, digest):
 
 def shard_path(parts, task):
     return os.path.join(parts, f"task{task.index:05d}.h5")     # PartsDir(out).shard(...)
+
+
+def checkpoint_prefix(parts, task):
+    """jam's checkpoint prefix of `task` (SHARD_NAMES: taskNNNNN.jam.onset.ckpt, ...)."""
+    return os.path.join(parts, f"task{task.index:05d}.jam")
 
 
 def _left_out(skipped, uncounted):
@@ -417,10 +430,17 @@ def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quie
                 last[0] = now
                 what = f"dphi={step:.1e} done" if k < 0 else f"step {k}"
                 say(f"task {t.index + 1}/{len(tasks)}: {what} phi={phi:.10f} V/N={vn:.3e}")
+        ckpt = checkpoint_prefix(parts, t)
+        # a task that goes on from an earlier run's checkpoint says so: its wall_time is this
+        # run's part only
+        resumed = {"resumed": 1} if any(os.path.exists(ckpt + x) for x in CHECKPOINT_TAILS) \
+            else {}
+        if resumed:
+            say(f"task {t.index + 1}/{len(tasks)}: resumed from its checkpoint")
         try:
             groups, wall, skipped, uncounted = run_task(t, cfg, progress=None if quiet else prog,
                                     log=lambda m, t=t: say(f"task {t.index + 1}/{len(tasks)} "
-                                                           + m))
+                                                           + m), checkpoint=ckpt)
         except Exception as err:  # noqa: BLE001 - one bad task must not hang the other ranks
             e = f"{type(err).__name__}: {err}" if not isinstance(err, RuntimeError) else str(err)
             failed.append((t.name, str(e)))
@@ -430,12 +450,15 @@ def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quie
             if isinstance(err, NothingToKeep):
                 more = dict(skipped_dphi=json.dumps(err.skipped),
                             uncounted_dphi=json.dumps(err.uncounted))
-            write_study_groups(shard, {}, dict(complete=1, failed=str(e), task=t.name, **more))
+            write_study_groups(shard, {}, dict(complete=1, failed=str(e), task=t.name, **more,
+                                               **resumed))
+            remove_checkpoints(ckpt)
             ran += 1
             continue
         write_study_groups(shard, groups, dict(complete=1, task=t.name, wall_time=wall,
                                           skipped_dphi=json.dumps(skipped),
-                                          uncounted_dphi=json.dumps(uncounted)))
+                                          uncounted_dphi=json.dumps(uncounted), **resumed))
+        remove_checkpoints(ckpt)
         if skipped:
             failed.append((t.name, _left_out(skipped, uncounted)))
         ran += 1
