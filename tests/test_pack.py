@@ -455,6 +455,38 @@ def test_early_jammed_decisions_keep_the_protocol(monkeypatch):
         assert q.energy == pytest.approx(p.energy, rel=1e-6)
 
 
+def test_a_protocol_step_fire_balances_far_above_the_window_is_decided_there(monkeypatch):
+    """A protocol step that FIRE alone takes to ftol_rel of the mean contact force at
+    V/N >= ABOVE_FIRE x 2 V_tol is decided jammed at once: no Newton iteration and no polish
+    to the floor, status "energy above vabove", FIRE's residual and energy; without early
+    decisions (vabove < 0) the same state is polished on."""
+    from ellipslepc.relax import driver, protocol
+    from ellipslepc.relax.driver import _fmean
+    res = protocol.jam(24, 2, 1.5, dphis=(1e-3,), seed=4)
+    pk = res.packings[1e-3]
+    calls = []
+    real = driver.newton_polish
+    monkeypatch.setattr(driver, "newton_polish", lambda *a, **k: calls.append(1) or real(*a, **k))
+    out = {}
+    for vabove in (2e-16, -1.0):
+        calls.clear()
+        system = system_from_packing(pk)
+        rng = np.random.default_rng(0)
+        system.set_configuration(system.position + 1e-4 * pk.semi_axes[:, 1:] * rng.normal(
+            size=system.position.shape), system.orientation)
+        r = driver.relax(system, pk.mass, pk.inertia, vstop=1e-16, vabove=vabove,
+                         ftol=1e-15 * pk.semi_axes[:, 1].min())
+        out[vabove] = (r, len(calls), system)
+    r, n_newton, system = out[2e-16]
+    assert r.status == "energy above vabove" and r.converged and n_newton == 0
+    assert r.energy / pk.N >= driver.ABOVE_FIRE * 2e-16
+    assert r.energy == pytest.approx(system.energy(), rel=1e-12)
+    assert r.residual <= 1e-4 * _fmean(system, system.forces())
+    r0, n0, s0 = out[-1.0]
+    assert n0 > 0 and r0.residual < 1e-3 * r.residual       # polished on to the floor
+    assert r0.energy == pytest.approx(r.energy, rel=1e-6)   # the same minimum
+
+
 def test_onset_packing_reaches_the_floor_where_newton_stops_short():
     """2D N = 256 seed 12: Newton stopped at 170x the floor scale on the onset step (V/N at its
     own round-off); the onset's last polish (FIRE kicks + Newton) takes it to the floor."""

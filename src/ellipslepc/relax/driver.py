@@ -68,6 +68,13 @@ POLISH_KICKS = (500, 4000, 32000)
 #: kicks, and relax gave up after 23 min at a residual of 4.8e-4)
 DESCENT_CYCLES, DESCENT_REL = 20, 1e-3
 
+#: a protocol step (vstop, vabove >= 0) whose FIRE reached ftol_rel of the mean contact force at
+#: V/N >= ABOVE_FIRE vabove is decided jammed there, without the polish to the floor: on a 3D
+#: N = 512 near-sphere onset (alpha = 1.001, seed 2, phi = 0.6359257812, V/N = 1.36e-12) Newton
+#: took no whole step there, so its decrement never decided, and after the 500 / 4,000 /
+#: 32,000-step kicks uncapped FIRE crept on for over 20 minutes (docs/packing.md)
+ABOVE_FIRE = 10.0
+
 #: saddle escapes of relax (auto and lbfgs, outside the protocol): at most this many times a
 #: minimised state whose M has negative eigenvalues is moved down along one and minimised again
 ESCAPES = 5
@@ -94,8 +101,8 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     not be relaxed by FIRE.
     vabove >= 0 (protocol steps, with vstop; minimizer auto): once FIRE has reached ftol_rel,
     stop with status "energy above vabove" as soon as Newton's decrement shows that the minimum
-    lies above V/N = vabove (newton_polish): the step is decided as jammed without polishing to
-    the floor.
+    lies above V/N = vabove (newton_polish), or at once where V/N >= ABOVE_FIRE vabove there:
+    the step is decided as jammed without polishing to the floor.
     comm: an mpi4py communicator; with more than one rank the FIRE pair forces (bitwise the
     one-rank ones), TAO's evaluations and, outside the protocol (vstop < 0), the Newton polish
     (forces, rows of M, MUMPS) are split over the ranks.  A protocol step's polish is
@@ -191,6 +198,11 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         r = fire_minimize(system, mass, inertia, ftol=ftol, ftol_rel=ftol_rel,
                           vstop=vstop if vstop >= 0 else vgone, maxsteps=maxsteps, comm=comm,
                           progress=progress)
+    if (r.status == "converged" and vstop >= 0 and vabove >= 0
+            and r.energy >= ABOVE_FIRE * vabove * N):
+        # a protocol step FIRE itself took to ftol_rel, far above the jammed side: decided
+        # jammed, as the chunk loop decides a Newton-balanced one (no polish to the floor)
+        return _above(r, system, system.forces(), r.residual, t0)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * floor(system))
         n_kicks = len(POLISH_KICKS)
