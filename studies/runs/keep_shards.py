@@ -5,7 +5,10 @@ in a later checkout (out/ is not in git).
         studies/runs/paper-3d/results.h5.parts
 
 Copies params.json (refused if the kept one is another study's) and every finished task<k>.h5
-not yet kept; a kept shard is never replaced.  A copy has the same groups, datasets and
+not yet kept; a kept shard is never replaced.  The protocol checkpoints of the tasks in progress
+(task<k>.jam.onset.ckpt, .jam.ladder.ckpt) are copied too, replacing older kept ones, so that
+such a task goes on from there in a later checkout; those of a task whose shard is kept are
+removed.  A copy has the same groups, datasets and
 attributes (datasets of more than 64 elements gzip level 6 with shuffle); it is compared with
 its source (NaNs equal) before it is committed under its name.  Resume with
 
@@ -80,6 +83,18 @@ def main(src, dst):
             if bad:                     # the temporary is removed, nothing kept
                 sys.exit(f"keep_shards: the copy of {p} differs from it: {bad[:3]}")
         print(f"{os.path.basename(p)}: {os.path.getsize(p)} -> {os.path.getsize(q)} bytes")
+    for p in sorted(glob.glob(os.path.join(src, "task*.jam.*.ckpt"))):
+        name = os.path.basename(p)
+        if os.path.exists(os.path.join(dst, name.split(".")[0] + ".h5")):
+            continue                    # the task is done: its checkpoint is not needed
+        with open(p, "rb") as fh:
+            data = fh.read()
+        atomic.write_bytes(os.path.join(dst, name), data)
+        print(f"{name}: {len(data)} bytes (a task in progress)")
+    for q in sorted(glob.glob(os.path.join(dst, "task*.jam.*.ckpt"))):
+        if os.path.exists(os.path.join(dst, os.path.basename(q).split(".")[0] + ".h5")):
+            os.remove(q)
+            print(f"{os.path.basename(q)}: removed (its task is kept)")
 
 
 if __name__ == "__main__":

@@ -70,9 +70,9 @@ DESCENT_CYCLES, DESCENT_REL = 20, 1e-3
 
 #: a protocol step (vstop, vabove >= 0) whose FIRE reached ftol_rel of the mean contact force at
 #: V/N >= ABOVE_FIRE vabove is decided jammed there, without the polish to the floor: on a 3D
-#: N = 512 near-sphere onset (alpha = 1.001, seed 2, phi = 0.6359257812, V/N = 1.36e-12) Newton
-#: took no whole step there, so its decrement never decided, and after the 500 / 4,000 /
-#: 32,000-step kicks uncapped FIRE crept on for over 20 minutes (docs/packing.md)
+#: N = 512 near-sphere onset (alpha = 1.001, seed 2, phi = 0.6359257812, V/N = 1.36e-12)
+#: Newton's decrement did not decide the step, and after the 500 / 4,000 / 32,000-step kicks
+#: uncapped FIRE crept on for over 20 minutes (docs/packing.md)
 ABOVE_FIRE = 10.0
 
 #: saddle escapes of relax (auto and lbfgs, outside the protocol): at most this many times a
