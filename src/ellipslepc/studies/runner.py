@@ -6,9 +6,9 @@ the onset packing and the dphi ladder (relax.protocol.jam), the modes of every p
 (spectra.analyse, with eigenvectors) and the quartic response of the lowest modes at the chosen
 dphi (quartic.analyse).  The MPI ranks (COMM_WORLD) take the tasks as they come; each finished
 task is written atomically to its own shard OUT.parts/task<k>.h5, and a task in progress keeps
-its protocol state in OUT.parts/task<k>.jam.*.ckpt (rewritten every minute), so a killed study
-restarts where it stopped, the task it was in included.  When every task is done one rank
-merges the shards into OUT (atomically).
+its protocol state in OUT.parts/task<k>.jam.*.ckpt (rewritten between protocol steps once a
+minute has passed, and after each dphi), so a killed study restarts where it stopped, the task
+it was in included.  When every task is done one rank merges the shards into OUT (atomically).
 
 Results file (format "ellipslepc-study", version 1): root attrs format, format_version, config
 (the TOML text), config_digest, n_tasks, n_done, partial, wall_time; one group per packing
