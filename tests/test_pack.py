@@ -679,3 +679,70 @@ def test_polish_onset_runs_the_rounds_only_while_they_gain(monkeypatch, gains, r
     assert r.energy == state["energy"] == pytest.approx(5.0 - 0.1 * rounds)
     if rounds == 6:
         assert r.residual <= target
+
+
+def test_fire_inertia_changes_the_path_not_the_minimum():
+    """FIRE's moments of inertia are masses of the path only: from one perturbed jammed packing
+    inside its basin, relax with the particles' own moments of inertia and with them scaled by
+    1e-2 reaches the same minimum, and FIRE's step counts differ (the scaling is used)."""
+    from ellipslepc.relax import jam
+    from ellipslepc.relax.driver import relax
+    from ellipslepc.relax.fire import fire_minimize
+    pk = jam(16, 3, 1.1, dphis=(1e-3,), seed=2).packings[1e-3]
+    rng = np.random.default_rng(5)
+    pos0 = pk.position + 1e-5 * pk.semi_axes[:, 1].min() * rng.standard_normal(pk.position.shape)
+    ends, steps = [], []
+    for c in (1.0, 1e-2):
+        s = system_from_packing(pk)
+        s.set_configuration(pos0, pk.orientation)
+        r = relax(s, pk.mass, c * pk.inertia, ftol=1e-15 * pk.semi_axes[:, 1].min())
+        assert r.converged, r
+        ends.append((s.position.copy(), s.orientation.copy(), s.energy()))
+        s.set_configuration(pos0, pk.orientation)
+        steps.append(fire_minimize(s, pk.mass, c * pk.inertia, ftol_rel=1e-6).steps)
+    (p1, o1, v1), (p2, o2, v2) = ends
+    d = p1 - p2
+    d -= np.round(d)                                  # the periodic unit box
+    assert np.abs(d - d.mean(0)).max() < 1e-9         # up to a rigid translation (zero mode)
+    assert np.abs(np.abs(np.einsum("ij,ij->i", o1, o2)) - 1).max() < 1e-12
+    assert v1 == pytest.approx(v2, rel=1e-9)
+    assert steps[0] != steps[1]
+
+
+def test_jam_with_scaled_fire_inertia_keeps_the_guarantees_and_the_particles_own(tmp_path):
+    """inertia_scale = "alpha" (c = min(1, alpha - 1)): the onset in the window at force balance,
+    dphi = phi - phi_J, the stored packings with the particles' own moments of inertia and the
+    attribute inertia_scale; a checkpoint of another scale is not resumed; `pack
+    --inertia-scale` writes it, and refuses a non-positive one with exit 2."""
+    from ellipslepc.relax import jam
+    from ellipslepc.relax.protocol import resolve_inertia_scale
+    from ellipslepc.errors import InputError
+    assert resolve_inertia_scale("alpha", 1.02) == pytest.approx(0.02)
+    assert resolve_inertia_scale("alpha", 1.0) == 1.0 and resolve_inertia_scale("alpha", 3) == 1
+    for bad in (0.0, -1.0, float("nan"), "beta"):
+        with pytest.raises(InputError):
+            resolve_inertia_scale(bad, 1.5)
+    ck = str(tmp_path / "ck")
+    res = jam(24, 3, 1.05, dphis=(1e-4,), seed=1, inertia_scale="alpha", checkpoint=ck)
+    ref = jam(24, 3, 1.05, dphis=(1e-4,), seed=1)
+    assert 1e-16 < res.onset.energy / 24 < 2e-16
+    for pk in res.packings.values():
+        assert pk.extra_attrs["inertia_scale"] == pytest.approx(0.05)
+        assert np.array_equal(pk.inertia, ref.onset.inertia)
+        assert pk.extra_attrs["residual_abs"] < 1e-13
+    assert "inertia_scale" not in ref.onset.extra_attrs
+    assert res.packings[1e-4].phi - res.onset.phi_J == pytest.approx(1e-4, rel=1e-9)
+    # another path: the same seed reaches another onset (else the scaling did nothing)
+    assert res.onset.phi_J != ref.onset.phi_J
+    # the onset checkpoint of c = 0.05 is found, and not taken for a run of c = 1
+    again = jam(24, 3, 1.05, seed=1, checkpoint=ck)
+    assert again.onset.phi_J == ref.onset.phi_J
+    out = tmp_path / "p.h5"
+    assert main(["pack", "--dim", "3", "--n", "16", "--alpha", "1.05", "--dphi", "1e-4",
+                 "--inertia-scale", "alpha", "--out", str(out), "--quiet"]) == 0
+    assert [p.extra_attrs["inertia_scale"] for p in read_packings(str(out)).values()] \
+        == [pytest.approx(0.05)] * 2
+    for bad in ("0", "-1", "nan", "beta"):
+        assert main(["pack", "--n", "16", "--inertia-scale", bad, "--out",
+                     str(tmp_path / "q.h5"), "--quiet"]) == 2
+    assert not os.path.exists(tmp_path / "q.h5")

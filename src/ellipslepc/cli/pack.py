@@ -2,6 +2,7 @@
 ranks, resumable from OUT.parts/."""
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 
@@ -11,7 +12,7 @@ from ..errors import SolveError, UsageError
 from ..io import atomic
 from ..parallel import mpi_comm
 from ..relax.driver import PROTOCOL_MINIMIZERS
-from ..relax.protocol import PROTOCOLS
+from ..relax.protocol import INERTIA_ALPHA, PROTOCOLS
 from ..relax.sweep import parse_seeds, parts_dir, run_sweep
 from .args import check_output, count_ranges, finite, output_lock, positive_int
 
@@ -43,6 +44,10 @@ def add_arguments(p):
                         "at each reversal, Sec. II B) or pressure (after the first jammed step, "
                         "each step placed from the last jammed minimum's pressure: fewer steps, "
                         "not less time, docs/packing.md)")
+    p.add_argument("--inertia-scale", type=_inertia_scale, default=1.0,
+                   help="FIRE's moments of inertia times this (default 1: the particles' own), "
+                        f"or {INERTIA_ALPHA} for min(1, alpha - 1): faster near spheres, a "
+                        "different path and so other packings (docs/packing.md)")
     p.add_argument("--ratio", type=finite("--ratio"), default=None,
                    help="size ratio of the bidisperse mix (default 1.4 in 2D, 1 in 3D)")
     p.add_argument("--large-fraction", type=finite("--large-fraction"), default=1 / 3,
@@ -50,6 +55,16 @@ def add_arguments(p):
     p.add_argument("--out", required=True)
     p.add_argument("--force", action="store_true")
     p.add_argument("--quiet", action="store_true")
+
+
+def _inertia_scale(text):
+    if text == INERTIA_ALPHA:
+        return text
+    v = finite("--inertia-scale")(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"--inertia-scale must be positive or "
+                                         f"{INERTIA_ALPHA}, got {text!r}")
+    return v
 
 
 #: the largest seed: seeds are stored as 64-bit integer attributes
@@ -93,6 +108,8 @@ def cmd_pack(a):
                   large_fraction=a.large_fraction, ktol=a.ktol)
     if a.protocol != "paper":      # (so that a run started before --protocol still resumes)
         params["protocol"] = a.protocol
+    if a.inertia_scale != 1.0:    # (likewise)
+        params["inertia_scale"] = a.inertia_scale
     pdir = parts_dir(a.out)
 
     def check():
@@ -124,7 +141,7 @@ def _sweep(a, comm, rank, seeds, ratio, params, pdir, resuming):
         n = run_sweep(a.out, seeds, a.n, a.dim, a.alpha, sorted(set(a.dphi)), comm=comm,
                       quiet=a.quiet, model=a.contact, vtol=a.vtol, ratio=ratio,
                       large_fraction=a.large_fraction, minimizer=a.minimizer, ktol=a.ktol,
-                      protocol=a.protocol)
+                      protocol=a.protocol, inertia_scale=a.inertia_scale)
     except SolveError as e:
         if rank == 0:
             print(f"ellipslepc pack: {e}", file=sys.stderr)

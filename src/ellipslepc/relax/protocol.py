@@ -41,6 +41,27 @@ ONSET_KICKS, ONSET_KICK_STEPS = 4, 500
 #: alone its relative residual was 2.4e-2)
 ONSET_ROUND_ITS, ONSET_ROUNDS, ONSET_ROUND_GAIN = 100, 20, 1.25
 
+#: the named setting of inertia_scale (find_onset, jam): FIRE's moments of inertia times
+#: min(1, alpha - 1), 1 for disks and spheres
+INERTIA_ALPHA = "alpha"
+
+
+def resolve_inertia_scale(inertia_scale, alpha):
+    """The factor c of FIRE's moments of inertia (find_onset's inertia_scale) as a float:
+    INERTIA_ALPHA gives min(1, alpha - 1) (1 at alpha = 1, where rotations are trivial), a
+    number must be finite and positive.  The minima of V do not depend on it, only FIRE's path
+    to them, and so which minimum a protocol step reaches (docs/packing.md, "Rotational
+    inertia")."""
+    if isinstance(inertia_scale, str):
+        if inertia_scale != INERTIA_ALPHA:
+            raise InputError(f"inertia_scale: a positive number or {INERTIA_ALPHA!r}, "
+                             f"got {inertia_scale!r}")
+        return min(1.0, alpha - 1.0) if alpha > 1.0 else 1.0
+    c = float(inertia_scale)
+    if not (np.isfinite(c) and c > 0):
+        raise InputError(f"inertia_scale: must be finite and positive, got {inertia_scale!r}")
+    return c
+
 
 @dataclass
 class JammingResult:
@@ -158,7 +179,7 @@ def newton_rounds(system, residual, ftol, target):
 def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                progress: Optional[Callable] = None, minimizer="auto", comm=None,
                checkpoint=None, checkpoint_every=60.0, stop="floor", early=True,
-               protocol="paper"):
+               protocol="paper", inertia_scale=1.0):
     """Compress/decompress pk (at its phi) until vtol < V/N < 2 vtol; returns (system, phi, log).
 
     protocol: "paper" (default): steps of step0, reversed and halved whenever V/N crosses 2 vtol
@@ -186,11 +207,17 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     when the onset is found, and a call that finds it there carries on from it.  Every protocol
     step starts from the previous configuration with zero velocities, so a resumed search is
     bitwise the same as an uninterrupted one.  Only rank 0 of `comm` writes it.
+    inertia_scale: FIRE integrates the rotations with pk.inertia times this
+    (resolve_inertia_scale; 1: the particles' own): near spheres the rotations are V's softest
+    directions, and a smaller c lets FIRE follow them in fewer steps.  It changes the path, so
+    the packing found; not the paper's default (docs/packing.md, "Rotational inertia").
     """
     if protocol not in PROTOCOLS:
         raise InputError(f"protocol: must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     guided = protocol == "pressure"
     dim, N = pk.dim, pk.N
+    c_inertia = resolve_inertia_scale(inertia_scale, pk.alpha)
+    inertia = pk.inertia * c_inertia       # FIRE's moments of inertia (the minima: pk's own)
     pos, mu, semi = pk.position.copy(), pk.orientation.copy(), pk.semi_axes.copy()
     phi = pk.phi
     step = step0
@@ -204,8 +231,9 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     st = load_state(checkpoint)
     if st is not None and (st["position"].shape != (N, dim)
                            or str(st.get("stop", "floor")) != stop
-                           or str(st.get("protocol", "paper")) != protocol):
-        st = None      # a checkpoint of another packing, stopping rule or protocol: afresh
+                           or str(st.get("protocol", "paper")) != protocol
+                           or float(st.get("inertia_scale", 1.0)) != c_inertia):
+        st = None      # another packing, stopping rule, protocol or FIRE inertia: afresh
     if st is not None:
         pos, mu, semi = st["position"].copy(), st["orientation"].copy(), st["semi_axes"].copy()
         phi, step, direction = float(st["phi"]), float(st["step"]), int(st["direction"])
@@ -223,6 +251,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                         position=pos, orientation=mu, semi_axes=semi, found=int(found),
                         history=np.array(history, dtype=float).reshape(-1, 4),
                         stop=np.array(stop), protocol=np.array(protocol),
+                        inertia_scale=np.array(c_inertia),
                         bracket=np.array([lo, hi, vn_hi, phi_t, n_un], dtype=float))
 
     last = time.perf_counter()
@@ -235,7 +264,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
         semi = _scaled(semi, phi, phi_new, dim)
         phi = phi_new
         system = _system(pos, mu, semi, pk.box, model)
-        r = relax(system, pk.mass, pk.inertia, vstop=vtol, ftol=1e-15 * semi[:, 1].min(),
+        r = relax(system, pk.mass, inertia, vstop=vtol, ftol=1e-15 * semi[:, 1].min(),
                   minimizer=minimizer if minimizer in ("cg", "newton") else "auto", comm=comm,
                   stop=stop, vabove=2 * vtol if early else -1.0)
         vn = r.energy / N
@@ -245,7 +274,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
             # of the contact force, relax's chunked protocol step): the onset packing is stored,
             # so polish it to the round-off floor, and decide on the polished V/N (replicated
             # on every rank, as the protocol steps: the decision is the one-rank decision)
-            r = polish_onset(system, pk.mass, pk.inertia, comm=comm)
+            r = polish_onset(system, pk.mass, inertia, comm=comm)
             vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
         history.append((phi, vn, direction, step))
@@ -298,7 +327,7 @@ def remove_checkpoints(prefix):
 def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 / 3,
         model="pw", vtol=V_TOL, step0=1e-3, progress=None, minimizer="auto",
         ktol=1e-20, comm=None, checkpoint=None, checkpoint_every=60.0,
-        stop="floor", early=True, protocol="paper") -> JammingResult:
+        stop="floor", early=True, protocol="paper", inertia_scale=1.0) -> JammingResult:
     """Make the onset packing and one packing per asked dphi (paper Sec. II B).
 
     protocol: the onset protocol (PROTOCOLS; find_onset): "paper" (default) or "pressure"; the
@@ -306,6 +335,9 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     stop: how every minimisation ends (relax.driver.STOP_RULES): "floor" (default: to the
     round-off floor; vtol is then only the onset window) or "vtol" (the paper's rule with
     V_tol = vtol, minimizer auto or fire; the packings carry the attribute stop = "vtol").
+    inertia_scale: FIRE's moments of inertia times this, onset search and ladder alike
+    (find_onset; INERTIA_ALPHA: min(1, alpha - 1) of the asked alpha); the packings keep the
+    particles' own moments of inertia, and carry the attribute inertia_scale where it is not 1.
 
     comm: an mpi4py communicator whose ranks all work on this one packing (call collectively).
     checkpoint: a path prefix for resumable state: PREFIX.onset.ckpt (see find_onset) and
@@ -314,19 +346,23 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     the caller removes the files (remove_checkpoints) once it has stored the result.
     """
     check_stop(stop, minimizer)
+    c_inertia = resolve_inertia_scale(inertia_scale, alpha)
     t0 = time.perf_counter()
     pk0 = random_packing(N, dim, alpha, phi0, seed=seed, ratio=ratio,
                          large_fraction=large_fraction)
     system, _, history = find_onset(
         pk0, vtol=vtol, step0=step0, model=model, progress=progress, minimizer=minimizer,
         comm=comm, checkpoint=None if checkpoint is None else checkpoint + ".onset.ckpt",
-        checkpoint_every=checkpoint_every, stop=stop, early=early, protocol=protocol)
+        checkpoint_every=checkpoint_every, stop=stop, early=early, protocol=protocol,
+        inertia_scale=c_inertia)
     # phi_J is the packing fraction of the onset packing, computed from its sizes and box
     phi_J = packing_fraction(system.semi_axes, system.box, dim)
     extra = dict(alpha_nominal=float(alpha), protocol=PROTOCOLS_ATTR[protocol], v_tol=vtol,
                  phi0=phi0)
     if stop != "floor":
         extra["stop"] = stop          # only then: the default packings' attributes unchanged
+    if c_inertia != 1.0:
+        extra["inertia_scale"] = c_inertia
     onset = to_packing(system, pk0.mass, pk0.inertia, phi_J, 0.0, seed, extra)
     out = {0.0: onset}
     pos, mu = onset.position, onset.orientation
@@ -357,7 +393,7 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
         for x in rungs:
             semi = _scaled(onset.semi_axes, phi_J, phi_J + x, dim)   # from the onset sizes
             sysd = _system(pos, mu, semi, onset.box, model)
-            r = relax(sysd, onset.mass, onset.inertia,
+            r = relax(sysd, onset.mass, onset.inertia * c_inertia,
                       minimizer=minimizer if x == dphi else "auto", ktol=ktol, comm=comm,
                       stop=stop, vstop=vtol if stop == "vtol" else -1.0,
                       vgone=LADDER_UNJAMMED * vtol)

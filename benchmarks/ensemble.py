@@ -1,0 +1,121 @@
+"""Onset ensembles of two settings side by side: phi_J, z and the cost per seed.
+
+    ./run bench ensemble --dim 3 --n 256 --alpha 1.01 --seeds 1-16 --inertia-scale 1,alpha
+                         [--dphi 1e-4] [--out benchmarks/out/ensemble_3d_N256_a1.01.jsonl]
+
+For each value of --inertia-scale (relax.protocol.find_onset's inertia_scale; 1: the
+particles' own moments of inertia) and each seed, `jam` makes the onset and the packing at
+dphi; one JSON line per (setting, seed) goes to --out as soon as it is done: phi_J, z and N_c
+at dphi (contact_stats, rattlers removed), the protocol steps, the FIRE steps (every
+fire_minimize call of the protocol, onset polish and ladder), Newton iterations, wall and CPU
+seconds.  A rerun with the same --out skips the lines already there, so a long comparison goes
+on where it stopped.  At the end: per setting the mean and standard deviation of phi_J and z,
+the total FIRE steps and CPU, and the two-sample Kolmogorov-Smirnov p-values of phi_J and z
+(scipy.stats.ks_2samp) between the first setting and each other one.  One thread
+(NUMBA_NUM_THREADS=1).
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+from scipy.stats import ks_2samp  # noqa: E402
+
+from ellipslepc.core.contacts import contact_stats  # noqa: E402
+from ellipslepc.mechanics.potential import system_from_packing  # noqa: E402
+from ellipslepc.relax import driver, protocol  # noqa: E402
+from ellipslepc.relax.sweep import parse_seeds  # noqa: E402
+
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")
+
+
+def _counted():
+    """Count FIRE steps and Newton iterations of every call the protocol makes."""
+    cnt = dict(fire=0, newton=0)
+    f0, n0 = driver.fire_minimize, driver.newton_polish
+
+    def fire(*a, **k):
+        r = f0(*a, **k)
+        cnt["fire"] += r.steps
+        return r
+
+    def newton(*a, **k):
+        r = n0(*a, **k)
+        cnt["newton"] += r.iterations
+        return r
+    driver.fire_minimize = protocol.fire_minimize = fire
+    driver.newton_polish = protocol.newton_polish = newton
+    return cnt
+
+
+def one(dim, n, alpha, seed, dphi, scale, cnt):
+    cnt.update(fire=0, newton=0)
+    t, cpu = time.perf_counter(), time.process_time()
+    res = protocol.jam(n, dim, alpha, dphis=(dphi,), seed=seed, inertia_scale=scale)
+    wall, cpu = time.perf_counter() - t, time.process_time() - cpu
+    pk = res.packings[dphi]
+    st = contact_stats(system_from_packing(pk).forces().contacts, n, dim)
+    return dict(inertia_scale=scale, seed=seed, phi_J=res.onset.phi_J, z=st.z,
+                n_contacts=int(st.n_contacts), steps=res.steps, fire=cnt["fire"],
+                newton=cnt["newton"], wall=round(wall, 2), cpu=round(cpu, 2))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dim", type=int, choices=(2, 3), default=3)
+    ap.add_argument("--n", type=int, default=256)
+    ap.add_argument("--alpha", type=float, default=1.01)
+    ap.add_argument("--seeds", default="1-16")
+    ap.add_argument("--dphi", type=float, default=1e-4)
+    ap.add_argument("--inertia-scale", default="1,alpha",
+                    help="comma-separated settings: numbers or 'alpha' (min(1, alpha - 1))")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    scales = [s if s == protocol.INERTIA_ALPHA else float(s) for s in a.inertia_scale.split(",")]
+    for s in scales:
+        protocol.resolve_inertia_scale(s, a.alpha)
+    out = a.out or os.path.join(OUT, f"ensemble_{a.dim}d_N{a.n}_a{a.alpha:g}.jsonl")
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    done = []
+    if os.path.exists(out):
+        with open(out) as f:
+            done = [json.loads(line) for line in f if line.strip()]
+    have = {(str(d["inertia_scale"]), d["seed"]) for d in done}
+    cnt = _counted()
+    for scale in scales:
+        for seed in parse_seeds(a.seeds):
+            if (str(scale), seed) in have:
+                continue
+            row = one(a.dim, a.n, a.alpha, seed, a.dphi, scale, cnt)
+            print(json.dumps(row), flush=True)
+            with open(out, "a") as f:
+                f.write(json.dumps(row) + "\n")
+            done.append(row)
+    print(f"\n{a.dim}D N = {a.n}, alpha = {a.alpha:g}, dphi = {a.dphi:g} ({out})")
+    print("| inertia_scale | seeds | phi_J mean | phi_J sd | z mean | z sd | FIRE steps | "
+          "Newton its | CPU s | KS p (phi_J) | KS p (z) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    rows = {s: [d for d in done if str(d["inertia_scale"]) == str(s)] for s in scales}
+    first = rows[scales[0]]
+    for s in scales:
+        r = rows[s]
+        if not r:
+            continue
+        phi = np.array([d["phi_J"] for d in r])
+        z = np.array([d["z"] for d in r])
+        ks = ("", "")
+        if s != scales[0] and first:
+            ks = tuple(f"{ks_2samp([d[k] for d in first], [d[k] for d in r]).pvalue:.2f}"
+                       for k in ("phi_J", "z"))
+        print(f"| {s} | {len(r)} | {phi.mean():.5f} | {phi.std(ddof=1) if len(r) > 1 else 0:.5f} "
+              f"| {z.mean():.4f} | {z.std(ddof=1) if len(r) > 1 else 0:.4f} | "
+              f"{sum(d['fire'] for d in r):,} | {sum(d['newton'] for d in r):,} | "
+              f"{sum(d['cpu'] for d in r):.0f} | {ks[0]} | {ks[1]} |")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
