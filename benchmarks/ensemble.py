@@ -86,8 +86,8 @@ def main(argv=None):
             done = [json.loads(line) for line in f if line.strip()]
     have = {(str(d["inertia_scale"]), d["seed"]) for d in done}
     cnt = _counted()
-    for scale in scales:
-        for seed in parse_seeds(a.seeds):
+    for seed in parse_seeds(a.seeds):         # seed by seed, so that a partial run is paired
+        for scale in scales:
             if (str(scale), seed) in have:
                 continue
             row = one(a.dim, a.n, a.alpha, seed, a.dphi, scale, cnt)

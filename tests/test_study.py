@@ -63,6 +63,10 @@ def _cfg(tmp_path, text, name="s.toml"):
     (TINY + "\n[[series]]\nname = 'b'\nvariants = [{stop = 'cg'}]\n", "stop: must be 'floor' or"),
     (TINY + "\n[[series]]\nname = 'b'\nvariants = [{stop = 'vtol', minimizer = 'md'}]\n",
      "needs minimizer auto or fire"),
+    (TINY + "\n[[series]]\nname = 'b'\nvariants = [{inertia_scale = 0}]\n",
+     "inertia_scale: must be > 0"),
+    (TINY + "\n[[series]]\nname = 'b'\nvariants = [{inertia_scale = 'beta'}]\n",
+     "inertia_scale: must be a positive number or 'alpha'"),
     (TINY.replace("N = [16]", "N = [4]").replace("alpha = [1.05, 2.0]", "alpha = [4.0]"),
      "too small"),
     ("name = 'x'\n", "[study] table"),
@@ -176,6 +180,17 @@ def test_variant_stop_rule_enters_the_digest_only_when_used():
     assert digests[None] == digests["floor"] != digests["vtol"]
     assert digests[None] == _dict_config_digest(TINY + "[[series]]\nname = 'b'\n"
                                                 "variants = [{vtol = 1e-8}]\n")
+    # likewise inertia_scale: 1 (the default) keeps the digest, 'alpha' or a number change it
+    d_is = {}
+    for c in (None, "1.0", "'alpha'", "0.5"):
+        v = "{vtol = 1e-8}" if c is None else f"{{vtol = 1e-8, inertia_scale = {c}}}"
+        cfg = study_config.parse_config(TINY + f"[[series]]\nname = 'b'\nvariants = [{v}]\n")
+        var = cfg.series[1].variants[0]
+        assert var.inertia_scale == {None: 1.0, "1.0": 1.0, "'alpha'": "alpha", "0.5": 0.5}[c]
+        assert ("I x" in var.label) == (c in ("'alpha'", "0.5"))
+        d_is[c] = study_config.config_digest(cfg)
+    assert d_is[None] == d_is["1.0"] == digests[None]
+    assert len({d_is[None], d_is["'alpha'"], d_is["0.5"]}) == 3
     # the shipped fig18a series minimise to V_tol
     for name in ("paper-2d", "paper-2d-n64"):
         cfg, _ = study_config.load_config(os.path.join(ROOT, "studies", f"{name}.toml"))
@@ -707,6 +722,28 @@ def test_a_task_with_no_packing_left_keeps_its_uncounted_packings(monkeypatch, t
         failed, uncounted = (json.loads(f.attrs[k]) for k in ("failed", "uncounted"))
     assert [t for t, _ in failed] == [task.name]
     assert uncounted == [[task.name, d] for d in [0.0] + sorted(task.dphi)]
+
+
+def test_a_variant_inertia_scale_reaches_jam_and_the_groups(monkeypatch):
+    """variants = [{inertia_scale = 'alpha'}]: the task's jam integrates FIRE with it, the
+    packings carry the resolved factor, and the groups say which setting made them."""
+    cfg = study_config.parse_config(TINY.replace("alpha = [1.05, 2.0]", "alpha = [1.3]")
+                                    + "[[series]]\nname = 'b'\nN = [16]\nalpha = [1.3]\n"
+                                    "variants = [{inertia_scale = 'alpha'}]\n")
+    task = [t for t in study_config.expand_tasks(cfg) if t.series == "b"][0]
+    seen = {}
+    real = study.jam
+
+    def jam(*a, **kw):
+        seen.update(kw)
+        res = real(*a, **kw)
+        seen["attr"] = res.onset.extra_attrs.get("inertia_scale")
+        return res
+    monkeypatch.setattr(study, "jam", jam)
+    groups, _, _, _ = study.run_task(task, cfg)
+    assert seen["inertia_scale"] == "alpha"
+    assert seen["attr"] == pytest.approx(0.3)
+    assert {at["inertia_scale"] for _, at in groups.values()} == {"alpha"}
 
 
 def test_a_task_stopped_in_its_onset_search_resumes_from_its_checkpoint(tmp_path, monkeypatch):

@@ -29,6 +29,7 @@ from ..core.geometry import dof_per_particle
 from ..core.packing import CONTACT_MODELS, random_packing
 from ..errors import InputError
 from ..relax.driver import PROTOCOL_MINIMIZERS, STOP_RULES, VTOL_MINIMIZERS
+from ..relax.protocol import INERTIA_ALPHA
 from ..spectra import SOLVERS, choose_solver
 
 __all__ = ["StudyError", "StudyConfig", "SpectraConfig", "QuarticConfig", "FitsConfig", "Series",
@@ -51,6 +52,7 @@ class Variant:
     vtol: float
     ktol: float
     stop: str = "floor"         # relax.driver.STOP_RULES: "vtol" = the paper's V_tol rule
+    inertia_scale: object = 1.0  # FIRE's moments of inertia times this, or "alpha" (jam)
 
 
 @dataclass(frozen=True)
@@ -151,11 +153,11 @@ _SERIES_KEYS = {
 _LATER_SERIES_KEYS = ("quartic_spread",)
 
 _VARIANT_KEYS = {"label": None, "contact": "pw", "minimizer": "auto", "vtol": 1e-16,
-                 "ktol": 1e-20, "stop": "floor"}
+                 "ktol": 1e-20, "stop": "floor", "inertia_scale": 1.0}
 
 #: variant keys added after study digests were first stored in OUT.parts manifests: left out
 #: of config_digest while they have this default, so that a file not using them keeps its digest
-_DIGEST_NEUTRAL_VARIANT_KEYS = {"stop": "floor"}
+_DIGEST_NEUTRAL_VARIANT_KEYS = {"stop": "floor", "inertia_scale": 1.0}
 
 _SPECTRA_KEYS = _defaults(SpectraConfig)
 
@@ -223,12 +225,20 @@ def _variant(where, v):
     _num(f"{where}.vtol", out["vtol"], 0, lo_open=True)
     _num(f"{where}.ktol", out["ktol"], 0, lo_open=True)
     out["vtol"], out["ktol"] = float(out["vtol"]), float(out["ktol"])
+    if out["inertia_scale"] != INERTIA_ALPHA:
+        if isinstance(out["inertia_scale"], str):
+            _err(f"{where}.inertia_scale", f"must be a positive number or {INERTIA_ALPHA!r}, "
+                                           f"got {out['inertia_scale']!r}")
+        out["inertia_scale"] = float(_num(f"{where}.inertia_scale", out["inertia_scale"], 0,
+                                          lo_open=True))
     if out["label"] is None:
         lab = out["contact"].upper()
         if out["minimizer"] == "md":
             lab += f" MD K_tol={out['ktol']:.0e}"
         else:
             lab += f" {out['minimizer']} V_tol={out['vtol']:.0e}"
+        if out["inertia_scale"] != 1.0:
+            lab += f" I x {out['inertia_scale']}"
         out["label"] = lab
     elif not isinstance(out["label"], str):
         _err(f"{where}.label", "must be a string")

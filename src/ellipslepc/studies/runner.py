@@ -74,6 +74,8 @@ def variant_info(v: Variant, series, task, alpha=None):
     the aspect ratio the task asked for (`alpha`, stored as given; None: the packing's own)."""
     info = dict(series=series, task=task, minimizer=v.minimizer, vtol=v.vtol, ktol=v.ktol,
                 stop=v.stop, variant=v.label)
+    if v.inertia_scale != 1.0:          # (only then: the default groups' attributes unchanged)
+        info["inertia_scale"] = str(v.inertia_scale)
     if alpha is not None:
         info["alpha"] = float(alpha)
     return info
@@ -169,7 +171,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None, checkpoint=N
     t0 = time.perf_counter()
     res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v.contact,
               vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress, stop=v.stop,
-              checkpoint=checkpoint)
+              checkpoint=checkpoint, inertia_scale=v.inertia_scale)
     out = {}
     info = variant_info(v, task.series, task.name, alpha=task.alpha)
     skipped = []
