@@ -1,14 +1,16 @@
 """Onset ensembles of two settings side by side: phi_J, z and the cost per seed.
 
     ./run bench ensemble --dim 3 --n 256 --alpha 1.01 --seeds 1-16 --inertia-scale 1,alpha
-                         [--dphi 1e-4] [--out benchmarks/out/ensemble_3d_N256_a1.01.jsonl]
+                         [--dphi 1e-6,1e-4] [--out benchmarks/out/ensemble_3d_N256_a1.01.jsonl]
 
 For each value of --inertia-scale (relax.protocol.find_onset's inertia_scale; 1: the
-particles' own moments of inertia) and each seed, `jam` makes the onset and the packing at
-dphi; one JSON line per (setting, seed) goes to --out as soon as it is done: phi_J, z and N_c
-at dphi (contact_stats, rattlers removed), the protocol steps, the FIRE steps (every
-fire_minimize call of the protocol, onset polish and ladder), Newton iterations, wall and CPU
-seconds.  A rerun with the same --out skips the lines already there, so a long comparison goes
+particles' own moments of inertia) and each seed, `jam` makes the onset and the ladder of
+--dphi (from the smallest, as the studies' ladders go: a 3D near-sphere onset can unjam when
+compressed by 1e-4 in one jump); one JSON line per (setting, seed) goes to --out as soon as it
+is done: phi_J, z and N_c at the onset and at the largest dphi (contact_stats, rattlers
+removed; NaN where that packing unjammed, counted in the table), the protocol steps, the FIRE
+steps (every fire_minimize call of the protocol, onset polish and ladder), Newton iterations,
+wall and CPU seconds.  A rerun with the same --out skips the lines already there, so a long comparison goes
 on where it stopped.  At the end: per setting the mean and standard deviation of phi_J and z,
 the total FIRE steps and CPU, and the two-sample Kolmogorov-Smirnov p-values of phi_J and z
 (scipy.stats.ks_2samp) between the first setting and each other one.  One thread
@@ -52,16 +54,19 @@ def _counted():
     return cnt
 
 
-def one(dim, n, alpha, seed, dphi, scale, cnt):
+def one(dim, n, alpha, seed, dphis, scale, cnt):
     cnt.update(fire=0, newton=0)
     t, cpu = time.perf_counter(), time.process_time()
-    res = protocol.jam(n, dim, alpha, dphis=(dphi,), seed=seed, inertia_scale=scale)
+    res = protocol.jam(n, dim, alpha, dphis=dphis, seed=seed, inertia_scale=scale)
     wall, cpu = time.perf_counter() - t, time.process_time() - cpu
-    pk = res.packings[dphi]
+    on = contact_stats(system_from_packing(res.onset).forces().contacts, n, dim)
+    pk = res.packings[max(dphis)]
     st = contact_stats(system_from_packing(pk).forces().contacts, n, dim)
-    return dict(inertia_scale=scale, seed=seed, phi_J=res.onset.phi_J, z=st.z,
-                n_contacts=int(st.n_contacts), steps=res.steps, fire=cnt["fire"],
-                newton=cnt["newton"], wall=round(wall, 2), cpu=round(cpu, 2))
+    return dict(inertia_scale=scale, seed=seed, phi_J=res.onset.phi_J, z_onset=on.z,
+                z=st.z, n_contacts=int(st.n_contacts),
+                unjammed=int(pk.extra_attrs.get("unjammed", 0)), steps=res.steps,
+                fire=cnt["fire"], newton=cnt["newton"], wall=round(wall, 2),
+                cpu=round(cpu, 2))
 
 
 def main(argv=None):
@@ -70,11 +75,12 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=256)
     ap.add_argument("--alpha", type=float, default=1.01)
     ap.add_argument("--seeds", default="1-16")
-    ap.add_argument("--dphi", type=float, default=1e-4)
+    ap.add_argument("--dphi", default="1e-6,1e-4", help="the ladder (comma-separated)")
     ap.add_argument("--inertia-scale", default="1,alpha",
                     help="comma-separated settings: numbers or 'alpha' (min(1, alpha - 1))")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    dphis = tuple(sorted(float(x) for x in a.dphi.split(",")))
     scales = [s if s == protocol.INERTIA_ALPHA else float(s) for s in a.inertia_scale.split(",")]
     for s in scales:
         protocol.resolve_inertia_scale(s, a.alpha)
@@ -90,15 +96,15 @@ def main(argv=None):
         for scale in scales:
             if (str(scale), seed) in have:
                 continue
-            row = one(a.dim, a.n, a.alpha, seed, a.dphi, scale, cnt)
+            row = one(a.dim, a.n, a.alpha, seed, dphis, scale, cnt)
             print(json.dumps(row), flush=True)
             with open(out, "a") as f:
                 f.write(json.dumps(row) + "\n")
             done.append(row)
-    print(f"\n{a.dim}D N = {a.n}, alpha = {a.alpha:g}, dphi = {a.dphi:g} ({out})")
-    print("| inertia_scale | seeds | phi_J mean | phi_J sd | z mean | z sd | FIRE steps | "
-          "Newton its | CPU s | KS p (phi_J) | KS p (z) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"\n{a.dim}D N = {a.n}, alpha = {a.alpha:g}, z at dphi = {max(dphis):g} ({out})")
+    print("| inertia_scale | seeds | phi_J mean | phi_J sd | z onset mean | z mean | z sd | "
+          "unjammed | FIRE steps | Newton its | CPU s | KS p (phi_J) | KS p (z) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = {s: [d for d in done if str(d["inertia_scale"]) == str(s)] for s in scales}
     first = rows[scales[0]]
     for s in scales:
@@ -106,15 +112,19 @@ def main(argv=None):
         if not r:
             continue
         phi = np.array([d["phi_J"] for d in r])
-        z = np.array([d["z"] for d in r])
+        z = np.array([d["z"] for d in r if not d["unjammed"]])
+        z0 = np.array([d["z_onset"] for d in r])
         ks = ("", "")
         if s != scales[0] and first:
-            ks = tuple(f"{ks_2samp([d[k] for d in first], [d[k] for d in r]).pvalue:.2f}"
+            def jammed(rows, k):
+                return [d[k] for d in rows if k == "phi_J" or not d["unjammed"]]
+            ks = tuple(f"{ks_2samp(jammed(first, k), jammed(r, k)).pvalue:.2f}"
                        for k in ("phi_J", "z"))
         print(f"| {s} | {len(r)} | {phi.mean():.5f} | {phi.std(ddof=1) if len(r) > 1 else 0:.5f} "
-              f"| {z.mean():.4f} | {z.std(ddof=1) if len(r) > 1 else 0:.4f} | "
-              f"{sum(d['fire'] for d in r):,} | {sum(d['newton'] for d in r):,} | "
-              f"{sum(d['cpu'] for d in r):.0f} | {ks[0]} | {ks[1]} |")
+              f"| {z0.mean():.4f} | {z.mean():.4f} | {z.std(ddof=1) if len(z) > 1 else 0:.4f} "
+              f"| {sum(d['unjammed'] for d in r)} | {sum(d['fire'] for d in r):,} | "
+              f"{sum(d['newton'] for d in r):,} | {sum(d['cpu'] for d in r):.0f} | {ks[0]} | "
+              f"{ks[1]} |")
 
 
 if __name__ == "__main__":
