@@ -10,8 +10,10 @@ compressed by 1e-4 in one jump); one JSON line per (setting, seed) goes to --out
 is done: phi_J, z and N_c at the onset and at the largest dphi (contact_stats, rattlers
 removed; NaN where that packing unjammed, counted in the table), the protocol steps, the FIRE
 steps (every fire_minimize call of the protocol, onset polish and ladder), Newton iterations,
-wall and CPU seconds.  A rerun with the same --out skips the lines already there, so a long comparison goes
-on where it stopped.  At the end: per setting the mean and standard deviation of phi_J and z,
+wall and CPU seconds.  A rerun with the same --out skips the lines already there, so a long
+comparison goes on where it stopped; a file with rows of another case (dim, n, alpha, dphi),
+or not written by this benchmark, is refused (exit 2).  The table covers the asked seeds only:
+per setting the mean and standard deviation of phi_J and z,
 the total FIRE steps and CPU, and the two-sample Kolmogorov-Smirnov p-values of phi_J and z
 (scipy.stats.ks_2samp) between the first setting and each other one.  One thread
 (NUMBA_NUM_THREADS=1).
@@ -86,17 +88,28 @@ def main(argv=None):
         protocol.resolve_inertia_scale(s, a.alpha)
     out = a.out or os.path.join(OUT, f"ensemble_{a.dim}d_N{a.n}_a{a.alpha:g}.jsonl")
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    case = dict(dim=a.dim, n=a.n, alpha=a.alpha, dphi=list(dphis))
     done = []
     if os.path.exists(out):
-        with open(out) as f:
-            done = [json.loads(line) for line in f if line.strip()]
+        # only this benchmark's rows of this case go on: anything else is refused, not appended to
+        try:
+            with open(out) as f:
+                done = [json.loads(line) for line in f if line.strip()]
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            print(f"ensemble: {out} is not this benchmark's output ({e}); give another --out",
+                  file=sys.stderr)
+            return 2
+        if not all(isinstance(d, dict) and d.get("case") == case for d in done):
+            print(f"ensemble: {out} holds rows of another case or file (this one: {case}); "
+                  "give another --out", file=sys.stderr)
+            return 2
     have = {(str(d["inertia_scale"]), d["seed"]) for d in done}
     cnt = _counted()
     for seed in parse_seeds(a.seeds):         # seed by seed, so that a partial run is paired
         for scale in scales:
             if (str(scale), seed) in have:
                 continue
-            row = one(a.dim, a.n, a.alpha, seed, dphis, scale, cnt)
+            row = dict(case=case, **one(a.dim, a.n, a.alpha, seed, dphis, scale, cnt))
             print(json.dumps(row), flush=True)
             with open(out, "a") as f:
                 f.write(json.dumps(row) + "\n")
@@ -105,7 +118,9 @@ def main(argv=None):
     print("| inertia_scale | seeds | phi_J mean | phi_J sd | z onset mean | z mean | z sd | "
           "unjammed | FIRE steps | Newton its | CPU s | KS p (phi_J) | KS p (z) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    rows = {s: [d for d in done if str(d["inertia_scale"]) == str(s)] for s in scales}
+    asked = set(parse_seeds(a.seeds))
+    rows = {s: [d for d in done if str(d["inertia_scale"]) == str(s) and d["seed"] in asked]
+            for s in scales}
     first = rows[scales[0]]
     for s in scales:
         r = rows[s]
