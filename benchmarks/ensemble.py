@@ -1,21 +1,26 @@
 """Onset ensembles of two settings side by side: phi_J, z and the cost per seed.
 
     ./run bench ensemble --dim 3 --n 256 --alpha 1.01 --seeds 1-16 --inertia-scale 1,alpha
-                         [--dphi 1e-6,1e-4] [--out benchmarks/out/ensemble_3d_N256_a1.01.jsonl]
+                         [--protocol paper,regrow] [--dphi 1e-6,1e-4]
+                         [--out benchmarks/out/ensemble_3d_N256_a1.01.jsonl]
 
-For each value of --inertia-scale (relax.protocol.find_onset's inertia_scale; 1: the
-particles' own moments of inertia) and each seed, `jam` makes the onset and the ladder of
+For each setting, a value of --protocol (relax.protocol.PROTOCOLS; default paper) with one of
+--inertia-scale (find_onset's inertia_scale; 1: the particles' own moments of inertia), and
+each seed, `jam` makes the onset and the ladder of
 --dphi (from the smallest, as the studies' ladders go: a 3D near-sphere onset can unjam when
 compressed by 1e-4 in one jump); one JSON line per (setting, seed) goes to --out as soon as it
 is done: phi_J, z and N_c at the onset and at the largest dphi (contact_stats, rattlers
-removed; NaN where that packing unjammed, counted in the table), the protocol steps, the FIRE
+removed; NaN where that packing unjammed, counted in the table), the protocol steps and how
+many of them grew the step (the regrow protocol's doublings), the FIRE
 steps (every fire_minimize call of the protocol, onset polish and ladder), Newton iterations,
 wall and CPU seconds.  A rerun with the same --out skips the lines already there, so a long
 comparison goes on where it stopped; a file with rows of another case (dim, n, alpha, dphi),
 or not written by this benchmark, is refused (exit 2).  The table covers the asked seeds only:
 per setting the mean and standard deviation of phi_J and z,
-the total FIRE steps and CPU, and the two-sample Kolmogorov-Smirnov p-values of phi_J and z
-(scipy.stats.ks_2samp) between the first setting and each other one.  One thread
+the total FIRE steps and CPU, the seeds whose phi_J is bitwise the first setting's, and the
+two-sample Kolmogorov-Smirnov p-values of phi_J and z (scipy.stats.ks_2samp) between the first
+setting and each other one.  Rows without a protocol (written before --protocol) are the
+paper's.  One thread
 (NUMBA_NUM_THREADS=1).
 """
 import argparse
@@ -56,17 +61,19 @@ def _counted():
     return cnt
 
 
-def one(dim, n, alpha, seed, dphis, scale, cnt):
+def one(dim, n, alpha, seed, dphis, proto, scale, cnt):
     cnt.update(fire=0, newton=0)
     t, cpu = time.perf_counter(), time.process_time()
-    res = protocol.jam(n, dim, alpha, dphis=dphis, seed=seed, inertia_scale=scale)
+    res = protocol.jam(n, dim, alpha, dphis=dphis, seed=seed, protocol=proto,
+                       inertia_scale=scale)
     wall, cpu = time.perf_counter() - t, time.process_time() - cpu
     on = contact_stats(system_from_packing(res.onset).forces().contacts, n, dim)
     pk = res.packings[max(dphis)]
     st = contact_stats(system_from_packing(pk).forces().contacts, n, dim)
-    return dict(inertia_scale=scale, seed=seed, phi_J=res.onset.phi_J, z_onset=on.z,
-                z=st.z, n_contacts=int(st.n_contacts),
-                unjammed=int(pk.extra_attrs.get("unjammed", 0)), steps=res.steps,
+    grown = sum(b[3] > a[3] for a, b in zip(res.history, res.history[1:]))
+    return dict(protocol=proto, inertia_scale=scale, seed=seed, phi_J=res.onset.phi_J,
+                z_onset=on.z, z=st.z, n_contacts=int(st.n_contacts),
+                unjammed=int(pk.extra_attrs.get("unjammed", 0)), steps=res.steps, grown=grown,
                 fire=cnt["fire"], newton=cnt["newton"], wall=round(wall, 2),
                 cpu=round(cpu, 2))
 
@@ -80,8 +87,13 @@ def main(argv=None):
     ap.add_argument("--dphi", default="1e-6,1e-4", help="the ladder (comma-separated)")
     ap.add_argument("--inertia-scale", default="1,alpha",
                     help="comma-separated settings: numbers or 'alpha' (min(1, alpha - 1))")
+    ap.add_argument("--protocol", default="paper",
+                    help=f"comma-separated onset protocols ({', '.join(protocol.PROTOCOLS)})")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    protos = a.protocol.split(",")
+    if not set(protos) <= set(protocol.PROTOCOLS):
+        ap.error(f"--protocol: each of {', '.join(protocol.PROTOCOLS)}, got {a.protocol!r}")
     dphis = tuple(sorted(float(x) for x in a.dphi.split(",")))
     scales = [s if s == protocol.INERTIA_ALPHA else float(s) for s in a.inertia_scale.split(",")]
     for s in scales:
@@ -103,43 +115,50 @@ def main(argv=None):
             print(f"ensemble: {out} holds rows of another case or file (this one: {case}); "
                   "give another --out", file=sys.stderr)
             return 2
-    have = {(str(d["inertia_scale"]), d["seed"]) for d in done}
+    def key(d):
+        return f"{d.get('protocol', 'paper')}/{d['inertia_scale']}"
+    settings = [f"{p}/{s}" for p in protos for s in scales]
+    have = {(key(d), d["seed"]) for d in done}
     cnt = _counted()
     for seed in parse_seeds(a.seeds):         # seed by seed, so that a partial run is paired
-        for scale in scales:
-            if (str(scale), seed) in have:
-                continue
-            row = dict(case=case, **one(a.dim, a.n, a.alpha, seed, dphis, scale, cnt))
-            print(json.dumps(row), flush=True)
-            with open(out, "a") as f:
-                f.write(json.dumps(row) + "\n")
-            done.append(row)
+        for proto in protos:
+            for scale in scales:
+                if (f"{proto}/{scale}", seed) in have:
+                    continue
+                row = dict(case=case,
+                           **one(a.dim, a.n, a.alpha, seed, dphis, proto, scale, cnt))
+                print(json.dumps(row), flush=True)
+                with open(out, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+                done.append(row)
     print(f"\n{a.dim}D N = {a.n}, alpha = {a.alpha:g}, z at dphi = {max(dphis):g} ({out})")
-    print("| inertia_scale | seeds | phi_J mean | phi_J sd | z onset mean | z mean | z sd | "
-          "unjammed | FIRE steps | Newton its | CPU s | KS p (phi_J) | KS p (z) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| protocol/inertia_scale | seeds | phi_J mean | phi_J sd | z onset mean | z mean | "
+          "z sd | unjammed | step grown | FIRE steps | Newton its | CPU s | same phi_J | "
+          "KS p (phi_J) | KS p (z) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     asked = set(parse_seeds(a.seeds))
-    rows = {s: [d for d in done if str(d["inertia_scale"]) == str(s) and d["seed"] in asked]
-            for s in scales}
-    first = rows[scales[0]]
-    for s in scales:
+    rows = {s: [d for d in done if key(d) == s and d["seed"] in asked] for s in settings}
+    first = rows[settings[0]]
+    phi_first = {d["seed"]: d["phi_J"] for d in first}
+    for s in settings:
         r = rows[s]
         if not r:
             continue
         phi = np.array([d["phi_J"] for d in r])
         z = np.array([d["z"] for d in r if not d["unjammed"]])
         z0 = np.array([d["z_onset"] for d in r])
-        ks = ("", "")
-        if s != scales[0] and first:
+        ks, same = ("", ""), ""
+        if s != settings[0] and first:
+            same = f"{sum(phi_first.get(d['seed']) == d['phi_J'] for d in r)} of {len(r)}"
             def jammed(rows, k):
                 return [d[k] for d in rows if k == "phi_J" or not d["unjammed"]]
             ks = tuple(f"{ks_2samp(jammed(first, k), jammed(r, k)).pvalue:.2f}"
                        for k in ("phi_J", "z"))
         print(f"| {s} | {len(r)} | {phi.mean():.5f} | {phi.std(ddof=1) if len(r) > 1 else 0:.5f} "
               f"| {z0.mean():.4f} | {z.mean():.4f} | {z.std(ddof=1) if len(z) > 1 else 0:.4f} "
-              f"| {sum(d['unjammed'] for d in r)} | {sum(d['fire'] for d in r):,} | "
-              f"{sum(d['newton'] for d in r):,} | {sum(d['cpu'] for d in r):.0f} | {ks[0]} | "
-              f"{ks[1]} |")
+              f"| {sum(d['unjammed'] for d in r)} | {sum(d.get('grown', 0) > 0 for d in r)} | "
+              f"{sum(d['fire'] for d in r):,} | {sum(d['newton'] for d in r):,} | "
+              f"{sum(d['cpu'] for d in r):.0f} | {same} | {ks[0]} | {ks[1]} |")
 
 
 if __name__ == "__main__":

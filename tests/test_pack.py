@@ -746,3 +746,70 @@ def test_jam_with_scaled_fire_inertia_keeps_the_guarantees_and_the_particles_own
         assert main(["pack", "--n", "16", "--inertia-scale", bad, "--out",
                      str(tmp_path / "q.h5"), "--quiet"]) == 2
     assert not os.path.exists(tmp_path / "q.h5")
+
+
+def test_paper_step_halves_at_reversals_and_regrow_doubles_after_three_in_a_row():
+    """relax.protocol.paper_step: the paper's rule (Sec. II B; reverse and halve whenever a step
+    is decided against its direction, else keep the step) and, with regrow, the step doubled
+    from the REGROW_AFTER-th step in a row, never above step0."""
+    from ellipslepc.relax.protocol import REGROW_AFTER, paper_step
+    assert paper_step(+1, 1e-3, 5, True) == (-1, 5e-4, 0)
+    assert paper_step(-1, 1e-3, 5, False) == (+1, 5e-4, 0)
+    for regrow in (False, True):
+        d, s, run = +1, 1e-6, 0
+        for k in range(1, 8):
+            d, s, run = paper_step(d, s, run, False, regrow=regrow, step0=1e-5)
+            grown = regrow and k >= REGROW_AFTER
+            assert (d, run) == (+1, k)
+            assert s == (min(1e-6 * 2.0 ** (k - REGROW_AFTER + 1), 1e-5) if grown else 1e-6)
+        d, s, run = paper_step(-1, 1e-6, 0, True, regrow=regrow)     # decompressing, jammed
+        assert (d, s, run) == (-1, 1e-6, 1)
+
+
+def test_regrow_protocol_follows_the_paper_until_its_onset_moves(monkeypatch):
+    """protocol = "regrow" on a synthetic energy V/N = A (phi - phi_J)^2 whose phi_J jumps up by
+    2e-5 once the step is below 1e-8 (a rearrangement, as in the 3D creeps): the same steps as
+    the paper's protocol up to the third step in a row, then the step doubles instead of creeping;
+    both end in the window, regrow in far fewer steps.  On real packings without such a run the
+    two protocols give the same onset bit for bit, and `pack --protocol regrow` labels them."""
+    from types import SimpleNamespace
+    from ellipslepc.core.packing import random_packing
+    from ellipslepc.relax import jam, protocol
+    A, jump = 1e3, 2e-5
+
+    def run(proto):
+        state = dict(phi_J=0.8, moved=False)
+
+        def fake_relax(system, *a, **k):
+            phi = packing_fraction(system.semi_axes, system.box, 2)
+            vn = A * max(phi - state["phi_J"], 0.0) ** 2
+            return SimpleNamespace(energy=vn * system.N, residual=0.0)
+        monkeypatch.setattr(protocol, "relax", fake_relax)
+        seen = []
+
+        def prog(k, phi, vn, d, s):
+            if s < 1e-8 and not state["moved"]:
+                state["moved"] = True               # the onset moves up, far beyond the step
+                state["phi_J"] += jump
+            seen.append((phi, vn, d, s))
+        system, phi, history = protocol.find_onset(random_packing(8, 2, 1.3, 0.79, seed=1),
+                                                   progress=prog, protocol=proto)
+        assert 1e-16 < A * (phi - state["phi_J"]) ** 2 < 2e-16
+        return history
+
+    paper, regrow = run("paper"), run("regrow")
+    k = next(i for i in range(len(paper)) if paper[i] != regrow[i])
+    steps = [h[3] for h in paper]
+    assert paper[:k] == regrow[:k] and k > 3
+    # up to there: at most two steps in a row after a reversal (the bisection)
+    assert regrow[k][3] == 2 * regrow[k - 1][3] and regrow[k][2] == regrow[k - 1][2]
+    assert all(h[2] == regrow[k][2] for h in regrow[k - protocol.REGROW_AFTER:k + 1])
+    assert max(h[3] for h in regrow) <= 1e-3
+    assert len(regrow) < len(paper) / 5, (len(regrow), len(paper), min(steps))
+    monkeypatch.undo()
+    for seed in (1, 2):
+        a = jam(16, 2, 1.3, dphis=(1e-4,), seed=seed)
+        b = jam(16, 2, 1.3, dphis=(1e-4,), seed=seed, protocol="regrow")
+        assert b.history == a.history and b.onset.phi_J == a.onset.phi_J
+        assert np.array_equal(b.packings[1e-4].position, a.packings[1e-4].position)
+        assert b.onset.extra_attrs["protocol"] == "compress-decompress-regrow"

@@ -87,9 +87,19 @@ LADDER_UNJAMMED = 1e-4
 
 #: the onset protocols (find_onset, jam): "paper" is the paper's compress/decompress with a halved
 #: step at each reversal (Sec. II B); "pressure" places each step after the first jammed one
-#: from the pressure of the last jammed minimum (PROTOCOLS_ATTR: the packings' "protocol")
-PROTOCOLS = ("paper", "pressure")
-PROTOCOLS_ATTR = {"paper": "compress-decompress", "pressure": "pressure-guided"}
+#: from the pressure of the last jammed minimum; "regrow" is the paper's, but the step doubles
+#: again (up to step0) once REGROW_AFTER steps in a row after a reversal went the same way
+#: (PROTOCOLS_ATTR: the packings' "protocol")
+PROTOCOLS = ("paper", "pressure", "regrow")
+PROTOCOLS_ATTR = {"paper": "compress-decompress", "pressure": "pressure-guided",
+                  "regrow": "compress-decompress-regrow"}
+#: the regrow protocol doubles the step from the REGROW_AFTER-th step in a row that goes the same
+#: way as the last reversal's: after a reversal, bisection needs at most two such steps (from a
+#: jammed phi_a down to phi_a - s/2, up by s/4 twice to phi_a), so a third means the bracket's
+#: far end no longer holds, the configuration having rearranged.  The paper's protocol then goes
+#: on at the halved step: 3D N = 256, alpha = 1.01, seed 6 (inertia_scale "alpha") crept at
+#: 1.5e-8 a step, each step ending with V/N a hair under V_tol, for more than 900 steps
+REGROW_AFTER = 3
 #: the pressure protocol aims at this V/N (in units of V_tol): the middle of the window (1, 2)
 GUIDED_TARGET = 1.5
 #: ... but lowers V/N by at most this factor per step: a jammed step well above the window is
@@ -133,6 +143,19 @@ def _next_guided(lo, hi, phi_t, vn_hi, vtol, unjammed_in_a_row):
         return lo + 0.5 * width
     x = lo + width * np.sqrt(GUIDED_TARGET * vtol / vn_hi)
     return min(max(x, lo + 1e-3 * width), hi - 1e-3 * width)
+
+
+def paper_step(direction, step, run, jammed, regrow=False, step0=1e-3):
+    """The paper protocol's next (direction, step, run) after a step decided jammed (V/N above
+    2 V_tol) or unjammed (below V_tol): a step against the direction reverses it and halves the
+    step (Sec. II B), run counting the steps since the last reversal.  With `regrow`, from the
+    REGROW_AFTER-th step in a row the step doubles, at most to step0."""
+    if (direction > 0) == jammed:
+        return -direction, step / 2, 0
+    run += 1
+    if regrow and run >= REGROW_AFTER:
+        step = min(2.0 * step, step0)
+    return direction, step, run
 
 
 def polish_onset(system, mass, inertia, comm=None):
@@ -191,7 +214,10 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     dropped and the compression goes on past it, the top having been another configuration's):
     a different path to the window, so a separate protocol (on 16 seeds of 2D N = 256 it ended
     in the paper protocol's packings, in 3 steps after the first jammed one instead of 24, but
-    with as many FIRE steps: docs/packing.md, "Pressure-guided onset").
+    with as many FIRE steps: docs/packing.md, "Pressure-guided onset").  "regrow": the paper's
+    steps, reversals and halvings, and from the REGROW_AFTER-th step in a row that does not
+    reverse, the step doubled (at most step0) each step: the same path as "paper" until that
+    happens, then a shorter one (docs/packing.md, "When the protocol creeps").
 
     minimizer: "cg" or "newton" run the protocol's minimisations with TAO too (the paper used CG
     throughout); anything else uses FIRE + Newton ("md" and "fire" only change the ladder).
@@ -215,6 +241,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     if protocol not in PROTOCOLS:
         raise InputError(f"protocol: must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     guided = protocol == "pressure"
+    regrow = protocol == "regrow"
     dim, N = pk.dim, pk.N
     c_inertia = resolve_inertia_scale(inertia_scale, pk.alpha)
     inertia = pk.inertia * c_inertia       # FIRE's moments of inertia (the minima: pk's own)
@@ -227,6 +254,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     # the pressure protocol's bracket (highest unjammed, lowest jammed phi), the V/N and the
     # estimate of the lowest jammed minimum, and the unjammed steps since the last jammed one
     lo, hi, vn_hi, phi_t, n_un = -np.inf, np.inf, np.nan, np.nan, 0
+    run = 0         # the steps in a row since the last reversal (the regrow protocol)
     writer = checkpoint is not None and (comm is None or comm.Get_rank() == 0)
     st = load_state(checkpoint)
     if st is not None and (st["position"].shape != (N, dim)
@@ -239,6 +267,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
         phi, step, direction = float(st["phi"]), float(st["step"]), int(st["direction"])
         history = [tuple(h) for h in st["history"].tolist()]
         k0 = int(st["k"])
+        run = int(st.get("run", 0))
         if guided:
             lo, hi, vn_hi, phi_t, n_un = (float(x) for x in st["bracket"])
             n_un = int(n_un)
@@ -251,7 +280,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                         position=pos, orientation=mu, semi_axes=semi, found=int(found),
                         history=np.array(history, dtype=float).reshape(-1, 4),
                         stop=np.array(stop), protocol=np.array(protocol),
-                        inertia_scale=np.array(c_inertia),
+                        inertia_scale=np.array(c_inertia), run=np.array(run),
                         bracket=np.array([lo, hi, vn_hi, phi_t, n_un], dtype=float))
 
     last = time.perf_counter()
@@ -285,8 +314,8 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                 hi, vn_hi, n_un = phi, vn, 0
                 phi_t = guided_phi(phi, vn, N, system.forces().pressure,
                                    float(np.prod(pk.box)), vtol)
-            elif direction > 0:
-                direction, step = -1, step / 2
+            else:
+                direction, step, run = paper_step(direction, step, run, True, regrow, step0)
         elif vn < vtol:
             if guided:
                 lo = phi
@@ -298,8 +327,8 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                     # left of the bracket, until a jammed step gives a new top
                     direction, step = +1, 2.0 * (hi - lo)
                     hi, n_un = np.inf, 0
-            elif direction < 0:
-                direction, step = +1, step / 2
+            else:
+                direction, step, run = paper_step(direction, step, run, False, regrow, step0)
         else:
             save(k + 1, True)
             return system, phi, history
@@ -330,8 +359,8 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
         stop="floor", early=True, protocol="paper", inertia_scale=1.0) -> JammingResult:
     """Make the onset packing and one packing per asked dphi (paper Sec. II B).
 
-    protocol: the onset protocol (PROTOCOLS; find_onset): "paper" (default) or "pressure"; the
-    packings carry it as the attribute "protocol" (PROTOCOLS_ATTR).
+    protocol: the onset protocol (PROTOCOLS; find_onset): "paper" (default), "pressure" or
+    "regrow"; the packings carry it as the attribute "protocol" (PROTOCOLS_ATTR).
     stop: how every minimisation ends (relax.driver.STOP_RULES): "floor" (default: to the
     round-off floor; vtol is then only the onset window) or "vtol" (the paper's rule with
     V_tol = vtol, minimizer auto or fire; the packings carry the attribute stop = "vtol").
