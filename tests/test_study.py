@@ -67,6 +67,8 @@ def _cfg(tmp_path, text, name="s.toml"):
      "inertia_scale: must be > 0"),
     (TINY + "\n[[series]]\nname = 'b'\nvariants = [{inertia_scale = 'beta'}]\n",
      "inertia_scale: must be a positive number or 'alpha'"),
+    (TINY + "\n[[series]]\nname = 'b'\nvariants = [{protocol = 'bisect'}]\n",
+     "protocol: must be 'paper', 'pressure' or 'regrow'"),
     (TINY.replace("N = [16]", "N = [4]").replace("alpha = [1.05, 2.0]", "alpha = [4.0]"),
      "too small"),
     ("name = 'x'\n", "[study] table"),
@@ -191,6 +193,17 @@ def test_variant_stop_rule_enters_the_digest_only_when_used():
         d_is[c] = study_config.config_digest(cfg)
     assert d_is[None] == d_is["1.0"] == digests[None]
     assert len({d_is[None], d_is["'alpha'"], d_is["0.5"]}) == 3
+    # and the onset protocol: 'paper' (the default) keeps it, another protocol changes it
+    d_p = {}
+    for p in (None, "paper", "regrow", "pressure"):
+        v = "{vtol = 1e-8}" if p is None else f"{{vtol = 1e-8, protocol = '{p}'}}"
+        cfg = study_config.parse_config(TINY + f"[[series]]\nname = 'b'\nvariants = [{v}]\n")
+        var = cfg.series[1].variants[0]
+        assert var.protocol == (p or "paper")
+        assert var.label.endswith(" regrow") == (p == "regrow")
+        d_p[p] = study_config.config_digest(cfg)
+    assert d_p[None] == d_p["paper"] == digests[None]
+    assert len({d_p[None], d_p["regrow"], d_p["pressure"]}) == 3
     # the shipped fig18a series minimise to V_tol
     for name in ("paper-2d", "paper-2d-n64"):
         cfg, _ = study_config.load_config(os.path.join(ROOT, "studies", f"{name}.toml"))
@@ -725,11 +738,13 @@ def test_a_task_with_no_packing_left_keeps_its_uncounted_packings(monkeypatch, t
 
 
 def test_a_variant_inertia_scale_reaches_jam_and_the_groups(monkeypatch):
-    """variants = [{inertia_scale = 'alpha'}]: the task's jam integrates FIRE with it, the
-    packings carry the resolved factor, and the groups say which setting made them."""
+    """variants = [{inertia_scale = 'alpha', protocol = 'regrow'}]: the task's jam integrates
+    FIRE with it and follows that onset protocol, the packings carry the resolved factor and
+    the protocol, and the groups say which setting made them."""
     cfg = study_config.parse_config(TINY.replace("alpha = [1.05, 2.0]", "alpha = [1.3]")
                                     + "[[series]]\nname = 'b'\nN = [16]\nalpha = [1.3]\n"
-                                    "variants = [{inertia_scale = 'alpha'}]\n")
+                                    "variants = [{inertia_scale = 'alpha', "
+                                    "protocol = 'regrow'}]\n")
     task = [t for t in study_config.expand_tasks(cfg) if t.series == "b"][0]
     seen = {}
     real = study.jam
@@ -738,12 +753,15 @@ def test_a_variant_inertia_scale_reaches_jam_and_the_groups(monkeypatch):
         seen.update(kw)
         res = real(*a, **kw)
         seen["attr"] = res.onset.extra_attrs.get("inertia_scale")
+        seen["made"] = res.onset.extra_attrs.get("protocol")
         return res
     monkeypatch.setattr(study, "jam", jam)
     groups, _, _, _ = study.run_task(task, cfg)
-    assert seen["inertia_scale"] == "alpha"
+    assert seen["inertia_scale"] == "alpha" and seen["protocol"] == "regrow"
     assert seen["attr"] == pytest.approx(0.3)
+    assert seen["made"] == "compress-decompress-regrow"
     assert {at["inertia_scale"] for _, at in groups.values()} == {"alpha"}
+    assert {at["protocol"] for _, at in groups.values()} == {"regrow"}
 
 
 def test_a_task_stopped_in_its_onset_search_resumes_from_its_checkpoint(tmp_path, monkeypatch):

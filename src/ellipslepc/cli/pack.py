@@ -41,9 +41,11 @@ def add_arguments(p):
     p.add_argument("--vtol", type=finite("--vtol"), default=1e-16)
     p.add_argument("--protocol", choices=PROTOCOLS, default="paper",
                    help="onset protocol: paper (default: compress/decompress, the step halved "
-                        "at each reversal, Sec. II B) or pressure (after the first jammed step, "
+                        "at each reversal, Sec. II B), pressure (after the first jammed step, "
                         "each step placed from the last jammed minimum's pressure: fewer steps, "
-                        "not less time, docs/packing.md)")
+                        "not less time) or regrow (the paper's, but the step doubles again from "
+                        "the third step in a row after a reversal: no creep at a tiny step; "
+                        "docs/packing.md)")
     p.add_argument("--inertia-scale", type=_inertia_scale, default=1.0,
                    help="FIRE's moments of inertia times this (default 1: the particles' own), "
                         f"or {INERTIA_ALPHA} for min(1, alpha - 1): faster near spheres, a "

@@ -29,7 +29,7 @@ from ..core.geometry import dof_per_particle
 from ..core.packing import CONTACT_MODELS, random_packing
 from ..errors import InputError
 from ..relax.driver import PROTOCOL_MINIMIZERS, STOP_RULES, VTOL_MINIMIZERS
-from ..relax.protocol import INERTIA_ALPHA
+from ..relax.protocol import INERTIA_ALPHA, PROTOCOLS
 from ..spectra import SOLVERS, choose_solver
 
 __all__ = ["StudyError", "StudyConfig", "SpectraConfig", "QuarticConfig", "FitsConfig", "Series",
@@ -53,6 +53,7 @@ class Variant:
     ktol: float
     stop: str = "floor"         # relax.driver.STOP_RULES: "vtol" = the paper's V_tol rule
     inertia_scale: object = 1.0  # FIRE's moments of inertia times this, or "alpha" (jam)
+    protocol: str = "paper"     # the onset protocol, relax.protocol.PROTOCOLS (jam)
 
 
 @dataclass(frozen=True)
@@ -153,11 +154,11 @@ _SERIES_KEYS = {
 _LATER_SERIES_KEYS = ("quartic_spread",)
 
 _VARIANT_KEYS = {"label": None, "contact": "pw", "minimizer": "auto", "vtol": 1e-16,
-                 "ktol": 1e-20, "stop": "floor", "inertia_scale": 1.0}
+                 "ktol": 1e-20, "stop": "floor", "inertia_scale": 1.0, "protocol": "paper"}
 
 #: variant keys added after study digests were first stored in OUT.parts manifests: left out
 #: of config_digest while they have this default, so that a file not using them keeps its digest
-_DIGEST_NEUTRAL_VARIANT_KEYS = {"stop": "floor", "inertia_scale": 1.0}
+_DIGEST_NEUTRAL_VARIANT_KEYS = {"stop": "floor", "inertia_scale": 1.0, "protocol": "paper"}
 
 _SPECTRA_KEYS = _defaults(SpectraConfig)
 
@@ -231,6 +232,9 @@ def _variant(where, v):
                                            f"got {out['inertia_scale']!r}")
         out["inertia_scale"] = float(_num(f"{where}.inertia_scale", out["inertia_scale"], 0,
                                           lo_open=True))
+    if out["protocol"] not in PROTOCOLS:
+        _err(f"{where}.protocol", f"must be {_alternatives(PROTOCOLS, quote=True)}, got "
+                                  f"{out['protocol']!r}")
     if out["label"] is None:
         lab = out["contact"].upper()
         if out["minimizer"] == "md":
@@ -239,6 +243,8 @@ def _variant(where, v):
             lab += f" {out['minimizer']} V_tol={out['vtol']:.0e}"
         if out["inertia_scale"] != 1.0:
             lab += f" I x {out['inertia_scale']}"
+        if out["protocol"] != "paper":
+            lab += f" {out['protocol']}"
         out["label"] = lab
     elif not isinstance(out["label"], str):
         _err(f"{where}.label", "must be a string")

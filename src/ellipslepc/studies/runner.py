@@ -76,6 +76,8 @@ def variant_info(v: Variant, series, task, alpha=None):
                 stop=v.stop, variant=v.label)
     if v.inertia_scale != 1.0:          # (only then: the default groups' attributes unchanged)
         info["inertia_scale"] = str(v.inertia_scale)
+    if v.protocol != "paper":
+        info["protocol"] = v.protocol
     if alpha is not None:
         info["alpha"] = float(alpha)
     return info
@@ -171,7 +173,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None, checkpoint=N
     t0 = time.perf_counter()
     res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v.contact,
               vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress, stop=v.stop,
-              checkpoint=checkpoint, inertia_scale=v.inertia_scale)
+              checkpoint=checkpoint, inertia_scale=v.inertia_scale, protocol=v.protocol)
     out = {}
     info = variant_info(v, task.series, task.name, alpha=task.alpha)
     skipped = []
