@@ -766,46 +766,54 @@ def test_paper_step_halves_at_reversals_and_regrow_doubles_after_three_in_a_row(
         assert (d, s, run) == (-1, 1e-6, 1)
 
 
-def test_regrow_protocol_follows_the_paper_until_its_onset_moves(monkeypatch):
+def test_regrow_protocol_follows_the_paper_until_its_onset_moves(monkeypatch, tmp_path):
     """protocol = "regrow" on a synthetic energy V/N = A (phi - phi_J)^2 whose phi_J jumps up by
     2e-5 once the step is below 1e-8 (a rearrangement, as in the 3D creeps): the same steps as
-    the paper's protocol up to the third step in a row, then the step doubles instead of creeping;
-    both end in the window, regrow in far fewer steps.  On real packings without such a run the
-    two protocols give the same onset bit for bit, and `pack --protocol regrow` labels them."""
+    the paper's protocol up to the third step in a row, then the step doubles instead of
+    creeping; both end in the window, regrow in far fewer steps, and a regrow search stopped
+    while its step grows resumes from its checkpoint to the same steps.  On real packings
+    without such a run the two protocols give the same onset bit for bit, and `pack --protocol
+    regrow` labels the packings."""
     from types import SimpleNamespace
     from ellipslepc.core.packing import random_packing
     from ellipslepc.relax import jam, protocol
     A, jump = 1e3, 2e-5
 
-    def run(proto):
-        state = dict(phi_J=0.8, moved=False)
+    class Stop(Exception):
+        pass
+
+    def run(proto, moved=False, stop_at=None, checkpoint=None):
+        state = dict(phi_J=0.8 + jump * moved, moved=moved)
 
         def fake_relax(system, *a, **k):
             phi = packing_fraction(system.semi_axes, system.box, 2)
             vn = A * max(phi - state["phi_J"], 0.0) ** 2
             return SimpleNamespace(energy=vn * system.N, residual=0.0)
         monkeypatch.setattr(protocol, "relax", fake_relax)
-        seen = []
 
         def prog(k, phi, vn, d, s):
             if s < 1e-8 and not state["moved"]:
                 state["moved"] = True               # the onset moves up, far beyond the step
                 state["phi_J"] += jump
-            seen.append((phi, vn, d, s))
-        system, phi, history = protocol.find_onset(random_packing(8, 2, 1.3, 0.79, seed=1),
-                                                   progress=prog, protocol=proto)
+            if k == stop_at:
+                raise Stop
+        system, phi, history = protocol.find_onset(
+            random_packing(8, 2, 1.3, 0.79, seed=1), progress=prog, protocol=proto,
+            checkpoint=checkpoint, checkpoint_every=0.0)
         assert 1e-16 < A * (phi - state["phi_J"]) ** 2 < 2e-16
         return history
 
     paper, regrow = run("paper"), run("regrow")
     k = next(i for i in range(len(paper)) if paper[i] != regrow[i])
-    steps = [h[3] for h in paper]
     assert paper[:k] == regrow[:k] and k > 3
-    # up to there: at most two steps in a row after a reversal (the bisection)
     assert regrow[k][3] == 2 * regrow[k - 1][3] and regrow[k][2] == regrow[k - 1][2]
     assert all(h[2] == regrow[k][2] for h in regrow[k - protocol.REGROW_AFTER:k + 1])
     assert max(h[3] for h in regrow) <= 1e-3
-    assert len(regrow) < len(paper) / 5, (len(regrow), len(paper), min(steps))
+    assert len(regrow) < len(paper) / 5, (len(regrow), len(paper))
+    ck = str(tmp_path / "onset.ckpt")
+    with pytest.raises(Stop):
+        run("regrow", stop_at=k + 2, checkpoint=ck)
+    assert run("regrow", moved=True, checkpoint=ck) == regrow
     monkeypatch.undo()
     for seed in (1, 2):
         a = jam(16, 2, 1.3, dphis=(1e-4,), seed=seed)
@@ -813,3 +821,8 @@ def test_regrow_protocol_follows_the_paper_until_its_onset_moves(monkeypatch):
         assert b.history == a.history and b.onset.phi_J == a.onset.phi_J
         assert np.array_equal(b.packings[1e-4].position, a.packings[1e-4].position)
         assert b.onset.extra_attrs["protocol"] == "compress-decompress-regrow"
+    out = tmp_path / "r.h5"
+    assert main(["pack", "--n", "16", "--alpha", "1.3", "--dphi", "1e-4", "--protocol",
+                 "regrow", "--out", str(out), "--quiet"]) == 0
+    assert {p.extra_attrs["protocol"] for p in read_packings(str(out)).values()} \
+        == {"compress-decompress-regrow"}
