@@ -28,11 +28,16 @@ import json
 import os
 import sys
 import time
+import warnings
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 from scipy.stats import ks_2samp  # noqa: E402
+
+# identical samples (two settings that reach the same packings) make the exact test fall back
+# to the asymptotic one, which scipy says in a warning on every such table
+warnings.filterwarnings("ignore", message="ks_2samp: Exact calculation unsuccessful")
 
 from ellipslepc.core.contacts import contact_stats  # noqa: E402
 from ellipslepc.mechanics.potential import system_from_packing  # noqa: E402
