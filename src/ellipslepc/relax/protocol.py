@@ -94,11 +94,12 @@ PROTOCOLS = ("paper", "pressure", "regrow")
 PROTOCOLS_ATTR = {"paper": "compress-decompress", "pressure": "pressure-guided",
                   "regrow": "compress-decompress-regrow"}
 #: the regrow protocol doubles the step from the REGROW_AFTER-th step in a row that goes the same
-#: way as the last reversal's: after a reversal, bisection needs at most two such steps (from a
-#: jammed phi_a down to phi_a - s/2, up by s/4 twice to phi_a), so a third means the bracket's
-#: far end no longer holds, the configuration having rearranged.  The paper's protocol then goes
-#: on at the halved step: 3D N = 256, alpha = 1.01, seed 6 (inertia_scale "alpha") crept at
-#: 1.5e-8 a step, each step ending with V/N a hair under V_tol, for more than 900 steps
+#: way as the last reversal's.  While the bracket holds, bisection has at most one such step
+#: (from a jammed phi_a down to phi_a - s/2, unjammed: up by s/4, unjammed, and up by s/4 to
+#: phi_a, jammed again); a second means phi_a itself no longer is, and a third goes past it: the
+#: configuration has rearranged.  The paper's protocol goes on at the halved step: 3D N = 256,
+#: alpha = 1.01, seed 6 (inertia_scale "alpha") crept at 1.5e-8 a step, each step ending with
+#: V/N a hair under V_tol, for more than 900 steps
 REGROW_AFTER = 3
 #: the pressure protocol aims at this V/N (in units of V_tol): the middle of the window (1, 2)
 GUIDED_TARGET = 1.5
