@@ -228,7 +228,9 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     (relax vabove; newton_polish) instead of polishing it to the round-off floor first: the
     same decisions, so the same sequence of phi and the same phi_J; only the configuration a
     step starts from differs, within the minimiser's tolerance (docs/packing.md, "Protocol
-    steps").  The onset packing itself is always polished to the floor.
+    steps").  The onset packing itself is polished towards the floor (polish_onset); near
+    spheres the polish can stop above it on a state still sliding along the soft rotations
+    (docs/packing.md, "The onset packing is always polished": open).
     checkpoint: a .npz path; the protocol state (step k, phi, step size, direction, positions,
     orientations, semi-axes, history) is written there every `checkpoint_every` seconds and
     when the onset is found, and a call that finds it there carries on from it.  Every protocol
