@@ -737,7 +737,7 @@ def test_a_task_with_no_packing_left_keeps_its_uncounted_packings(monkeypatch, t
     assert uncounted == [[task.name, d] for d in [0.0] + sorted(task.dphi)]
 
 
-def test_a_variant_inertia_scale_reaches_jam_and_the_groups(monkeypatch):
+def test_variant_inertia_scale_and_protocol_reach_jam_and_the_groups(monkeypatch):
     """variants = [{inertia_scale = 'alpha', protocol = 'regrow'}]: the task's jam integrates
     FIRE with it and follows that onset protocol, the packings carry the resolved factor and
     the protocol, and the groups say which setting made them."""
