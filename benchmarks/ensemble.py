@@ -13,7 +13,8 @@ is done: phi_J, z and N_c at the onset and at the largest dphi (contact_stats, r
 removed; NaN where that packing unjammed, counted in the table), the protocol steps and how
 many of them grew the step (the regrow protocol's doublings), the FIRE
 steps (every fire_minimize call of the protocol, onset polish and ladder), Newton iterations,
-wall and CPU seconds.  A rerun with the same --out skips the lines already there, so a long
+wall and CPU seconds, and off_floor, the onset's residual over find_onset's target (10x the
+floor scale; above 1: the onset is not at the floor).  A rerun with the same --out skips the lines already there, so a long
 comparison goes on where it stopped; a file with rows of another case (dim, n, alpha, dphi),
 or not written by this benchmark, is refused (exit 2).  The table covers the asked seeds only:
 per setting the mean and standard deviation of phi_J and z,
@@ -42,6 +43,7 @@ warnings.filterwarnings("ignore", message="ks_2samp: Exact calculation unsuccess
 from ellipslepc.core.contacts import contact_stats  # noqa: E402
 from ellipslepc.mechanics.potential import system_from_packing  # noqa: E402
 from ellipslepc.relax import driver, protocol  # noqa: E402
+from ellipslepc.relax.fire import floor  # noqa: E402
 from ellipslepc.relax.sweep import parse_seeds  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")
@@ -72,15 +74,26 @@ def one(dim, n, alpha, seed, dphis, proto, scale, cnt):
     res = protocol.jam(n, dim, alpha, dphis=dphis, seed=seed, protocol=proto,
                        inertia_scale=scale)
     wall, cpu = time.perf_counter() - t, time.process_time() - cpu
-    on = contact_stats(system_from_packing(res.onset).forces().contacts, n, dim)
+    s_on = system_from_packing(res.onset)
+    on = contact_stats(s_on.forces().contacts, n, dim)
+    # the onset's residual over find_onset's target, 10x the floor scale: above 1, off the floor
+    off = res.onset.extra_attrs["residual_abs"] / (10 * floor(s_on))
     pk = res.packings[max(dphis)]
     st = contact_stats(system_from_packing(pk).forces().contacts, n, dim)
     grown = sum(b[3] > a[3] for a, b in zip(res.history, res.history[1:]))
     return dict(protocol=proto, inertia_scale=scale, seed=seed, phi_J=res.onset.phi_J,
                 z_onset=on.z, z=st.z, n_contacts=int(st.n_contacts),
                 unjammed=int(pk.extra_attrs.get("unjammed", 0)), steps=res.steps, grown=grown,
+                off_floor=float(off),
                 fire=cnt["fire"], newton=cnt["newton"], wall=round(wall, 2),
                 cpu=round(cpu, 2))
+
+
+def off_floor(rows):
+    """'k of n': the rows whose onset ended above find_onset's floor target (rows written before
+    off_floor was kept are not counted in n)."""
+    kept = [d["off_floor"] for d in rows if "off_floor" in d]
+    return f"{sum(x > 1 for x in kept)} of {len(kept)}" if kept else "-"
 
 
 def main(argv=None):
@@ -138,9 +151,9 @@ def main(argv=None):
                 done.append(row)
     print(f"\n{a.dim}D N = {a.n}, alpha = {a.alpha:g}, z at dphi = {max(dphis):g} ({out})")
     print("| protocol/inertia_scale | seeds | phi_J mean | phi_J sd | z onset mean | z mean | "
-          "z sd | unjammed | step grown | FIRE steps | Newton its | CPU s | same phi_J | "
-          "KS p (phi_J) | KS p (z) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "z sd | unjammed | step grown | onset off the floor | FIRE steps | Newton its | CPU s | "
+          "same phi_J | KS p (phi_J) | KS p (z) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     asked = set(parse_seeds(a.seeds))
     rows = {s: [d for d in done if key(d) == s and d["seed"] in asked] for s in settings}
     first = rows[settings[0]]
@@ -162,6 +175,7 @@ def main(argv=None):
         print(f"| {s} | {len(r)} | {phi.mean():.5f} | {phi.std(ddof=1) if len(r) > 1 else 0:.5f} "
               f"| {z0.mean():.4f} | {z.mean():.4f} | {z.std(ddof=1) if len(z) > 1 else 0:.4f} "
               f"| {sum(d['unjammed'] for d in r)} | {sum(d.get('grown', 0) > 0 for d in r)} | "
+              f"{off_floor(r)} | "
               f"{sum(d['fire'] for d in r):,} | {sum(d['newton'] for d in r):,} | "
               f"{sum(d['cpu'] for d in r):.0f} | {same} | {ks[0]} | {ks[1]} |")
 

@@ -681,6 +681,72 @@ def test_polish_onset_runs_the_rounds_only_while_they_gain(monkeypatch, gains, r
         assert r.residual <= target
 
 
+@pytest.mark.parametrize("dphi, vtol, inside", [(5e-9, 1e-16, True), (6e-9, 1.13e-16, False)])
+def test_a_window_step_above_the_floor_is_minimised_on_until_it_settles_or_leaves(dphi, vtol,
+                                                                                 inside):
+    """settle_onset on a real state off its minimum: an onset (2D N = 32, alpha = 1.5, seed 1,
+    V/N 1.98e-16) shrunk by dphi and not relaxed.  Where the minimum lies in the window it
+    ends there at the floor; where the minimum lies below vtol (a window drawn just above it)
+    FIRE stops as soon as V/N falls under vtol, off the floor: the step is unjammed."""
+    from types import SimpleNamespace
+    from ellipslepc.relax import jam, protocol
+    from ellipslepc.relax.driver import measured_residual
+    from ellipslepc.relax.fire import floor
+    on = jam(32, 2, 1.5, dphis=(), seed=1).onset
+    s = system_from_packing(on)
+    s.semi_axes = protocol._scaled(on.semi_axes.copy(), on.phi, on.phi - dphi, 2)
+    s.set_configuration(s.position.copy(), s.orientation.copy())
+    e0, res0 = s.energy(), measured_residual(s)[0]
+    target = 10 * floor(s)
+    assert vtol < e0 / on.N < 2 * vtol and res0 > 1e3 * target
+    r, steps = protocol.settle_onset(s, on.mass, on.inertia,
+                                     SimpleNamespace(energy=e0, residual=res0), vtol)
+    assert 0 < steps < protocol.SETTLE_STEPS
+    # (V at onset carries round-off of about 1e-9 of it: overlaps of 1e-8 from F ~ 1)
+    assert r.energy == pytest.approx(s.energy(), rel=1e-7) and r.energy < e0
+    assert r.residual == pytest.approx(measured_residual(s)[0], rel=1e-3)
+    if inside:
+        assert vtol < r.energy / on.N < 2 * vtol and r.residual <= target
+    else:
+        assert r.energy / on.N <= vtol and r.residual > target
+
+
+@pytest.mark.parametrize("drops, chunks", [([1e-3] * 5 + [1e-6], 6), ([1e-3] * 400, 100),
+                                           ([1e-3, 0.5], 2)])
+def test_settle_onset_runs_while_the_state_slides_in_the_window(monkeypatch, drops, chunks):
+    """settle_onset's chunks (stubs for FIRE and Newton; the residual stays above the target):
+    it goes on while each chunk lowers V by at least SETTLE_DROP of it and V/N stays in the
+    window; a chunk that gains less (a minimum above the target) is the last, as is one that
+    takes V/N under vtol, and SETTLE_CHUNKS bounds a slide that never ends."""
+    from types import SimpleNamespace
+    from ellipslepc.relax import protocol
+    from ellipslepc.relax.fire import MinResult
+    from ellipslepc.relax.newton import NewtonResult
+    N, vtol = 4, 1.0
+    state = dict(energy=1.5 * N, k=0)
+
+    class Sys:
+        semi_axes = np.ones((N, 2))
+
+        def energy(self):
+            return state["energy"]
+
+    def fire(*a, **k):
+        state["energy"] *= 1 - drops[state["k"]]
+        state["k"] += 1
+        return MinResult("maxsteps", False, protocol.SETTLE_STEPS, state["energy"], 1.0, 0, 0,
+                         0.0)
+    monkeypatch.setattr(protocol, "fire_minimize", fire)
+    monkeypatch.setattr(protocol, "newton_polish",
+                        lambda *a, **k: NewtonResult(1.0, k["maxit"], "maxit"))
+    monkeypatch.setattr(protocol, "floor", lambda s: 1e-3)
+    monkeypatch.setattr(protocol, "SETTLE_CHUNKS", 100)
+    r, steps = protocol.settle_onset(Sys(), None, None, SimpleNamespace(energy=1.5 * N,
+                                                                        residual=1.0), vtol)
+    assert state["k"] == chunks and steps == chunks * protocol.SETTLE_STEPS
+    assert r.energy == state["energy"] and r.residual == 1.0
+
+
 def test_fire_inertia_changes_the_path_not_the_minimum():
     """FIRE's moments of inertia are masses of the path only: from one perturbed jammed packing
     inside its basin, relax with the particles' own moments of inertia and with them scaled by

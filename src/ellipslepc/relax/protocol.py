@@ -41,6 +41,14 @@ ONSET_KICKS, ONSET_KICK_STEPS = 4, 500
 #: alone its relative residual was 2.4e-2)
 ONSET_ROUND_ITS, ONSET_ROUNDS, ONSET_ROUND_GAIN = 100, 20, 1.25
 
+#: ... and then, still above it with V/N in the window, the step is minimised on (settle_onset):
+#: FIRE in chunks of SETTLE_STEPS steps, each followed by a Newton polish of SETTLE_ITS
+#: iterations, while V/N stays in the window and each chunk lowers V by at least SETTLE_DROP of
+#: it (at most SETTLE_CHUNKS chunks).  A near-sphere onset can be a state sliding slowly along
+#: the soft rotations, not a minimum (2D N = 480, alpha = 1.005, seed 2: V/N 1.0116e-16 at 4,300x
+#: the floor scale after the rounds; FIRE lowers V by about 2.4e-3 of it per 20,000 steps)
+SETTLE_STEPS, SETTLE_ITS, SETTLE_DROP, SETTLE_CHUNKS = 20_000, 20, 1e-5, 100
+
 #: the named setting of inertia_scale (find_onset, jam): FIRE's moments of inertia times
 #: min(1, alpha - 1), 1 for disks and spheres
 INERTIA_ALPHA = "alpha"
@@ -186,6 +194,33 @@ def polish_onset(system, mass, inertia, comm=None):
     return r
 
 
+def settle_onset(system, mass, inertia, r, vtol, comm=None):
+    """Minimise on, in place, a window step that polish_onset left above its target (10x the
+    floor scale): FIRE (stopping at V/N <= vtol) in chunks of SETTLE_STEPS steps, each followed
+    by SETTLE_ITS Newton iterations, while V/N stays inside (vtol, 2 vtol), the residual above
+    the target, and each chunk lowers V by at least SETTLE_DROP of it (a minimum just above the
+    target stops after one chunk); at most SETTLE_CHUNKS chunks.  A state sliding along the
+    soft rotations leaves the window downwards and the step is decided unjammed, as the paper's
+    protocol decides a minimum below V_tol.  Returns (r, steps): r with the residual and energy
+    of the final state, and the FIRE steps run.  FIRE takes `comm`; Newton runs replicated."""
+    target = 10 * floor(system)
+    ftol = 1e-15 * system.semi_axes[:, 1].min()
+    N = system.N
+    steps = 0
+    for _ in range(SETTLE_CHUNKS):
+        if r.residual <= target or not vtol < r.energy / N < 2 * vtol:
+            break
+        before = r.energy
+        f = fire_minimize(system, mass, inertia, ftol=target, ftol_rel=0.0, vstop=vtol,
+                          maxsteps=SETTLE_STEPS, comm=comm)
+        steps += f.steps
+        r.residual = newton_polish(system, ftol=ftol, maxit=SETTLE_ITS, vstop=vtol).residual
+        r.energy = system.energy()
+        if not before - r.energy >= SETTLE_DROP * before:
+            break
+    return r, steps
+
+
 def newton_rounds(system, residual, ftol, target):
     """Newton in rounds of ONSET_ROUND_ITS iterations (at most ONSET_ROUNDS) while the residual
     is above `target` and each round divides it by ONSET_ROUND_GAIN; returns the last residual.
@@ -228,9 +263,10 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     (relax vabove; newton_polish) instead of polishing it to the round-off floor first: the
     same decisions, so the same sequence of phi and the same phi_J; only the configuration a
     step starts from differs, within the minimiser's tolerance (docs/packing.md, "Protocol
-    steps").  The onset packing itself is polished towards the floor (polish_onset); near
-    spheres the polish can stop above it on a state still sliding along the soft rotations
-    (docs/packing.md, "The onset packing is always polished": open).
+    steps").  The onset packing itself is polished to the floor (polish_onset); near spheres
+    the polish can stop above it on a state still sliding along the soft rotations, and such
+    a step is minimised on (settle_onset) until it is at the floor or leaves the window
+    (docs/packing.md, "A sliding onset is minimised on").
     checkpoint: a .npz path; the protocol state (step k, phi, step size, direction, positions,
     orientations, semi-axes, history) is written there every `checkpoint_every` seconds and
     when the onset is found, and a call that finds it there carries on from it.  Every protocol
@@ -307,6 +343,10 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
             # so polish it to the round-off floor, and decide on the polished V/N (replicated
             # on every rank, as the protocol steps: the decision is the one-rank decision)
             r = polish_onset(system, pk.mass, inertia, comm=comm)
+            # still above the floor: a state sliding along the soft rotations rather than a
+            # minimum in the window; minimise it on until it settles or leaves the window
+            # (docs/packing.md, "A sliding onset is minimised on")
+            r, _ = settle_onset(system, pk.mass, inertia, r, vtol, comm=comm)
             vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
         history.append((phi, vn, direction, step))
