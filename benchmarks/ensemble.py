@@ -18,7 +18,7 @@ floor scale; above 1: the onset is not at the floor).  A rerun with the same --o
 comparison goes on where it stopped; a file with rows of another case (dim, n, alpha, dphi),
 or not written by this benchmark, is refused (exit 2).  The table covers the asked seeds only:
 per setting the mean and standard deviation of phi_J and z,
-the total FIRE steps and CPU, the seeds whose phi_J is bitwise the first setting's, and the
+the onsets off the floor, the total FIRE steps and CPU, the seeds whose phi_J is bitwise the first setting's, and the
 two-sample Kolmogorov-Smirnov p-values of phi_J and z (scipy.stats.ks_2samp) between the first
 setting and each other one.  Rows without a protocol (written before --protocol) are the
 paper's.  One thread
