@@ -728,6 +728,9 @@ def test_settle_onset_runs_while_the_state_slides_in_the_window(monkeypatch, dro
     class Sys:
         semi_axes = np.ones((N, 2))
 
+        def __init__(self):
+            self.N = N
+
         def energy(self):
             return state["energy"]
 

@@ -44,9 +44,13 @@ ONSET_ROUND_ITS, ONSET_ROUNDS, ONSET_ROUND_GAIN = 100, 20, 1.25
 #: ... and then, still above it with V/N in the window, the step is minimised on (settle_onset):
 #: FIRE in chunks of SETTLE_STEPS steps, each followed by a Newton polish of SETTLE_ITS
 #: iterations, while V/N stays in the window and each chunk lowers V by at least SETTLE_DROP of
-#: it (at most SETTLE_CHUNKS chunks).  A near-sphere onset can be a state sliding slowly along
-#: the soft rotations, not a minimum (2D N = 480, alpha = 1.005, seed 2: V/N 1.0116e-16 at 4,300x
-#: the floor scale after the rounds; FIRE lowers V by about 2.4e-3 of it per 20,000 steps)
+#: it (at most SETTLE_CHUNKS chunks), FIRE's moments of inertia scaled by at most
+#: min(1, alpha - 1).  A near-sphere onset can be a state sliding slowly along the soft
+#: rotations, not a minimum (2D N = 480, alpha = 1.005, seed 2: V/N 1.0116e-16 at 4,300x the
+#: floor scale after the rounds; FIRE with the particles' own inertia lowers V by about 2.4e-3
+#: of it per 20,000 steps, with the rotations' scaled by alpha - 1 about 14x as far; 2D N = 256,
+#: alpha = 1.005, seed 2 slid by 1e-3 to 4e-3 of V per chunk with its own, and 100 chunks did
+#: not take it out of the window)
 SETTLE_STEPS, SETTLE_ITS, SETTLE_DROP, SETTLE_CHUNKS = 20_000, 20, 1e-5, 100
 
 #: the named setting of inertia_scale (find_onset, jam): FIRE's moments of inertia times
@@ -199,10 +203,15 @@ def settle_onset(system, mass, inertia, r, vtol, comm=None):
     floor scale): FIRE (stopping at V/N <= vtol) in chunks of SETTLE_STEPS steps, each followed
     by SETTLE_ITS Newton iterations, while V/N stays inside (vtol, 2 vtol), the residual above
     the target, and each chunk lowers V by at least SETTLE_DROP of it (a minimum just above the
-    target stops after one chunk); at most SETTLE_CHUNKS chunks.  A state sliding along the
-    soft rotations leaves the window downwards and the step is decided unjammed, as the paper's
-    protocol decides a minimum below V_tol.  Returns (r, steps): r with the residual and energy
-    of the final state, and the FIRE steps run.  FIRE takes `comm`; Newton runs replicated."""
+    target stops after one chunk); at most SETTLE_CHUNKS chunks, after which the step is
+    decided on its V/N as it stands (its residual is stored with it).  A state sliding along
+    the soft rotations leaves the window downwards and the step is decided unjammed, as the
+    paper's protocol decides a minimum below V_tol.
+    inertia: FIRE's moments of inertia; find_onset gives the rotations' scaled by
+    min(1, alpha - 1), or by its inertia_scale where that is smaller (the minima do not depend
+    on it, and a sliding state moves along the soft rotations).
+    Returns (r, steps): r with the residual and energy of the final state, and the FIRE steps
+    run.  FIRE takes `comm`; Newton runs replicated."""
     target = 10 * floor(system)
     ftol = 1e-15 * system.semi_axes[:, 1].min()
     N = system.N
@@ -284,6 +293,8 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     dim, N = pk.dim, pk.N
     c_inertia = resolve_inertia_scale(inertia_scale, pk.alpha)
     inertia = pk.inertia * c_inertia       # FIRE's moments of inertia (the minima: pk's own)
+    # settle_onset's: the rotations' at most min(1, alpha - 1), where a sliding state moves
+    inertia_settle = pk.inertia * min(c_inertia, resolve_inertia_scale(INERTIA_ALPHA, pk.alpha))
     pos, mu, semi = pk.position.copy(), pk.orientation.copy(), pk.semi_axes.copy()
     phi = pk.phi
     step = step0
@@ -346,7 +357,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
             # still above the floor: a state sliding along the soft rotations rather than a
             # minimum in the window; minimise it on until it settles or leaves the window
             # (docs/packing.md, "A sliding onset is minimised on")
-            r, _ = settle_onset(system, pk.mass, inertia, r, vtol, comm=comm)
+            r, _ = settle_onset(system, pk.mass, inertia_settle, r, vtol, comm=comm)
             vn = r.energy / N
         pos, mu = system.position.copy(), system.orientation.copy()
         history.append((phi, vn, direction, step))

@@ -1,0 +1,77 @@
+"""The kept shards of a study whose onset is not at the round-off floor, and (with --set-aside)
+those shards moved out of the parts directory, so that the study makes those tasks again.
+
+    ./run py studies/runs/off_floor.py studies/runs/finite-size/results.h5.parts
+    ./run py studies/runs/off_floor.py out/finite-size/results.h5.parts --set-aside DIR
+
+For every task<k>.h5 the onset packing's residual, max_i max(|F_i|, |T_i| / B_i) measured again
+from its stored configuration, over find_onset's target, 10x the floor scale
+(ellipslepc.relax.fire.floor): above 1, the onset was decided on a state the polish left above
+the floor, which find_onset now minimises on (relax.protocol.settle_onset), so that task's
+packings would not be found again by today's code.  One line per onset; the exit status is 0.
+--set-aside DIR moves the shards above 1 into DIR (created; a shard already there is refused,
+nothing moved), together with their tasks' protocol checkpoints.
+"""
+import argparse
+import glob
+import os
+import shutil
+import sys
+
+import h5py
+
+from ellipslepc.mechanics.potential import System
+from ellipslepc.relax.driver import measured_residual
+from ellipslepc.relax.fire import floor
+
+
+def onsets(path):
+    """(group name, residual over target, relative residual, V/N) of each onset in a shard."""
+    out = []
+    with h5py.File(path, "r") as f:
+        def visit(name, o):
+            if isinstance(o, h5py.Group) and name.endswith("/onset"):
+                s = System(o["position"][()], o["orientation"][()], o["semi_axes"][()],
+                           o["box"][()])
+                res, rel = measured_residual(s)
+                out.append((name[:-len("/onset")], res / (10 * floor(s)), rel, s.energy() / s.N))
+        f.visititems(visit)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("parts")
+    ap.add_argument("--set-aside", metavar="DIR")
+    a = ap.parse_args(argv)
+    if not os.path.isdir(a.parts):
+        print(f"off_floor: {a.parts}: no such directory", file=sys.stderr)
+        return 2
+    off = []
+    for p in sorted(glob.glob(os.path.join(a.parts, "task*.h5"))):
+        for name, ratio, rel, vn in onsets(p):
+            flag = "OFF" if ratio > 1 else ""
+            print(f"{os.path.basename(p)} {name:34s} V/N={vn:.4e} residual {rel:.1e} of the "
+                  f"contact force, {ratio:8.2f}x the target {flag}")
+            if ratio > 1:
+                off.append(p)
+    print(f"{len(set(off))} shard(s) with an onset above the target")
+    if a.set_aside and off:
+        os.makedirs(a.set_aside, exist_ok=True)
+        moves = []
+        for p in sorted(set(off)):
+            stem = os.path.basename(p)[:-len(".h5")]
+            for q in [p] + glob.glob(os.path.join(a.parts, stem + ".jam.*.ckpt")):
+                dst = os.path.join(a.set_aside, os.path.basename(q))
+                if os.path.exists(dst):
+                    print(f"off_floor: {dst} exists; nothing moved", file=sys.stderr)
+                    return 2
+                moves.append((q, dst))
+        for q, dst in moves:
+            shutil.move(q, dst)
+            print(f"set aside {q} -> {dst}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
