@@ -1,11 +1,13 @@
 """Onset ensembles of two settings side by side: phi_J, z and the cost per seed.
 
     ./run bench ensemble --dim 3 --n 256 --alpha 1.01 --seeds 1-16 --inertia-scale 1,alpha
-                         [--protocol paper,regrow] [--dphi 1e-6,1e-4]
+                         [--protocol paper,regrow] [--settings paper/1,regrow/alpha]
+                         [--dphi 1e-6,1e-4]
                          [--out benchmarks/out/ensemble_3d_N256_a1.01.jsonl]
 
 For each setting, a value of --protocol (relax.protocol.PROTOCOLS; default paper) with one of
---inertia-scale (find_onset's inertia_scale; 1: the particles' own moments of inertia), and
+--inertia-scale (find_onset's inertia_scale; 1: the particles' own moments of inertia), or
+each pair of --settings, and
 each seed, `jam` makes the onset and the ladder of
 --dphi (from the smallest, as the studies' ladders go: a 3D near-sphere onset can unjam when
 compressed by 1e-4 in one jump); one JSON line per (setting, seed) goes to --out as soon as it
@@ -41,6 +43,7 @@ from scipy.stats import ks_2samp  # noqa: E402
 warnings.filterwarnings("ignore", message="ks_2samp: Exact calculation unsuccessful")
 
 from ellipslepc.core.contacts import contact_stats  # noqa: E402
+from ellipslepc.errors import InputError  # noqa: E402
 from ellipslepc.mechanics.potential import system_from_packing  # noqa: E402
 from ellipslepc.relax import driver, protocol  # noqa: E402
 from ellipslepc.relax.fire import floor  # noqa: E402
@@ -107,15 +110,34 @@ def main(argv=None):
                     help="comma-separated settings: numbers or 'alpha' (min(1, alpha - 1))")
     ap.add_argument("--protocol", default="paper",
                     help=f"comma-separated onset protocols ({', '.join(protocol.PROTOCOLS)})")
+    ap.add_argument("--settings", default=None,
+                    help="comma-separated protocol/inertia_scale pairs (paper/1,regrow/alpha) "
+                         "instead of every --protocol with every --inertia-scale")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    protos = a.protocol.split(",")
-    if not set(protos) <= set(protocol.PROTOCOLS):
-        ap.error(f"--protocol: each of {', '.join(protocol.PROTOCOLS)}, got {a.protocol!r}")
+
+    def scale_of(x):
+        try:
+            return x if x == protocol.INERTIA_ALPHA else float(x)
+        except ValueError:
+            ap.error(f"inertia scale: a number or {protocol.INERTIA_ALPHA!r}, got {x!r}")
+    if a.settings:
+        pairs = [x.split("/") for x in a.settings.split(",")]
+        if not all(len(p) == 2 for p in pairs):
+            ap.error(f"--settings: protocol/inertia_scale pairs, got {a.settings!r}")
+        pairs = [(p, scale_of(c)) for p, c in pairs]
+    else:
+        pairs = [(p, scale_of(c)) for p in a.protocol.split(",")
+                 for c in a.inertia_scale.split(",")]
+    if not {p for p, _ in pairs} <= set(protocol.PROTOCOLS):
+        ap.error(f"protocol: each of {', '.join(protocol.PROTOCOLS)}, got "
+                 f"{sorted({p for p, _ in pairs})}")
     dphis = tuple(sorted(float(x) for x in a.dphi.split(",")))
-    scales = [s if s == protocol.INERTIA_ALPHA else float(s) for s in a.inertia_scale.split(",")]
-    for s in scales:
-        protocol.resolve_inertia_scale(s, a.alpha)
+    for _, c in pairs:
+        try:
+            protocol.resolve_inertia_scale(c, a.alpha)
+        except InputError as e:
+            ap.error(str(e))
     out = a.out or os.path.join(OUT, f"ensemble_{a.dim}d_N{a.n}_a{a.alpha:g}.jsonl")
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     case = dict(dim=a.dim, n=a.n, alpha=a.alpha, dphi=list(dphis))
@@ -135,20 +157,18 @@ def main(argv=None):
             return 2
     def key(d):
         return f"{d.get('protocol', 'paper')}/{d['inertia_scale']}"
-    settings = [f"{p}/{s}" for p in protos for s in scales]
+    settings = [f"{p}/{c}" for p, c in pairs]
     have = {(key(d), d["seed"]) for d in done}
     cnt = _counted()
     for seed in parse_seeds(a.seeds):         # seed by seed, so that a partial run is paired
-        for proto in protos:
-            for scale in scales:
-                if (f"{proto}/{scale}", seed) in have:
-                    continue
-                row = dict(case=case,
-                           **one(a.dim, a.n, a.alpha, seed, dphis, proto, scale, cnt))
-                print(json.dumps(row), flush=True)
-                with open(out, "a") as f:
-                    f.write(json.dumps(row) + "\n")
-                done.append(row)
+        for proto, scale in pairs:
+            if (f"{proto}/{scale}", seed) in have:
+                continue
+            row = dict(case=case, **one(a.dim, a.n, a.alpha, seed, dphis, proto, scale, cnt))
+            print(json.dumps(row), flush=True)
+            with open(out, "a") as f:
+                f.write(json.dumps(row) + "\n")
+            done.append(row)
     print(f"\n{a.dim}D N = {a.n}, alpha = {a.alpha:g}, z at dphi = {max(dphis):g} ({out})")
     print("| protocol/inertia_scale | seeds | phi_J mean | phi_J sd | z onset mean | z mean | "
           "z sd | unjammed | step grown | onset off the floor | FIRE steps | Newton its | CPU s | "
