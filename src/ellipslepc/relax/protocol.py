@@ -49,8 +49,8 @@ ONSET_ROUND_ITS, ONSET_ROUNDS, ONSET_ROUND_GAIN = 100, 20, 1.25
 #: rotations, not a minimum (2D N = 480, alpha = 1.005, seed 2: V/N 1.0116e-16 at 4,300x the
 #: floor scale after the rounds; FIRE with the particles' own inertia lowers V by about 2.4e-3
 #: of it per 20,000 steps, with the rotations' scaled by alpha - 1 about 14x as far; 2D N = 256,
-#: alpha = 1.005, seed 2 slid by 1e-3 to 4e-3 of V per chunk with its own, and 100 chunks did
-#: not take it out of the window)
+#: alpha = 1.005, seed 2 slid by 3e-4 to 3e-3 of V per chunk with its own inertia and ended
+#: 87x above the target after 100 chunks, and with the scaled one reached the floor in 34)
 SETTLE_STEPS, SETTLE_ITS, SETTLE_DROP, SETTLE_CHUNKS = 20_000, 20, 1e-5, 100
 
 #: the named setting of inertia_scale (find_onset, jam): FIRE's moments of inertia times
