@@ -711,6 +711,43 @@ def test_a_window_step_above_the_floor_is_minimised_on_until_it_settles_or_leave
         assert r.energy / on.N <= vtol and r.residual > target
 
 
+def test_find_onset_decides_a_step_above_the_floor_on_its_settled_state(monkeypatch):
+    """find_onset's wiring of settle_onset (2D N = 32, alpha = 1.5, seed 1): a window step whose
+    polish stays above the floor goes to settle_onset, with FIRE's rotational inertia scaled by
+    min(1, alpha - 1) = 0.5, and the step is decided on the V/N settle_onset leaves: below V_tol
+    the protocol goes on (and compresses again), inside the window the step is the onset.
+    relax is made to report every window step above the floor, polish_onset to leave it there,
+    and settle_onset is a stub that says "unjammed" the first time."""
+    from ellipslepc.relax import jam, protocol
+    vtol = protocol.V_TOL
+    relax0 = protocol.relax
+    calls = []
+
+    def relax(system, *a, **k):
+        r = relax0(system, *a, **k)
+        if vtol < r.energy / system.N < 2 * vtol:
+            r.residual = 1.0
+        return r
+
+    def settle(system, mass, inertia, r, vt, comm=None):
+        calls.append((inertia.copy(), r.energy / system.N))
+        if len(calls) == 1:
+            r.energy = 0.5 * vt * system.N
+        return r, 0
+    monkeypatch.setattr(protocol, "relax", relax)
+    monkeypatch.setattr(protocol, "polish_onset", lambda system, mass, inertia, comm=None:
+                        relax0(system, mass, inertia, ftol=1e-15 * system.semi_axes[:, 1].min()))
+    monkeypatch.setattr(protocol, "settle_onset", settle)
+    res = jam(32, 2, 1.5, dphis=(), seed=1)
+    assert len(calls) >= 2
+    assert all(np.allclose(c[0], 0.5 * res.onset.inertia) for c in calls)
+    h = res.history
+    first = next(k for k, x in enumerate(h) if x[1] == 0.5 * vtol)
+    assert vtol < calls[0][1] < 2 * vtol          # the step was in the window before settling
+    assert h[first + 1][0] > h[first][0]          # decided unjammed: the next step compresses
+    assert vtol < h[-1][1] < 2 * vtol and h[-1][1] == calls[-1][1]
+
+
 @pytest.mark.parametrize("drops, chunks", [([1e-3] * 5 + [1e-6], 6), ([1e-3] * 400, 100),
                                            ([1e-3, 0.5], 2)])
 def test_settle_onset_runs_while_the_state_slides_in_the_window(monkeypatch, drops, chunks):
