@@ -15,12 +15,13 @@ is done: phi_J, z and N_c at the onset and at the largest dphi (contact_stats, r
 removed; NaN where that packing unjammed, counted in the table), the protocol steps and how
 many of them grew the step (the regrow protocol's doublings), the FIRE
 steps (every fire_minimize call of the protocol, onset polish and ladder), Newton iterations,
-wall and CPU seconds, and off_floor, the onset's residual over find_onset's target (10x the
-floor scale; above 1: the onset is not at the floor).  A rerun with the same --out skips the lines already there, so a long
+wall and CPU seconds, off_floor, the onset's residual over find_onset's target (10x the
+floor scale; above 1: the onset is not at the floor), and settled, the window steps that
+find_onset minimised on (relax.protocol.settle_onset) because their polish stopped above it.  A rerun with the same --out skips the lines already there, so a long
 comparison goes on where it stopped; a file with rows of another case (dim, n, alpha, dphi),
 or not written by this benchmark, is refused (exit 2).  The table covers the asked seeds only:
 per setting the mean and standard deviation of phi_J and z,
-the onsets off the floor, the total FIRE steps and CPU, the seeds whose phi_J is bitwise the first setting's, and the
+the seeds with a settled window step, the onsets off the floor, the total FIRE steps and CPU, the seeds whose phi_J is bitwise the first setting's, and the
 two-sample Kolmogorov-Smirnov p-values of phi_J and z (scipy.stats.ks_2samp) between the first
 setting and each other one.  Rows without a protocol (written before --protocol) are the
 paper's.  One thread
@@ -53,9 +54,10 @@ OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")
 
 
 def _counted():
-    """Count FIRE steps and Newton iterations of every call the protocol makes."""
-    cnt = dict(fire=0, newton=0)
-    f0, n0 = driver.fire_minimize, driver.newton_polish
+    """Count FIRE steps and Newton iterations of every call the protocol makes, and the window
+    steps settle_onset minimised on."""
+    cnt = dict(fire=0, newton=0, settled=0)
+    f0, n0, s0 = driver.fire_minimize, driver.newton_polish, protocol.settle_onset
 
     def fire(*a, **k):
         r = f0(*a, **k)
@@ -66,13 +68,19 @@ def _counted():
         r = n0(*a, **k)
         cnt["newton"] += r.iterations
         return r
+
+    def settle(*a, **k):
+        r, steps = s0(*a, **k)
+        cnt["settled"] += steps > 0
+        return r, steps
     driver.fire_minimize = protocol.fire_minimize = fire
     driver.newton_polish = protocol.newton_polish = newton
+    protocol.settle_onset = settle
     return cnt
 
 
 def one(dim, n, alpha, seed, dphis, proto, scale, cnt):
-    cnt.update(fire=0, newton=0)
+    cnt.update(fire=0, newton=0, settled=0)
     t, cpu = time.perf_counter(), time.process_time()
     res = protocol.jam(n, dim, alpha, dphis=dphis, seed=seed, protocol=proto,
                        inertia_scale=scale)
@@ -87,9 +95,15 @@ def one(dim, n, alpha, seed, dphis, proto, scale, cnt):
     return dict(protocol=proto, inertia_scale=scale, seed=seed, phi_J=res.onset.phi_J,
                 z_onset=on.z, z=st.z, n_contacts=int(st.n_contacts),
                 unjammed=int(pk.extra_attrs.get("unjammed", 0)), steps=res.steps, grown=grown,
-                off_floor=float(off),
+                off_floor=float(off), settled=cnt["settled"],
                 fire=cnt["fire"], newton=cnt["newton"], wall=round(wall, 2),
                 cpu=round(cpu, 2))
+
+
+def counted(rows, key):
+    """'k of n': the rows with a positive `key` (rows written before it was kept: not in n)."""
+    kept = [d[key] for d in rows if key in d]
+    return f"{sum(x > 0 for x in kept)} of {len(kept)}" if kept else "-"
 
 
 def off_floor(rows):
@@ -171,9 +185,10 @@ def main(argv=None):
             done.append(row)
     print(f"\n{a.dim}D N = {a.n}, alpha = {a.alpha:g}, z at dphi = {max(dphis):g} ({out})")
     print("| protocol/inertia_scale | seeds | phi_J mean | phi_J sd | z onset mean | z mean | "
-          "z sd | unjammed | step grown | onset off the floor | FIRE steps | Newton its | CPU s | "
+          "z sd | unjammed | step grown | settled | onset off the floor | FIRE steps | Newton its | "
+          "CPU s | "
           "same phi_J | KS p (phi_J) | KS p (z) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     asked = set(parse_seeds(a.seeds))
     rows = {s: [d for d in done if key(d) == s and d["seed"] in asked] for s in settings}
     first = rows[settings[0]]
@@ -195,7 +210,7 @@ def main(argv=None):
         print(f"| {s} | {len(r)} | {phi.mean():.5f} | {phi.std(ddof=1) if len(r) > 1 else 0:.5f} "
               f"| {z0.mean():.4f} | {z.mean():.4f} | {z.std(ddof=1) if len(z) > 1 else 0:.4f} "
               f"| {sum(d['unjammed'] for d in r)} | {sum(d.get('grown', 0) > 0 for d in r)} | "
-              f"{off_floor(r)} | "
+              f"{counted(r, 'settled')} | {off_floor(r)} | "
               f"{sum(d['fire'] for d in r):,} | {sum(d['newton'] for d in r):,} | "
               f"{sum(d['cpu'] for d in r):.0f} | {same} | {ks[0]} | {ks[1]} |")
 
