@@ -100,17 +100,11 @@ def one(dim, n, alpha, seed, dphis, proto, scale, cnt):
                 cpu=round(cpu, 2))
 
 
-def counted(rows, key):
-    """'k of n': the rows with a positive `key` (rows written before it was kept: not in n)."""
+def counted(rows, key, above=0.0):
+    """'k of n': the rows whose `key` is above `above` (rows written before the key was kept are
+    not in n): 'settled' above 0, 'off_floor' above 1 (the onset above find_onset's target)."""
     kept = [d[key] for d in rows if key in d]
-    return f"{sum(x > 0 for x in kept)} of {len(kept)}" if kept else "-"
-
-
-def off_floor(rows):
-    """'k of n': the rows whose onset ended above find_onset's floor target (rows written before
-    off_floor was kept are not counted in n)."""
-    kept = [d["off_floor"] for d in rows if "off_floor" in d]
-    return f"{sum(x > 1 for x in kept)} of {len(kept)}" if kept else "-"
+    return f"{sum(x > above for x in kept)} of {len(kept)}" if kept else "-"
 
 
 def main(argv=None):
@@ -210,7 +204,7 @@ def main(argv=None):
         print(f"| {s} | {len(r)} | {phi.mean():.5f} | {phi.std(ddof=1) if len(r) > 1 else 0:.5f} "
               f"| {z0.mean():.4f} | {z.mean():.4f} | {z.std(ddof=1) if len(z) > 1 else 0:.4f} "
               f"| {sum(d['unjammed'] for d in r)} | {sum(d.get('grown', 0) > 0 for d in r)} | "
-              f"{counted(r, 'settled')} | {off_floor(r)} | "
+              f"{counted(r, 'settled')} | {counted(r, 'off_floor', 1.0)} | "
               f"{sum(d['fire'] for d in r):,} | {sum(d['newton'] for d in r):,} | "
               f"{sum(d['cpu'] for d in r):.0f} | {same} | {ks[0]} | {ks[1]} |")
 
