@@ -787,6 +787,71 @@ def test_settle_onset_runs_while_the_state_slides_in_the_window(monkeypatch, dro
     assert r.energy == state["energy"] and r.residual == 1.0
 
 
+def test_settle_minimises_a_jammed_state_above_the_window_to_the_floor():
+    """settle with no upper bound (the ladder's use) on a real state off its minimum: an onset
+    (2D N = 32, alpha = 1.5, seed 1) grown by dphi = 1e-6 and not relaxed, V/N far above the
+    onset window.  settle_onset leaves it alone (it is not a window step); settle with
+    (V_tol, inf) takes it to the floor target with V/N still above V_tol (it stays jammed)."""
+    import math
+    from types import SimpleNamespace
+    from ellipslepc.relax import jam, protocol
+    from ellipslepc.relax.driver import measured_residual
+    from ellipslepc.relax.fire import floor
+    vtol = protocol.V_TOL
+    on = jam(32, 2, 1.5, dphis=(), seed=1).onset
+    s = system_from_packing(on)
+    s.semi_axes = protocol._scaled(on.semi_axes.copy(), on.phi, on.phi + 1e-6, 2)
+    s.set_configuration(s.position.copy(), s.orientation.copy())
+    e0, res0 = s.energy(), measured_residual(s)[0]
+    target = 10 * floor(s)
+    assert e0 / on.N > 100 * vtol and res0 > 1e3 * target
+    r, steps = protocol.settle_onset(s, on.mass, on.inertia,
+                                     SimpleNamespace(energy=e0, residual=res0), vtol)
+    assert steps == 0 and r.residual == res0
+    r, steps = protocol.settle(s, on.mass, on.inertia, SimpleNamespace(energy=e0, residual=res0),
+                               vtol, math.inf)
+    assert steps > 0 and r.residual <= target and r.energy / on.N > vtol
+    assert r.residual == pytest.approx(measured_residual(s)[0], rel=1e-3)
+
+
+def test_a_ladder_packing_relax_leaves_above_the_floor_is_settled(monkeypatch):
+    """jam's ladder (2D N = 32, alpha = 1.5, seed 1, dphi = 1e-6, 1e-4): a packing relax counts
+    converged above 10x the floor scale goes to settle, with FIRE's rotational inertia scaled
+    by min(1, alpha - 1) = 0.5, V/N bounded below by V_tol only, and the packing stored is the
+    state settle leaves.  relax is made to report every ladder packing above the floor; settle
+    is a stub that moves one particle by 1e-12 and says it reached the floor."""
+    import math
+    from ellipslepc.relax import jam, protocol
+    relax0 = protocol.relax
+    calls = []
+
+    def relax(system, *a, **k):
+        r = relax0(system, *a, **k)
+        if k.get("vstop", -1.0) < 0 and "vgone" in k:         # a rung of the ladder
+            r.residual = 1.0
+        return r
+
+    def settle(system, mass, inertia, r, vlow, vhigh, comm=None):
+        pos = system.position.copy()
+        pos[0, 0] += 1e-12
+        system.set_configuration(pos, system.orientation.copy())
+        calls.append((inertia.copy(), vlow, vhigh, pos))
+        r.residual = 0.0
+        return r, 1
+    monkeypatch.setattr(protocol, "relax", relax)
+    monkeypatch.setattr(protocol, "settle", settle)
+    res = jam(32, 2, 1.5, dphis=(1e-6, 1e-4), seed=1)
+    assert len(calls) == 2
+    for (inertia, vlow, vhigh, pos), dphi in zip(calls, (1e-6, 1e-4)):
+        assert np.allclose(inertia, 0.5 * res.onset.inertia)
+        assert vlow == protocol.V_TOL and vhigh == math.inf
+        assert np.array_equal(res.packings[dphi].position, pos)
+    monkeypatch.setattr(protocol, "relax", relax0)
+    calls.clear()
+    res = jam(32, 2, 1.5, dphis=(1e-6,), seed=1, minimizer="cg")   # TAO's packings: as they end
+    assert not calls
+
+
 def test_fire_inertia_changes_the_path_not_the_minimum():
     """FIRE's moments of inertia are masses of the path only: from one perturbed jammed packing
     inside its basin, relax with the particles' own moments of inertia and with them scaled by

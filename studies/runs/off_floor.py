@@ -1,16 +1,18 @@
-"""The kept shards of a study whose onset is not at the round-off floor, and (with --set-aside)
+"""The kept shards of a study with a packing not at the round-off floor, and (with --set-aside)
 those shards moved out of the parts directory, so that the study makes those tasks again.
 
     ./run py studies/runs/off_floor.py studies/runs/finite-size/results.h5.parts
     ./run py studies/runs/off_floor.py out/finite-size/results.h5.parts --set-aside DIR
 
-For every task<k>.h5 the onset packing's residual, max_i max(|F_i|, |T_i| / B_i) measured again
-from its stored configuration, over find_onset's target, 10x the floor scale
-(ellipslepc.relax.fire.floor): above 1, the onset was decided on a state the polish left above
-the floor, which find_onset now minimises on (relax.protocol.settle_onset), so that task's
-packings would not be found again by today's code.  One line per onset; the exit status is 0.
---set-aside DIR moves the shards above 1 into DIR (created; a shard already there is refused,
-nothing moved), together with their tasks' protocol checkpoints.
+For every packing of every task<k>.h5 (the onset and the ladder) its residual,
+max_i max(|F_i|, |T_i| / B_i) measured again from its stored configuration, over the settle
+target, 10x the floor scale (ellipslepc.relax.fire.floor): above 1, the packing was stored
+from a state the polish left above the floor, which the protocol now minimises on
+(relax.protocol.settle: find_onset's window steps, jam's ladder), so that task's packings would
+not be found again by today's code (damped MD's and the V_tol rule's packings, kept as they
+end, are not measured).  One line per packing; the exit status is 0.
+--set-aside DIR moves the shards with a packing above 1 into DIR (created; a shard already there
+is refused, nothing moved), together with their tasks' protocol checkpoints.
 """
 import argparse
 import glob
@@ -25,16 +27,23 @@ from ellipslepc.relax.driver import measured_residual
 from ellipslepc.relax.fire import floor
 
 
-def onsets(path):
-    """(group name, residual over target, relative residual, V/N) of each onset in a shard."""
+def as_they_end(attrs):
+    """A packing the protocol keeps as its minimiser ends it, not at the floor: damped MD's
+    (minimizer md) and the paper's V_tol stop rule's (stop vtol).  Not measured."""
+    return attrs.get("minimizer") == "md" or attrs.get("stop") == "vtol"
+
+
+def packings(path):
+    """(group name, residual over target, relative residual, V/N) of each packing in a shard."""
     out = []
     with h5py.File(path, "r") as f:
         def visit(name, o):
-            if isinstance(o, h5py.Group) and name.endswith("/onset"):
+            if (isinstance(o, h5py.Group) and "position" in o and "semi_axes" in o
+                    and not as_they_end(o.attrs)):
                 s = System(o["position"][()], o["orientation"][()], o["semi_axes"][()],
                            o["box"][()])
                 res, rel = measured_residual(s)
-                out.append((name[:-len("/onset")], res / (10 * floor(s)), rel, s.energy() / s.N))
+                out.append((name, res / (10 * floor(s)), rel, s.energy() / s.N))
         f.visititems(visit)
     return out
 
@@ -49,13 +58,13 @@ def main(argv=None):
         return 2
     off = []
     for p in sorted(glob.glob(os.path.join(a.parts, "task*.h5"))):
-        for name, ratio, rel, vn in onsets(p):
+        for name, ratio, rel, vn in packings(p):
             flag = "OFF" if ratio > 1 else ""
-            print(f"{os.path.basename(p)} {name:34s} V/N={vn:.4e} residual {rel:.1e} of the "
+            print(f"{os.path.basename(p)} {name:44s} V/N={vn:.4e} residual {rel:.1e} of the "
                   f"contact force, {ratio:8.2f}x the target {flag}")
             if ratio > 1:
                 off.append(p)
-    print(f"{len(set(off))} shard(s) with an onset above the target")
+    print(f"{len(set(off))} shard(s) with a packing above the target")
     if a.set_aside and off:
         os.makedirs(a.set_aside, exist_ok=True)
         moves = []

@@ -12,6 +12,7 @@ successive FIRE steps, so that V_tol also sets how accurate the packings are (Fi
 """
 from __future__ import annotations
 
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -96,6 +97,13 @@ def _system(pos, mu, semi, box, model):
 #: had V/N > V_tol, and compression only raises the minimum of a jammed basin): FIRE stops there
 #: (relax vgone) instead of running to its step limit
 LADDER_UNJAMMED = 1e-4
+
+#: the ladder minimisers whose packings relax leaves above 10x the floor scale are minimised on
+#: (settle, as a window step of the onset search): FIRE's and the auto FIRE + Newton path (2D
+#: N = 480, alpha = 1.001, seed 1, dphi = 1e-8: relax stopped at 200x the floor scale, the
+#: torques unbalanced, and the zero-mode count of H had a gap of 1.8e5 only; one settle chunk
+#: took it to 3.4x, gap 2.6e7); damped MD's and TAO's packings are kept as they end
+LADDER_SETTLE_MINIMIZERS = ("auto", "fire")
 
 #: the onset protocols (find_onset, jam): "paper" is the paper's compress/decompress with a halved
 #: step at each reversal (Sec. II B); "pressure" places each step after the first jammed one
@@ -198,18 +206,16 @@ def polish_onset(system, mass, inertia, comm=None):
     return r
 
 
-def settle_onset(system, mass, inertia, r, vtol, comm=None):
-    """Minimise on, in place, a window step that polish_onset left above its target (10x the
-    floor scale): FIRE (stopping at V/N <= vtol) in chunks of SETTLE_STEPS steps, each followed
-    by SETTLE_ITS Newton iterations, while V/N stays inside (vtol, 2 vtol), the residual above
-    the target, and each chunk lowers V by at least SETTLE_DROP of it (a minimum just above the
-    target stops after one chunk); at most SETTLE_CHUNKS chunks, after which the step is
-    decided on its V/N as it stands (its residual is stored with it).  A state sliding along
-    the soft rotations leaves the window downwards and the step is decided unjammed, as the
-    paper's protocol decides a minimum below V_tol.
-    inertia: FIRE's moments of inertia; find_onset gives the rotations' scaled by
+def settle(system, mass, inertia, r, vlow, vhigh, comm=None):
+    """Minimise on, in place, a state a polish left above its target (10x the floor scale):
+    FIRE (stopping at V/N <= vlow) in chunks of SETTLE_STEPS steps, each followed by
+    SETTLE_ITS Newton iterations, while V/N stays inside (vlow, vhigh), the residual above the
+    target, and each chunk lowers V by at least SETTLE_DROP of it (a minimum just above the
+    target stops after one chunk); at most SETTLE_CHUNKS chunks, after which the state is kept
+    as it stands (its residual is stored with it).
+    inertia: FIRE's moments of inertia; the protocol gives the rotations' scaled by
     min(1, alpha - 1), or by its inertia_scale where that is smaller (the minima do not depend
-    on it, and a sliding state moves along the soft rotations).
+    on it, and a state off its minimum near spheres moves along the soft rotations).
     Returns (r, steps): r with the residual and energy of the final state, and the FIRE steps
     run.  FIRE takes `comm`; Newton runs replicated."""
     target = 10 * floor(system)
@@ -217,17 +223,32 @@ def settle_onset(system, mass, inertia, r, vtol, comm=None):
     N = system.N
     steps = 0
     for _ in range(SETTLE_CHUNKS):
-        if r.residual <= target or not vtol < r.energy / N < 2 * vtol:
+        if r.residual <= target or not vlow < r.energy / N < vhigh:
             break
         before = r.energy
-        f = fire_minimize(system, mass, inertia, ftol=target, ftol_rel=0.0, vstop=vtol,
+        f = fire_minimize(system, mass, inertia, ftol=target, ftol_rel=0.0, vstop=vlow,
                           maxsteps=SETTLE_STEPS, comm=comm)
         steps += f.steps
-        r.residual = newton_polish(system, ftol=ftol, maxit=SETTLE_ITS, vstop=vtol).residual
+        r.residual = newton_polish(system, ftol=ftol, maxit=SETTLE_ITS, vstop=vlow).residual
         r.energy = system.energy()
         if not before - r.energy >= SETTLE_DROP * before:
             break
     return r, steps
+
+
+def settle_inertia(inertia, c_inertia, alpha):
+    """settle's moments of inertia: the particles' `inertia` times min(c_inertia, 1, alpha - 1)
+    (c_inertia: the protocol's resolved inertia_scale), since a state off its minimum near
+    spheres moves along the soft rotations."""
+    return inertia * min(c_inertia, resolve_inertia_scale(INERTIA_ALPHA, alpha))
+
+
+def settle_onset(system, mass, inertia, r, vtol, comm=None):
+    """:func:`settle` of a window step (find_onset): V/N kept inside (vtol, 2 vtol).  A state
+    sliding along the soft rotations leaves the window downwards and the step is decided
+    unjammed, as the paper's protocol decides a minimum below V_tol; after SETTLE_CHUNKS
+    chunks the step is decided on its V/N as it stands."""
+    return settle(system, mass, inertia, r, vtol, 2 * vtol, comm=comm)
 
 
 def newton_rounds(system, residual, ftol, target):
@@ -293,8 +314,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
     dim, N = pk.dim, pk.N
     c_inertia = resolve_inertia_scale(inertia_scale, pk.alpha)
     inertia = pk.inertia * c_inertia       # FIRE's moments of inertia (the minima: pk's own)
-    # settle_onset's: the rotations' at most min(1, alpha - 1), where a sliding state moves
-    inertia_settle = pk.inertia * min(c_inertia, resolve_inertia_scale(INERTIA_ALPHA, pk.alpha))
+    inertia_settle = settle_inertia(pk.inertia, c_inertia, pk.alpha)
     pos, mu, semi = pk.position.copy(), pk.orientation.copy(), pk.semi_axes.copy()
     phi = pk.phi
     step = step0
@@ -447,6 +467,7 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     if c_inertia != 1.0:
         extra["inertia_scale"] = c_inertia
     onset = to_packing(system, pk0.mass, pk0.inertia, phi_J, 0.0, seed, extra)
+    inertia_settle = settle_inertia(onset.inertia, c_inertia, alpha)
     out = {0.0: onset}
     pos, mu = onset.position, onset.orientation
     done = 0.0
@@ -480,6 +501,14 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
                       minimizer=minimizer if x == dphi else "auto", ktol=ktol, comm=comm,
                       stop=stop, vstop=vtol if stop == "vtol" else -1.0,
                       vgone=LADDER_UNJAMMED * vtol)
+            pos, mu = sysd.position, sysd.orientation
+        if (stop == "floor" and minimizer in LADDER_SETTLE_MINIMIZERS and r.converged
+                and r.residual > 10 * floor(sysd)):
+            # relax counts a packing converged at 1e3x the floor scale; near spheres a ladder
+            # packing sits there with its torques unbalanced along the soft rotations, too far
+            # from balance for the zero-mode count of H (docs/packing.md, "A ladder packing is
+            # minimised on"): minimise it on, FIRE stopping where it unjams (V/N <= V_tol)
+            r, _ = settle(sysd, onset.mass, inertia_settle, r, vtol, math.inf, comm=comm)
             pos, mu = sysd.position, sysd.orientation
         done = dphi
         unjammed = r.energy / N < vtol
