@@ -12,7 +12,10 @@ from a state the polish left above the floor, which the protocol now minimises o
 not be found again by today's code (damped MD's and the V_tol rule's packings, kept as they
 end, are not measured).  One line per packing; the exit status is 0.
 --set-aside DIR moves the shards with a packing above 1 into DIR (created; a shard already there
-is refused, nothing moved), together with their tasks' protocol checkpoints.
+is refused, nothing moved), together with their tasks' protocol checkpoints.  --ladder: only
+the ladder packings count, for shards whose onsets today's code makes alike (made from 7310b36
+on, where find_onset settles its window steps: an onset above the target is then one settle
+kept as it stood).
 """
 import argparse
 import glob
@@ -52,6 +55,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("parts")
     ap.add_argument("--set-aside", metavar="DIR")
+    ap.add_argument("--ladder", action="store_true",
+                    help="only the ladder packings count (shards whose onsets are today's)")
     a = ap.parse_args(argv)
     if not os.path.isdir(a.parts):
         print(f"off_floor: {a.parts}: no such directory", file=sys.stderr)
@@ -59,10 +64,11 @@ def main(argv=None):
     off = []
     for p in sorted(glob.glob(os.path.join(a.parts, "task*.h5"))):
         for name, ratio, rel, vn in packings(p):
-            flag = "OFF" if ratio > 1 else ""
+            counts = not (a.ladder and name.endswith("/onset"))
+            flag = ("OFF" if counts else "(onset)") if ratio > 1 else ""
             print(f"{os.path.basename(p)} {name:44s} V/N={vn:.4e} residual {rel:.1e} of the "
                   f"contact force, {ratio:8.2f}x the target {flag}")
-            if ratio > 1:
+            if ratio > 1 and counts:
                 off.append(p)
     print(f"{len(set(off))} shard(s) with a packing above the target")
     if a.set_aside and off:
