@@ -437,8 +437,9 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
     "regrow"; the packings carry it as the attribute "protocol" (PROTOCOLS_ATTR).
     stop: how every minimisation ends (relax.driver.STOP_RULES): "floor" (default: to the
     round-off floor; vtol is then only the onset window; a ladder packing of minimizer auto or
-    fire that relax leaves above 10x the floor scale is minimised on by settle) or "vtol" (the paper's rule with
-    V_tol = vtol, minimizer auto or fire; the packings carry the attribute stop = "vtol").
+    fire that relax leaves above 10x the floor scale is minimised on by settle) or "vtol"
+    (the paper's rule with V_tol = vtol, minimizer auto or fire; the packings carry the
+    attribute stop = "vtol").
     inertia_scale: FIRE's moments of inertia times this, onset search and ladder alike
     (find_onset; INERTIA_ALPHA: min(1, alpha - 1) of the asked alpha); the packings keep the
     particles' own moments of inertia, and carry the attribute inertia_scale where it is not 1.
