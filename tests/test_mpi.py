@@ -34,6 +34,17 @@ def test_shared_fire_and_distributed_newton_on_two_ranks():
 
 
 @pytest.mark.skipif(MPIRUN is None, reason="mpirun not installed")
+def test_settle_on_two_ranks_is_the_one_rank_settle():
+    """relax.protocol.settle (the onset's window steps and jam's ladder) with FIRE shared over
+    2 ranks: bitwise the state of the one-rank settle, on every rank."""
+    script = os.path.join(ROOT, "tests", "mpi_check_settle.py")
+    p = subprocess.run([MPIRUN, "-n", "2", sys.executable, script], env=mpi_env(),
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "MPI-SETTLE ranks=2 ok" in p.stdout, p.stdout + p.stderr
+
+
+@pytest.mark.skipif(MPIRUN is None, reason="mpirun not installed")
 def test_default_scene_on_two_ranks(tmp_path):
     """`./run` runs this: packings made on 2 ranks, table printed, N_z = N_iso - N_c."""
     p = subprocess.run([MPIRUN, "-n", "2", sys.executable, "-m", "ellipslepc"], env=mpi_env(),
