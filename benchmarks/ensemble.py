@@ -47,7 +47,6 @@ from ellipslepc.core.contacts import contact_stats  # noqa: E402
 from ellipslepc.errors import InputError  # noqa: E402
 from ellipslepc.mechanics.potential import system_from_packing  # noqa: E402
 from ellipslepc.relax import driver, protocol  # noqa: E402
-from ellipslepc.relax.fire import floor  # noqa: E402
 from ellipslepc.relax.sweep import parse_seeds  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "out")
@@ -88,7 +87,7 @@ def one(dim, n, alpha, seed, dphis, proto, scale, cnt):
     s_on = system_from_packing(res.onset)
     on = contact_stats(s_on.forces().contacts, n, dim)
     # the onset's residual over find_onset's target, 10x the floor scale: above 1, off the floor
-    off = res.onset.extra_attrs["residual_abs"] / (10 * floor(s_on))
+    off = res.onset.extra_attrs["residual_abs"] / protocol.settle_target(s_on)
     pk = res.packings[max(dphis)]
     st = contact_stats(system_from_packing(pk).forces().contacts, n, dim)
     grown = sum(b[3] > a[3] for a, b in zip(res.history, res.history[1:]))

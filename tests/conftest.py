@@ -8,6 +8,19 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 
 
+def unrelaxed_rescaled(on, dphi):
+    """A settle start: the onset packing `on` with its sizes rescaled from phi to phi + dphi
+    and not relaxed, as a System, and the (energy, residual) record settle takes."""
+    from types import SimpleNamespace
+    from ellipslepc.mechanics.potential import system_from_packing
+    from ellipslepc.relax import protocol
+    from ellipslepc.relax.driver import measured_residual
+    s = system_from_packing(on)
+    s.semi_axes = protocol._scaled(on.semi_axes.copy(), on.phi, on.phi + dphi, on.dim)
+    s.set_configuration(s.position.copy(), s.orientation.copy())
+    return s, SimpleNamespace(energy=s.energy(), residual=measured_residual(s)[0])
+
+
 def random_configuration(rng, N, dim, alpha=1.5, phi=1.0, ratio=1.4, frac_large=1 / 3):
     """Random overlapping configuration of a bidisperse (2D) or monodisperse (3D) system.
 

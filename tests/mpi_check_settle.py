@@ -3,40 +3,28 @@ FIRE's pair forces shared over the ranks ends in bitwise the state of the same s
 rank, and every rank holds that state (its Newton iterations run replicated)."""
 import math
 import sys
-from types import SimpleNamespace
 
 import numpy as np
 
-from ellipslepc.parallel import init
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from conftest import unrelaxed_rescaled  # noqa: E402
+from ellipslepc.parallel import init  # noqa: E402
 
 init(sys.argv)
 from mpi4py import MPI  # noqa: E402
 
-from ellipslepc.mechanics.potential import system_from_packing  # noqa: E402
 from ellipslepc.relax import jam, protocol  # noqa: E402
-from ellipslepc.relax.driver import measured_residual  # noqa: E402
-from ellipslepc.relax.fire import floor  # noqa: E402
 
 comm = MPI.COMM_WORLD
 on = jam(32, 2, 1.5, dphis=(), seed=1).onset        # serial, the same on every rank
-
-
-def grown():
-    """The onset grown by dphi = 1e-6 and not relaxed: a jammed state above its floor."""
-    s = system_from_packing(on)
-    s.semi_axes = protocol._scaled(on.semi_axes.copy(), on.phi, on.phi + 1e-6, 2)
-    s.set_configuration(s.position.copy(), s.orientation.copy())
-    return s, SimpleNamespace(energy=s.energy(), residual=measured_residual(s)[0])
-
-
 inertia = protocol.settle_inertia(on.inertia, 1.0, 1.5)
-one, r = grown()
+one, r = unrelaxed_rescaled(on, 1e-6)     # a jammed state above its floor
 r1, steps1 = protocol.settle(one, on.mass, inertia, r, protocol.V_TOL, math.inf)
-two, r = grown()
+two, r = unrelaxed_rescaled(on, 1e-6)
 r2, steps2 = protocol.settle(two, on.mass, inertia, r, protocol.V_TOL, math.inf, comm=comm)
 same = (steps1 == steps2 > 0 and np.array_equal(one.position, two.position)
         and np.array_equal(one.orientation, two.orientation) and r1.residual == r2.residual
-        and r2.residual <= 10 * floor(two))
+        and r2.residual <= protocol.settle_target(two))
 states = comm.allgather(two.position.tobytes() + two.orientation.tobytes())
 ok = bool(comm.allreduce(int(same), op=MPI.MIN)) and all(x == states[0] for x in states)
 if comm.Get_rank() == 0:

@@ -688,19 +688,15 @@ def test_a_window_step_above_the_floor_is_minimised_on_until_it_settles_or_leave
     V/N 1.98e-16) shrunk by dphi and not relaxed.  Where the minimum lies in the window it
     ends there at the floor; where the minimum lies below vtol (a window drawn just above it)
     FIRE stops as soon as V/N falls under vtol, off the floor: the step is unjammed."""
-    from types import SimpleNamespace
+    from conftest import unrelaxed_rescaled
     from ellipslepc.relax import jam, protocol
     from ellipslepc.relax.driver import measured_residual
-    from ellipslepc.relax.fire import floor
     on = jam(32, 2, 1.5, dphis=(), seed=1).onset
-    s = system_from_packing(on)
-    s.semi_axes = protocol._scaled(on.semi_axes.copy(), on.phi, on.phi - dphi, 2)
-    s.set_configuration(s.position.copy(), s.orientation.copy())
-    e0, res0 = s.energy(), measured_residual(s)[0]
-    target = 10 * floor(s)
+    s, r0 = unrelaxed_rescaled(on, -dphi)
+    e0, res0 = r0.energy, r0.residual
+    target = protocol.settle_target(s)
     assert vtol < e0 / on.N < 2 * vtol and res0 > 1e3 * target
-    r, steps = protocol.settle_onset(s, on.mass, on.inertia,
-                                     SimpleNamespace(energy=e0, residual=res0), vtol)
+    r, steps = protocol.settle_onset(s, on.mass, on.inertia, r0, vtol)
     assert 0 < steps < protocol.SETTLE_STEPS
     # (V at onset carries round-off of about 1e-9 of it: overlaps of 1e-8 from F ~ 1)
     assert r.energy == pytest.approx(s.energy(), rel=1e-7) and r.energy < e0
@@ -793,23 +789,18 @@ def test_settle_minimises_a_jammed_state_above_the_window_to_the_floor():
     onset window.  settle_onset leaves it alone (it is not a window step); settle with
     (V_tol, inf) takes it to the floor target with V/N still above V_tol (it stays jammed)."""
     import math
-    from types import SimpleNamespace
+    from conftest import unrelaxed_rescaled
     from ellipslepc.relax import jam, protocol
     from ellipslepc.relax.driver import measured_residual
-    from ellipslepc.relax.fire import floor
     vtol = protocol.V_TOL
     on = jam(32, 2, 1.5, dphis=(), seed=1).onset
-    s = system_from_packing(on)
-    s.semi_axes = protocol._scaled(on.semi_axes.copy(), on.phi, on.phi + 1e-6, 2)
-    s.set_configuration(s.position.copy(), s.orientation.copy())
-    e0, res0 = s.energy(), measured_residual(s)[0]
-    target = 10 * floor(s)
+    s, r0 = unrelaxed_rescaled(on, 1e-6)
+    e0, res0 = r0.energy, r0.residual
+    target = protocol.settle_target(s)
     assert e0 / on.N > 100 * vtol and res0 > 1e3 * target
-    r, steps = protocol.settle_onset(s, on.mass, on.inertia,
-                                     SimpleNamespace(energy=e0, residual=res0), vtol)
+    r, steps = protocol.settle_onset(s, on.mass, on.inertia, r0, vtol)
     assert steps == 0 and r.residual == res0
-    r, steps = protocol.settle(s, on.mass, on.inertia, SimpleNamespace(energy=e0, residual=res0),
-                               vtol, math.inf)
+    r, steps = protocol.settle(s, on.mass, on.inertia, r0, vtol, math.inf)
     assert steps > 0 and r.residual <= target and r.energy / on.N > vtol
     assert r.residual == pytest.approx(measured_residual(s)[0], rel=1e-3)
 

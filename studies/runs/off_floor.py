@@ -6,8 +6,8 @@ those shards moved out of the parts directory, so that the study makes those tas
 
 For every packing of every task<k>.h5 (the onset and the ladder) its residual,
 max_i max(|F_i|, |T_i| / B_i) measured again from its stored configuration, over the settle
-target, 10x the floor scale (ellipslepc.relax.fire.floor): above 1, the packing was stored
-from a state the polish left above the floor, which the protocol now minimises on
+target, 10x the floor scale (ellipslepc.relax.protocol.settle_target): above 1, the packing was
+stored from a state the polish left above the floor, which the protocol now minimises on
 (relax.protocol.settle: find_onset's window steps, jam's ladder), so that task's packings would
 not be found again by today's code (damped MD's and the V_tol rule's packings, kept as they
 end, are not measured).  One line per packing; the exit status is 0.
@@ -27,7 +27,7 @@ import h5py
 
 from ellipslepc.mechanics.potential import System
 from ellipslepc.relax.driver import measured_residual
-from ellipslepc.relax.fire import floor
+from ellipslepc.relax.protocol import settle_target
 
 
 def as_they_end(attrs):
@@ -46,7 +46,7 @@ def packings(path):
                 s = System(o["position"][()], o["orientation"][()], o["semi_axes"][()],
                            o["box"][()])
                 res, rel = measured_residual(s)
-                out.append((name, res / (10 * floor(s)), rel, s.energy() / s.N))
+                out.append((name, res / settle_target(s), rel, s.energy() / s.N))
         f.visititems(visit)
     return out
 

@@ -179,6 +179,12 @@ def paper_step(direction, step, run, jammed, regrow=False, step0=1e-3):
     return direction, step, run
 
 
+def settle_target(system):
+    """The residual the protocol polishes its stored packings to: 10x the floor scale
+    (relax.fire.floor).  polish_onset, settle, find_onset's window steps and jam's ladder."""
+    return 10 * floor(system)
+
+
 def polish_onset(system, mass, inertia, comm=None):
     """Polish a protocol step in the onset window to the round-off floor, in place: relax, then
     while the residual is above 10x the floor scale (relax.fire.floor) at most ONSET_KICKS
@@ -189,7 +195,7 @@ def polish_onset(system, mass, inertia, comm=None):
     `comm`."""
     ftol = 1e-15 * system.semi_axes[:, 1].min()
     r = relax(system, mass, inertia, ftol=ftol)
-    target = 10 * floor(system)
+    target = settle_target(system)
     for _ in range(ONSET_KICKS):
         if r.residual <= target:
             break
@@ -218,7 +224,7 @@ def settle(system, mass, inertia, r, vlow, vhigh, comm=None):
     on it, and a state off its minimum near spheres moves along the soft rotations).
     Returns (r, steps): r with the residual and energy of the final state, and the FIRE steps
     run.  FIRE takes `comm`; Newton runs replicated."""
-    target = 10 * floor(system)
+    target = settle_target(system)
     ftol = 1e-15 * system.semi_axes[:, 1].min()
     N = system.N
     steps = 0
@@ -368,7 +374,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
                   stop=stop, vabove=2 * vtol if early else -1.0)
         vn = r.energy / N
         if (vtol < vn < 2 * vtol and stop == "floor" and minimizer not in ("cg", "newton")
-                and not r.residual <= max(1e-15 * semi[:, 1].min(), 10 * floor(system))):
+                and not r.residual <= max(1e-15 * semi[:, 1].min(), settle_target(system))):
             # in the window but decided at FIRE's tolerance (a positive-energy minimum to 1e-4
             # of the contact force, relax's chunked protocol step): the onset packing is stored,
             # so polish it to the round-off floor, and decide on the polished V/N (replicated
@@ -505,7 +511,7 @@ def jam(N, dim, alpha, dphis=(), seed=1, phi0=0.2, ratio=None, large_fraction=1 
                       vgone=LADDER_UNJAMMED * vtol)
             pos, mu = sysd.position, sysd.orientation
         if (stop == "floor" and minimizer in LADDER_SETTLE_MINIMIZERS and r.converged
-                and r.residual > 10 * floor(sysd)):
+                and r.residual > settle_target(sysd)):
             # relax counts a packing converged at 1e3x the floor scale; near spheres a ladder
             # packing sits there with its torques unbalanced along the soft rotations, too far
             # from balance for the zero-mode count of H (docs/packing.md, "A ladder packing is
