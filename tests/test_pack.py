@@ -805,12 +805,15 @@ def test_settle_minimises_a_jammed_state_above_the_window_to_the_floor():
     assert r.residual == pytest.approx(measured_residual(s)[0], rel=1e-3)
 
 
-def test_a_ladder_packing_relax_leaves_above_the_floor_is_settled(monkeypatch):
+@pytest.mark.parametrize("kept", ["cg", "md"])
+def test_a_ladder_packing_relax_leaves_above_the_floor_is_settled(monkeypatch, kept):
     """jam's ladder (2D N = 32, alpha = 1.5, seed 1, dphi = 1e-6, 1e-4): a packing relax counts
     converged above 10x the floor scale goes to settle, with FIRE's rotational inertia scaled
     by min(1, alpha - 1) = 0.5, V/N bounded below by V_tol only, and the packing stored is the
-    state settle leaves.  relax is made to report every ladder packing above the floor; settle
-    is a stub that moves one particle by 1e-12 and says it reached the floor."""
+    state settle leaves.  relax is made to report every ladder packing converged and above
+    the floor; settle is a stub that moves one particle by 1e-12 and says it reached the
+    floor.  The ladder of TAO's CG and of damped MD (`kept`), from the same onset (find_onset
+    made to return it: a CG onset search costs minutes), never goes to settle."""
     import math
     from ellipslepc.relax import jam, protocol
     relax0 = protocol.relax
@@ -819,7 +822,7 @@ def test_a_ladder_packing_relax_leaves_above_the_floor_is_settled(monkeypatch):
     def relax(system, *a, **k):
         r = relax0(system, *a, **k)
         if k.get("vstop", -1.0) < 0 and "vgone" in k:         # a rung of the ladder
-            r.residual = 1.0
+            r.residual, r.converged = 1.0, True
         return r
 
     def settle(system, mass, inertia, r, vlow, vhigh, comm=None):
@@ -837,9 +840,11 @@ def test_a_ladder_packing_relax_leaves_above_the_floor_is_settled(monkeypatch):
         assert np.allclose(inertia, 0.5 * res.onset.inertia)
         assert vlow == protocol.V_TOL and vhigh == math.inf
         assert np.array_equal(res.packings[dphi].position, pos)
-    monkeypatch.setattr(protocol, "relax", relax0)
     calls.clear()
-    res = jam(32, 2, 1.5, dphis=(1e-6,), seed=1, minimizer="cg")   # TAO's packings: as they end
+    monkeypatch.setattr(protocol, "find_onset", lambda pk, **k: (
+        system_from_packing(res.onset), res.onset.phi, []))
+    other = jam(32, 2, 1.5, dphis=(1e-6,), seed=1, minimizer=kept)
+    assert np.array_equal(other.onset.position, res.onset.position)
     assert not calls
 
 
