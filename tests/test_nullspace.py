@@ -107,6 +107,14 @@ def test_gap_rule():
     assert "\n" not in str(e.value)
     with pytest.raises(SolveError, match="ratios above"):
         ns.gap_count([1e-17 * s, 1e-9 * s, 1e-2 * s], s)
+    # near-disks at the floor (2D N = 960, alpha = 1.001, seed 1's onset; docs/modes.md, "Gap"):
+    # the zero is the packing's own residual, the next eigenvalue the rotational band, 8.06e5
+    # above it; counted (n_ss = 1), while "no zero" (r_0 = 3.3e3) is not a candidate
+    g = 8.53e3
+    k, gap, _ = ns.gap_count([6.19e-9, 4.99e-3, 5.71e-3, 6.01e-3], g)
+    assert k == 1 and gap == pytest.approx(4.99e-3 / 6.19e-9)
+    with pytest.raises(SolveError, match="largest ratio"):     # a decade less: refused
+        ns.gap_count([6.19e-8, 4.99e-3, 5.71e-3, 6.01e-3], g)
 
 
 @pytest.mark.parametrize("name", list(SPECS))
