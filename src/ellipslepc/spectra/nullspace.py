@@ -51,7 +51,7 @@ from ..parallel import block_range, init
 COUNT_ERROR = "zero modes of H"
 #: the gap ratio below which the count is refused.  Measured on the 164 counted packings of the
 #: finite-size and paper-3d studies (2D N = 120..960, 3D N = 128..512, alpha = 1.001..1.5,
-#: studies/runs/gap_margin.py): accepted ratios 1.04e6 .. 7e10, and no other candidate above
+#: studies/runs/gap_margin.py): accepted ratios 1.04e6 .. 2.5e12, and no other candidate above
 #: 2.5e3 (the "no zero" candidate of a near-disk packing at the floor, r_0 = a_1 / eps ||G||);
 #: the one refused at 1e6, 2D N = 960 alpha = 1.001 at the floor, had 8.06e5 against 3.3e3, and
 #: its count is then N_iso - N_c.  1e5 lies 1.5 decades above the largest runner-up and below
