@@ -251,6 +251,9 @@ def test_verdicts():
     v = fits.verdict(dict(base, ours=0.21, se=0.02, span=1.3))
     assert v.startswith("not reproduced") and "off by -0.29" in v and "1.3 decades" in v
     assert fits.verdict(dict(base, ours=0.5, se=0.3)).startswith("inconclusive")
+    # the paper's span is said as the paper would: log10(0.05 / 0.001) = 1.69897 is "1.7"
+    v = fits.verdict(dict(base, ours=0.5, se=0.01, span=1.4, paper_span=math.log10(50)))
+    assert v.endswith("the fit spans 1.4 decades of dphi (paper: 1.7)"), v
     assert fits.verdict(dict(base, ours=math.nan, se=math.nan, n=1)).startswith("not tested")
 
 

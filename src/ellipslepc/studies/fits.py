@@ -640,7 +640,7 @@ def verdict(row):
     short = ""
     if math.isfinite(span) and span < want - 0.05:
         short = (f"the fit spans {span:.1f} decades of {'dphi' if var == 'dphi' else 'alpha-1'}"
-                 f" (paper: {want:g})")
+                 f" (paper: {want:.2g})")
     if not math.isfinite(ours):
         return "not tested: " + (row.get("why") or f"too few points ({row['n']})")
     if not math.isfinite(se):
