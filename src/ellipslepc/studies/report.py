@@ -11,7 +11,7 @@ import numpy as np
 from ..io import atomic
 from .config import expand_tasks
 from ..spectra import NEGATIVE_REL
-from ..spectra.nullspace import COUNT_ERROR
+from ..spectra.nullspace import COUNT_ERROR, GAP_MIN
 from .fits import (ALPHA_ATOL, PAPER_DPHI_AT, PAPER_DPHI_RANGE, PAPER_N, PAPER_N_AT,
                    VERDICT_RTOL, alpha_range,
                    compute_fits, dos_bins, dphi_range, ensemble_table, main, mean_sem,
@@ -114,8 +114,9 @@ def nz_summary(res):
     nz = [bool(r.attrs["nz_rule"]) for r in res.records if r.attrs["alpha"] > 1]
     L = [f"{sum(nz)} of {len(nz)} ellipse/ellipsoid packings "
          f"({100 * np.mean(nz) if nz else 0:.1f}%) have exactly N_z = N_iso - N_c "
-         "non-trivial zero modes of H (rattlers removed, zero threshold at the largest "
-         "spectral gap).  Disks/spheres (alpha = 1) are left out: their rotations are "
+         "non-trivial zero modes of H (rattlers removed; counted through the contact Gram "
+         f"matrix G = B B^T, where the lowest eigenvalues of G have a gap of at least "
+         f"{GAP_MIN:.0e}, docs/modes.md).  Disks/spheres (alpha = 1) are left out: their rotations are "
          "trivial and the ellipse count N_iso does not apply (n/a below).\n"]
     unc = uncounted_packings(res)
     if unc:

@@ -197,7 +197,7 @@ def default_scene(petsc_args=(), out_dir=None, N=64, alphas=(1.05, 2.0), dphis=(
             print(f"{al:>6g} {dp:>7.0e} {pj:>11.8f} {z:>6.3f} {ziso:>5d} {nc:>4d} {niso:>5d} "
                   f"{nz:>6d} {niso - nc:>9d} {f(w1):>8} {f(w2):>8} {f(w3):>8} {f(dst):>8} "
                   f"{gap:>8.1e} {res_:>9.1e} {str(bool(sym)):>5}")
-        print("N_z(H): zero eigenvalues of H (rattlers removed) below the largest spectral gap, "
+        print("N_z(H): zero eigenvalues of H (rattlers removed; counted through G = B B^T), "
               "without the 2 translations (spectra.quartic_count, as the modes files);\nN_iso - N_c: the paper's count (Sec. III B); "
               "omega_1..3 from D(omega) (nan: band not resolved at N = 64),\nin sqrt(eps/(m b_s^2)); "
               "delta*: mean omega/sqrt(2 N c4) over the quartic modes analysed, in b_s sqrt(m).")
