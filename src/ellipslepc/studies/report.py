@@ -115,9 +115,9 @@ def nz_summary(res):
     L = [f"{sum(nz)} of {len(nz)} ellipse/ellipsoid packings "
          f"({100 * np.mean(nz) if nz else 0:.1f}%) have exactly N_z = N_iso - N_c "
          "non-trivial zero modes of H (rattlers removed; counted through the contact Gram "
-         f"matrix G = B B^T, where the lowest eigenvalues of G have a gap of at least "
-         f"{GAP_MIN:.0e}, docs/modes.md).  Disks/spheres (alpha = 1) are left out: their rotations are "
-         "trivial and the ellipse count N_iso does not apply (n/a below).\n"]
+         "matrix G = B B^T, where the lowest eigenvalues of G have a gap of at least "
+         f"{GAP_MIN:.0e}, docs/modes.md).  Disks/spheres (alpha = 1) are left out: their "
+         "rotations are trivial and the ellipse count N_iso does not apply (n/a below).\n"]
     unc = uncounted_packings(res)
     if unc:
         n_task = sum(1 for _, d in unc if d is None)
