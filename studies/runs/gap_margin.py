@@ -7,13 +7,13 @@ packing, in a study's kept shards: the margin a change of GAP_MIN would have.
 For every stored packing (the onset and the ladder) the count of the rattler-free contacts is
 made again from its configuration, as the study's analysis makes it
 (ellipslepc.spectra.nullspace.h_zero_modes: G = B B^T of the rattler-free contacts on the
-non-trivial DOFs of the non-rattlers, every eigenvalue, dense).
-Gap ratios r_k as in that module (r_k = a_{k+1} / max(a_k, eps ||G||)) over the candidates
-whose zeros lie below ZERO_REL ||G||.  One line per packing: the accepted k = n_ss and its
-r_k (or the refusal), the largest other ratio (the runner-up a lower GAP_MIN would have to
-stay above), a_1 / ||G||, and the square of the packing's relative force residual (the level
-a force-balance error puts the lowest zero of G at).  Then the smallest accepted ratio and the
-largest runner-up over all packings.  Reads only; the exit status is 0.
+non-trivial DOFs of the non-rattlers, every eigenvalue, dense). Gap ratios r_k as in that module
+(nullspace.gap_ratios: r_k = a_{k+1} / max(a_k, eps ||G||)) over the candidates whose zeros lie
+below ZERO_REL ||G||. One line per packing: the accepted k = n_ss and its r_k (or the refusal),
+the largest other ratio (the runner-up a lower GAP_MIN would have to stay above), a_1 / ||G||,
+and the square of the packing's relative force residual (the level a force-balance error puts
+the lowest zero of G at). Then the smallest accepted ratio and the largest runner-up over all
+packings. Reads only; the exit status is 0.
 """
 import argparse
 import glob
@@ -29,16 +29,7 @@ from ellipslepc.io import read_packings
 from ellipslepc.mechanics.potential import system_from_packing
 from ellipslepc.relax.driver import measured_residual
 from ellipslepc.spectra.common import counting
-from ellipslepc.spectra.nullspace import GAP_MIN, ZERO_REL, gap_count, gram_rows
-
-
-def ratios(a, scale):
-    """(r, valid): the gap ratio of each candidate k = 0..m-1 and whether its zeros are zeros."""
-    a = np.sort(np.abs(a))
-    f = np.finfo(float).eps * scale
-    zeros = np.concatenate([[f], np.maximum(a[:-1], f)])
-    valid = np.concatenate([[True], a[:-1] <= ZERO_REL * scale])
-    return a / zeros, valid
+from ellipslepc.spectra.nullspace import GAP_MIN, gap_count, gap_ratios, gram_rows
 
 
 def lowest_of_g(pk, system, cnt):
@@ -64,7 +55,7 @@ def margin(pk):
         refused = False
     except SolveError:
         refused = True
-    r, valid = ratios(w, scale)
+    r, valid, _ = gap_ratios(w, scale)
     r = np.where(valid, r, 0.0)
     k = int(np.argmax(r))
     other = float(np.max(np.delete(r, k))) if len(r) > 1 else 0.0

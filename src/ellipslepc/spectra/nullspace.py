@@ -97,6 +97,17 @@ class NullCount:
         return self.n_columns - self.rank
 
 
+def gap_ratios(eigenvalues, scale):
+    """(r, valid, zeros) of the candidates k = 0..m-1 for the lowest eigenvalues of a PSD
+    matrix with ||G||_inf = scale (module docstring): r_k = a_{k+1} / max(a_k, eps ||G||),
+    whether the k zeros all lie below ZERO_REL ||G||, and the largest zero max(a_k, eps ||G||)."""
+    a = np.sort(np.abs(np.asarray(eigenvalues, dtype=float)))
+    floor = np.finfo(float).eps * scale
+    zeros = np.concatenate([[floor], np.maximum(a[:-1], floor)])     # largest zero for k = 0..m-1
+    valid = np.concatenate([[True], a[:-1] <= ZERO_REL * scale])
+    return a / zeros, valid, zeros
+
+
 def gap_count(eigenvalues, scale, n_rows=None, what="G = B B^T"):
     """(n_ss, gap, threshold) from the lowest eigenvalues of a PSD matrix with ||G||_inf = scale.
 
@@ -107,11 +118,8 @@ def gap_count(eigenvalues, scale, n_rows=None, what="G = B B^T"):
     n_rows = m if n_rows is None else int(n_rows)
     if m == 0:
         return 0, math.nan, 0.0
-    floor = np.finfo(float).eps * scale
     zmax = ZERO_REL * scale
-    zeros = np.concatenate([[floor], np.maximum(a[:-1], floor)])     # largest zero for k = 0..m-1
-    ratios = a / zeros
-    valid = np.concatenate([[True], a[:-1] <= zmax])
+    ratios, valid, zeros = gap_ratios(a, scale)
     if a[-1] <= zmax:
         if m < n_rows:
             return None
