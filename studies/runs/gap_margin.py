@@ -22,26 +22,26 @@ import sys
 
 import numpy as np
 
-from ellipslepc.core.contacts import trivial_dofs
 from ellipslepc.errors import SolveError
 from ellipslepc.mechanics.assembly import contact_order
 from ellipslepc.io import read_packings
 from ellipslepc.mechanics.potential import system_from_packing
 from ellipslepc.relax.driver import measured_residual
 from ellipslepc.spectra.common import counting
-from ellipslepc.spectra.nullspace import GAP_MIN, gap_count, gap_ratios, gram_rows
+from ellipslepc.spectra.nullspace import (GAP_MIN, gap_count, gap_ratios, gram_rows,
+                                         quartic_contacts)
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from off_floor import as_they_end  # noqa: E402
 
 
 def lowest_of_g(pk, system, cnt):
-    """(eigenvalues, ||G||_inf) of G of the rattler-free contacts, on the DOFs h_zero_modes
-    counts (the non-trivial DOFs of the non-rattlers), every eigenvalue (dense)."""
-    pairs, lam, alive, ratt = cnt["pairs"], cnt["lam"], cnt["alive"], cnt["rattler"]
-    keep = ~trivial_dofs(pairs[alive], pk.N, pk.dim, pk.semi_axes) & np.repeat(~ratt, pk.d_f)
-    cpairs, perm = contact_order(pairs[alive])
-    G = gram_rows(pk, system, cpairs, np.asarray(lam[alive], dtype=float)[perm], keep, 0,
-                  len(cpairs))
-    scale = float(abs(G).sum(axis=1).max())
-    return np.linalg.eigvalsh(G.toarray()), scale
+    """(eigenvalues, ||G||_inf) of G of the rattler-free contacts (nullspace.quartic_contacts,
+    in the count's contact order), every eigenvalue (dense)."""
+    pairs, lam, keep = quartic_contacts(pk, cnt)
+    cpairs, perm = contact_order(pairs)
+    G = gram_rows(pk, system, cpairs, np.asarray(lam, dtype=float)[perm], keep, 0, len(cpairs))
+    return np.linalg.eigvalsh(G.toarray()), float(abs(G).sum(axis=1).max())
 
 
 def margin(pk):
@@ -70,7 +70,7 @@ def main(argv=None):
     for parts in a.parts:
         for path in sorted(glob.glob(os.path.join(parts, "task*.h5"))):
             for name, pk in read_packings(path).items():
-                if pk.extra_attrs.get("minimizer") == "md" or pk.extra_attrs.get("stop") == "vtol":
+                if as_they_end(pk.extra_attrs):       # not minimised to the floor
                     continue
                 k, rk, other, a1, rho2, err = margin(pk)
                 rows.append((rk, other, err))

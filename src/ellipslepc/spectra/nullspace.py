@@ -308,6 +308,15 @@ def h_zero_modes_or_none(packing, system, cnt, method="auto", comm=None, zero_co
         return dict(NO_COUNT, zero_count_error=str(e))
 
 
+def quartic_contacts(packing, cnt):
+    """(pairs, lam, keep) of the rattler-free count (n_quartic): the contacts that survive
+    rattler removal and the non-trivial DOFs of the non-rattlers."""
+    pairs, lam, alive, ratt = cnt["pairs"], cnt["lam"], cnt["alive"], cnt["rattler"]
+    keep = (~trivial_dofs(pairs[alive], packing.N, packing.dim, packing.semi_axes)
+            & np.repeat(~ratt, packing.d_f))
+    return pairs[alive], lam[alive], keep
+
+
 def h_zero_modes(packing, system, cnt, method="auto", comm=None):
     """The zero modes of the mass-weighted H of a packing, as the modes file reports them.
 
@@ -321,8 +330,7 @@ def h_zero_modes(packing, system, cnt, method="auto", comm=None):
     triv_all = trivial_dofs(pairs, N, dim, packing.semi_axes)
     n = N * df
     if (~ratt).any():
-        keep_q = ~trivial_dofs(pairs[alive], N, dim, packing.semi_axes) & np.repeat(~ratt, df)
-        q = null_count(packing, system, pairs[alive], lam[alive], keep_q, method, comm,
+        q = null_count(packing, system, *quartic_contacts(packing, cnt), method, comm,
                        what="G of the rattler-free contacts")
         n_quartic = q.n_zero - dim
     else:
