@@ -29,11 +29,14 @@ the command's own; NUMBA_NUM_THREADS, OPENBLAS_NUM_THREADS, OMP_NUM_THREADS = 1 
                                  step of the shared pair forces (timed inside the ranks, the
                                  start-up excluded), and whether the configuration after S steps
                                  is bitwise the one-rank one (a digest)
-  protocol --dim D --n N [--alpha A] [--seed S]
-                                 jam(N, D, A, dphis=the paper's ladder, seed=S) in one process
+  protocol --dim D --n N [--alpha A] [--seed S] [--protocol paper|pressure|regrow]
+                                 jam(N, D, A, dphis=the paper's ladder, seed=S, protocol=P) in
+                                 one process
                                  (the 3D ladder 1e-7 .. 1e-4 of studies/paper-3d.toml, the 2D one
                                  1e-8 .. 1e-2 of paper-2d.toml; A defaults to 1.05), with FIRE and
-                                 Newton counted and timed: where the protocol's time goes, and
+                                 Newton counted and timed, and relax.protocol.settle (window
+                                 steps and ladder packings minimised on: the calls that ran a
+                                 chunk, their FIRE steps and seconds): where the time goes, and
                                  its cost per particle (issue 15 item 4: 3D against 2D)
   newton --packing FILE [--tile K] [--krylov] [--handover]
                                  one Newton step's linear solve on the M of a relaxed packing
@@ -152,13 +155,14 @@ def fire_child(path, steps):
 DPHI_LADDER = {2: (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2), 3: (1e-7, 1e-6, 1e-5, 1e-4)}
 
 
-def protocol_child(dim, n, alpha, seed):
+def protocol_child(dim, n, alpha, seed, protocol="paper"):
     """Inside the process (part protocol): jam with FIRE and Newton wrapped to count and time."""
     import ellipslepc.relax.driver as drv
     import ellipslepc.relax.protocol as prot
     from ellipslepc.relax import jam
     tally = {"fire_calls": 0, "fire_steps": 0, "fire_s": 0.0, "rebuilds": 0,
-             "newton_calls": 0, "newton_its": 0, "newton_s": 0.0}
+             "newton_calls": 0, "newton_its": 0, "newton_s": 0.0,
+             "settle_calls": 0, "settle_fire_steps": 0, "settle_s": 0.0}
 
     def wrap(f, kind, counts):
         """f, adding its wall time, calls and the result fields `counts` to tally[kind_*]."""
@@ -176,6 +180,17 @@ def protocol_child(dim, n, alpha, seed):
         mod.fire_minimize = wrap(mod.fire_minimize, "fire",
                                  {"fire_steps": "steps", "rebuilds": "rebuilds"})
         mod.newton_polish = wrap(mod.newton_polish, "newton", {"newton_its": "iterations"})
+    settle = prot.settle
+
+    def counted_settle(*args, **kw):
+        t0 = time.perf_counter()
+        r, steps = settle(*args, **kw)
+        if steps:
+            tally["settle_calls"] += 1
+            tally["settle_fire_steps"] += steps
+            tally["settle_s"] += time.perf_counter() - t0
+        return r, steps
+    prot.settle = counted_settle
     find_onset = prot.find_onset
 
     def timed_onset(*args, **kw):
@@ -189,7 +204,7 @@ def protocol_child(dim, n, alpha, seed):
     for k in tally:
         tally[k] = 0 if isinstance(tally[k], int) else 0.0
     t0 = time.perf_counter()
-    res = jam(n, dim, alpha, dphis=DPHI_LADDER[dim], seed=seed)
+    res = jam(n, dim, alpha, dphis=DPHI_LADDER[dim], seed=seed, protocol=protocol)
     wall = time.perf_counter() - t0
     onset = res.onset
     tally.update(wall_s=wall, protocol_steps=res.steps, phi_J=onset.phi_J,
@@ -257,8 +272,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(prog="./run bench large")
     ap.add_argument("part", choices=("relax", "pack", "newton", "onset", "fire", "protocol"))
     ap.add_argument("--dim", type=int, default=2)
-    ap.add_argument("--protocol", choices=("paper", "pressure"), default="paper",
-                    help="part onset: pack's onset protocol")
+    ap.add_argument("--protocol", choices=("paper", "pressure", "regrow"), default="paper",
+                    help="parts onset and protocol: the onset protocol")
     ap.add_argument("--alpha", type=float, default=1.05)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
@@ -302,10 +317,11 @@ def main(argv=None):
                     peak_rss_mb=rss, load=[load0, load()]))
     elif a.part == "protocol":
         cmd = [sys.executable, os.path.abspath(__file__), "_protocol", str(a.dim), str(a.n),
-               repr(a.alpha), str(a.seed)]
+               repr(a.alpha), str(a.seed), a.protocol]
         rc, so, se, wall, cpu, rss = timed(cmd, env)
         m = re.search(r"PROTOCOL (\{.*\})", so)
         rec = dict(part="protocol", dim=a.dim, N=a.n, alpha=a.alpha, seed=a.seed,
+                   protocol=a.protocol,
                    dphis=list(DPHI_LADDER[a.dim]), returncode=rc, process_wall_s=wall,
                    cpu_s=cpu, peak_rss_mb=rss)
         if m:
@@ -447,5 +463,5 @@ if __name__ == "__main__":
         sys.exit(fire_child(sys.argv[2], int(sys.argv[3])))
     if sys.argv[1:2] == ["_protocol"]:
         sys.exit(protocol_child(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]),
-                                int(sys.argv[5])))
+                                int(sys.argv[5]), sys.argv[6]))
     sys.exit(main())

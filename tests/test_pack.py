@@ -606,6 +606,54 @@ def test_relax_stops_where_the_packing_unjams(monkeypatch):
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
 
 
+def test_relax_polish_stops_where_the_packing_unjams(monkeypatch):
+    """relax(vgone) where the first FIRE ends above vgone and Newton stalls: the polish loop's
+    FIRE stops as soon as V/N <= vgone, and relax with status "energy below vstop", off the
+    floor; without vgone the same start is polished to the floor, below vgone (the same
+    decision: unjammed).  A real state (2D N = 32, alpha = 1.5, seed 1, the onset shrunk by
+    6e-9: V/N 1.143e-16, its minimum 1.116e-16); FIRE hands over at 1e-1 of the mean contact
+    force, and the first Newton polish is made to stall (no iteration)."""
+    from conftest import unrelaxed_rescaled
+    from ellipslepc.relax import driver, jam, protocol
+    from ellipslepc.relax.newton import NewtonResult
+    on = jam(32, 2, 1.5, dphis=(), seed=1).onset
+    fire0, newton0 = driver.fire_minimize, driver.newton_polish
+    vgone = 1.1165e-16
+    out = {}
+    for vg in (-1.0, vgone):
+        log = []
+
+        def fire(system, *a, **k):
+            r = fire0(system, *a, **k)
+            log.append(("fire", k.get("vstop"), r.status, system.energy() / system.N))
+            return r
+
+        def newton(system, **k):
+            if not any(x[0] == "newton" for x in log):       # the first polish stalls
+                log.append(("newton", k.get("vstop")))
+                return NewtonResult(driver.measured_residual(system)[0], 0, "maxit")
+            r = newton0(system, **k)
+            log.append(("newton", k.get("vstop")))
+            return r
+        monkeypatch.setattr(driver, "fire_minimize", fire)
+        monkeypatch.setattr(driver, "newton_polish", newton)
+        s, _ = unrelaxed_rescaled(on, -6e-9)
+        r = driver.relax(s, on.mass, on.inertia, ftol=1e-15 * s.semi_axes[:, 1].min(),
+                         ftol_rel=0.1, vgone=vg)
+        out[vg] = (r, s, log)
+    r, s, log = out[vgone]
+    assert log[0][0] == "fire" and log[0][3] > vgone          # the first FIRE: above vgone
+    loop_fire = [x for x in log[1:] if x[0] == "fire"]
+    assert loop_fire and all(x[1] == vgone for x in loop_fire)
+    assert loop_fire[-1][2] == "energy below vstop"
+    assert all(x[1] == vgone for x in log if x[0] == "newton")
+    assert r.status == "energy below vstop" and r.converged
+    assert s.energy() / on.N <= vgone and r.residual > protocol.settle_target(s)
+    r_full, s_full, _ = out[-1.0]
+    assert r_full.status == "converged" and r_full.residual <= protocol.settle_target(s_full)
+    assert s_full.energy() / on.N < vgone and r_full.steps > r.steps
+
+
 def test_a_creeping_onset_is_polished_to_the_floor():
     """A near-sphere onset (3D N = 240, alpha = 1.005, seed 2, kept as the protocol's polish
     left it before ONSET_ROUNDS): relative residual 2.4e-2, and its zero-mode count of H had no
@@ -731,7 +779,8 @@ def test_find_onset_decides_a_step_above_the_floor_on_its_settled_state(monkeypa
             r.energy = 0.5 * vt * system.N
         return r, 0
     monkeypatch.setattr(protocol, "relax", relax)
-    monkeypatch.setattr(protocol, "polish_onset", lambda system, mass, inertia, comm=None:
+    monkeypatch.setattr(protocol, "polish_onset",
+                        lambda system, mass, inertia, vtol, comm=None:
                         relax0(system, mass, inertia, ftol=1e-15 * system.semi_axes[:, 1].min()))
     monkeypatch.setattr(protocol, "settle_onset", settle)
     res = jam(32, 2, 1.5, dphis=(), seed=1)

@@ -114,11 +114,12 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
     2.8x less CPU than FIRE from a random overlapping start at 2D N = 1e4, but a 1-ulp change
     of the input moves its minimum by 1e-2 (FIRE: 2e-16), so its result depends on the rank
     count (docs/packing.md, "L-BFGS").
-    vgone >= 0 (outside the protocol, vstop < 0; minimizer auto or fire): FIRE stops once
-    V/N <= vgone, status "energy below vstop", without the polish: the packing has unjammed
-    (the dphi ladder: a 2D N = 240 disk packing that unjammed at dphi = 1e-3 spent 2,000,000 FIRE
-    steps and 130 s going from V/N = 1e-16 to 1e-33 before).  A minimisation that stays above
-    it is unchanged.
+    vgone >= 0 (outside the protocol, vstop < 0; minimizer auto or fire): FIRE, and the Newton
+    and FIRE runs of the polish, stop once V/N <= vgone, status "energy below vstop" (no saddle
+    check): the packing has unjammed (the dphi ladder: a 2D N = 240 disk packing that unjammed
+    at dphi = 1e-3 spent 2,000,000 FIRE steps and 130 s going from V/N = 1e-16 to 1e-33 before;
+    the polish of a sliding 3D N = 256 onset window step, 321,896 FIRE steps from V/N = 1.05e-16
+    to 5.3e-17).  A minimisation that stays above it is unchanged.
     stop: one of STOP_RULES.  "vtol" (minimizer auto or fire, vstop = V_tol > 0, protocol steps
     and ladder alike) is :func:`vtol_minimize`, the paper's stopping rule.
     escapes (auto and lbfgs, outside the protocol): a converged state where M still has
@@ -205,18 +206,22 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         return _above(r, system, system.forces(), r.residual, t0)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * floor(system))
+        # the V/N at which the polish stops as unjammed: the protocol's vstop, else vgone (a
+        # window step sliding down along the soft rotations spent a 321,896-step FIRE of this
+        # loop going from V/N = 1.05e-16 to 5.3e-17 below V_tol = 1e-16: docs/benchmarks.md)
+        gone = vstop if vstop >= 0 else vgone
         n_kicks = len(POLISH_KICKS)
         v_before = math.inf
         cycle = 0
         while True:
-            nr = newton_polish(system, ftol=ftol, vstop=vstop, progress=progress,
+            nr = newton_polish(system, ftol=ftol, vstop=gone, progress=progress,
                                vabove=vabove if vstop >= 0 else -1.0,
                                comm=comm if vstop < 0 else None,
                                convexify=vstop < 0, floor_stall=vstop < 0)
             res = nr.residual
             if nr.status == "above":
                 return _above(r, system, system.forces(), res, t0)
-            if res <= target or (vstop >= 0 and system.energy() / N <= vstop):
+            if res <= target or (gone >= 0 and system.energy() / N <= gone):
                 break
             v_now = _energy_aside(system) if vstop < 0 and cycle >= n_kicks else math.inf
             if cycle > n_kicks:
@@ -235,17 +240,18 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
             if cycle > n_kicks:
                 fire_tol = max(min(fire_tol, ftol_rel * _fmean(system, system.forces())), ftol)
             more = fire_minimize(system, mass, inertia, ftol=fire_tol, ftol_rel=0.0,
-                                 maxsteps=min(kick, maxsteps), comm=comm, vstop=vstop,
+                                 maxsteps=min(kick, maxsteps), comm=comm, vstop=gone,
                                  progress=progress)
             r.steps += more.steps
             v_before = v_now
             cycle += 1
         r.residual = res
         r.energy = system.energy()
-        r.converged = res <= target or (vstop >= 0 and r.energy / N <= vstop)
-        if vstop >= 0 and r.energy / N <= vstop:
+        below = gone >= 0 and r.energy / N <= gone
+        r.converged = res <= target or below
+        if below:
             r.status = "energy below vstop"
-        if vstop < 0 and escapes > 0 and r.converged:
+        if vstop < 0 and escapes > 0 and r.converged and not below:
             r = _stabilise(system, mass, inertia, r, escapes, progress,
                            dict(ftol=ftol, ftol_rel=ftol_rel, maxsteps=maxsteps, comm=comm,
                                 progress=progress, vgone=vgone))

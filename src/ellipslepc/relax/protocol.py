@@ -185,29 +185,37 @@ def settle_target(system):
     return 10 * floor(system)
 
 
-def polish_onset(system, mass, inertia, comm=None):
+def polish_onset(system, mass, inertia, vtol=-1.0, comm=None):
     """Polish a protocol step in the onset window to the round-off floor, in place: relax, then
     while the residual is above 10x the floor scale (relax.fire.floor) at most ONSET_KICKS
     rounds of ONSET_KICK_STEPS FIRE steps and Newton, then Newton in rounds of ONSET_ROUND_ITS
     iterations while each round divides the residual by ONSET_ROUND_GAIN.  Returns relax's
     result with the residual and energy of the polished state.  The Newton polishes run
     replicated on every rank (the protocol's decisions are one-rank decisions); FIRE takes
-    `comm`."""
+    `comm`.
+    vtol >= 0 (find_onset's V_tol): relax, the kicks and the rounds stop once V/N <= vtol, as
+    the protocol's own steps do (relax vstop): the step has left the window downwards and is
+    decided unjammed, the decision polishing it on would give (a sliding 3D N = 256 window
+    step went on for a 321,896-step FIRE from V/N = 1.05e-16 to 5.3e-17: docs/benchmarks.md).
+    """
     ftol = 1e-15 * system.semi_axes[:, 1].min()
-    r = relax(system, mass, inertia, ftol=ftol)
+    r = relax(system, mass, inertia, ftol=ftol, vgone=vtol)
     target = settle_target(system)
+
+    def done():
+        return r.residual <= target or (vtol >= 0 and r.energy / system.N <= vtol)
     for _ in range(ONSET_KICKS):
-        if r.residual <= target:
+        if done():
             break
         # Newton can stop (no step accepted) well above the floor at onset, where V/N is at
         # its own round-off: 2D N = 256 seed 12 stopped at 170x the floor scale; a few hundred
         # FIRE steps move it on, and Newton then reaches the floor
         fire_minimize(system, mass, inertia, ftol=target, ftol_rel=0.0,
-                      maxsteps=ONSET_KICK_STEPS, comm=comm)
-        r.residual = newton_polish(system, ftol=ftol).residual
+                      maxsteps=ONSET_KICK_STEPS, comm=comm, vstop=vtol)
+        r.residual = newton_polish(system, ftol=ftol, vstop=vtol).residual
         r.energy = system.energy()
-    if not r.residual <= target:
-        r.residual = newton_rounds(system, r.residual, ftol, target)
+    if not done():
+        r.residual = newton_rounds(system, r.residual, ftol, target, vtol)
         r.energy = system.energy()
     return r
 
@@ -257,16 +265,18 @@ def settle_onset(system, mass, inertia, r, vtol, comm=None):
     return settle(system, mass, inertia, r, vtol, 2 * vtol, comm=comm)
 
 
-def newton_rounds(system, residual, ftol, target):
+def newton_rounds(system, residual, ftol, target, vstop=-1.0):
     """Newton in rounds of ONSET_ROUND_ITS iterations (at most ONSET_ROUNDS) while the residual
     is above `target` and each round divides it by ONSET_ROUND_GAIN; returns the last residual.
-    For the creep of the shifted Newton step along a near-sphere onset's soft directions."""
+    For the creep of the shifted Newton step along a near-sphere onset's soft directions.
+    vstop >= 0: also stop once V/N <= vstop (newton_polish)."""
     for _ in range(ONSET_ROUNDS):
         if residual <= target:
             break
         before = residual
-        residual = newton_polish(system, ftol=ftol, maxit=ONSET_ROUND_ITS).residual
-        if not residual * ONSET_ROUND_GAIN <= before:
+        nr = newton_polish(system, ftol=ftol, maxit=ONSET_ROUND_ITS, vstop=vstop)
+        residual = nr.residual
+        if nr.status == "vstop" or not residual * ONSET_ROUND_GAIN <= before:
             break
     return residual
 
@@ -379,7 +389,7 @@ def find_onset(pk: Packing, vtol=V_TOL, step0=1e-3, model="pw", max_steps=20000,
             # of the contact force, relax's chunked protocol step): the onset packing is stored,
             # so polish it to the round-off floor, and decide on the polished V/N (replicated
             # on every rank, as the protocol steps: the decision is the one-rank decision)
-            r = polish_onset(system, pk.mass, inertia, comm=comm)
+            r = polish_onset(system, pk.mass, inertia, vtol, comm=comm)
             # still above the floor: a state sliding along the soft rotations rather than a
             # minimum in the window; minimise it on until it settles or leaves the window
             # (docs/packing.md, "A sliding onset is minimised on")
