@@ -36,7 +36,8 @@ the command's own; NUMBA_NUM_THREADS, OPENBLAS_NUM_THREADS, OMP_NUM_THREADS = 1 
                                  1e-8 .. 1e-2 of paper-2d.toml; A defaults to 1.05), with FIRE and
                                  Newton counted and timed, and relax.protocol.settle (window
                                  steps and ladder packings minimised on: the calls that ran a
-                                 chunk, their FIRE steps and seconds): where the time goes, and
+                                 chunk, their FIRE steps, also in the FIRE totals, and seconds): where
+                                 the time goes, and
                                  its cost per particle (issue 15 item 4: 3D against 2D)
   newton --packing FILE [--tile K] [--krylov] [--handover]
                                  one Newton step's linear solve on the M of a relaxed packing

@@ -206,9 +206,7 @@ def relax(system, mass, inertia, vstop=-1.0, ftol=1e-15, ftol_rel=1e-4, maxsteps
         return _above(r, system, system.forces(), r.residual, t0)
     if r.status == "converged" and r.n_contacts > 0:
         target = max(ftol, 1e3 * floor(system))
-        # the V/N at which the polish stops as unjammed: the protocol's vstop, else vgone (a
-        # window step sliding down along the soft rotations spent a 321,896-step FIRE of this
-        # loop going from V/N = 1.05e-16 to 5.3e-17 below V_tol = 1e-16: docs/benchmarks.md)
+        # the V/N at which the polish stops as unjammed: the protocol's vstop, else vgone
         gone = vstop if vstop >= 0 else vgone
         n_kicks = len(POLISH_KICKS)
         v_before = math.inf
