@@ -52,3 +52,24 @@ def test_the_package_points_numba_at_its_version_directory(tmp_path):
                                                 jitcache.PREFIX + jitcache.source_digest())
     env.update(NUMBA_CACHE_DIR=str(tmp_path / "base"), ELLIPSLEPC_NUMBA_CACHE="off")
     assert child_cache_dir(env) == str(tmp_path / "base")     # Numba's own setting
+
+
+JAM = ("from ellipslepc.relax import jam\n"
+       "for dim, N in ((2, 16), (3, 24)):\n"
+       "    jam(N, dim, 1.2, dphis=(1e-4,), seed=1)\n")
+
+
+def test_a_second_process_loads_every_kernel_from_the_cache():
+    """A jam (FIRE, Newton's assembly, the neighbour lists) in a new process compiles nothing
+    that an earlier process compiled.  A kernel of a factory that calls another kernel of it
+    (FIRE's step calls its move) used to hash a random per-process identity into its cache key
+    (jitcache.name_kernels), so every process compiled FIRE's loop again."""
+    env = dict(os.environ, NUMBA_DEBUG_CACHE="1", NUMBA_NUM_THREADS="1")
+    env.pop("ELLIPSLEPC_NUMBA_CACHE", None)
+    runs = [subprocess.run([sys.executable, "-c", JAM], env=env, capture_output=True, text=True,
+                           timeout=900) for _ in range(2)]
+    for p in runs:
+        assert p.returncode == 0, p.stderr[-2000:]
+    saved = [line for line in runs[1].stdout.splitlines() + runs[1].stderr.splitlines()
+             if "data saved" in line]
+    assert saved == [], saved

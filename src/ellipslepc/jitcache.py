@@ -70,4 +70,28 @@ def configure(environ=os.environ):
     return path
 
 
+def name_kernels(scope, tag):
+    """Give every Numba dispatcher in `scope` (a kernel factory's ``locals()``) the fixed
+    identity ``ellipslepc:<tag>:<name>``; returns how many were named.
+
+    Why: Numba's cache key of a closure hashes the pickled contents of its cells (and, through
+    them, the globals of the functions they hold), and a dispatcher pickles with a random
+    identity drawn once per process.  So a factory's kernel that calls another kernel of the
+    same factory missed the cache in every new process and was compiled again: 4 s of every
+    process that ran FIRE (docs/robustness.md, "Numba's cache").  A kernel that a closure
+    calls from another module must be reached as a module attribute (``potential.pair_force``,
+    as ``geo.*`` is), which pickles by reference.  A dispatcher that has been pickled already
+    keeps its identity."""
+    from numba.core.dispatcher import Dispatcher
+    named = 0
+    for name, f in scope.items():
+        if isinstance(f, Dispatcher):
+            try:
+                f._set_uuid(f"ellipslepc:{tag}:{name}")
+            except AssertionError:      # pickled before: its identity is fixed already
+                continue
+            named += 1
+    return named
+
+
 CACHE_DIR = configure()

@@ -30,10 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from .. import jitcache
 from ..core import geometry as geo
 from ..core.packing import default_inertia
 from ..mechanics.assembly import assemble
-from ..mechanics.potential import pair_force
+from ..mechanics import potential
 
 CONVERGED, UNJAMMED, MAXSTEPS, REBUILD, ENERGY_CHANGE, FLOOR = 0, 1, 2, 3, 4, 5
 STATUS = {CONVERGED: "converged", UNJAMMED: "energy below vstop", MAXSTEPS: "maxsteps",
@@ -77,7 +78,7 @@ def _make_fire(d, dr):
                                          V, wf, d, dr)
             lam[k] = lk
             if s < 1.0:
-                e, w = pair_force(F, i, j, s, eps, grad, 0, df)
+                e, w = potential.pair_force(F, i, j, s, eps, grad, 0, df)
                 if not (every or count[k] != 0):
                     continue
                 E += e
@@ -377,6 +378,7 @@ def _make_fire(d, dr):
                  max_residual_rows=max_residual_rows, stop_rule=stop_rule, moved_far=moved_far,
                  workspace=workspace, power_rows=power_rows, ordered_sum=ordered_sum,
                  fire_scalars=fire_scalars, kick_rows=kick_rows, mix_move_rows=mix_move_rows)
+    jitcache.name_kernels(locals(), f"relax.fire.{d}d")
     return run, run_md, parts
 
 
