@@ -5,7 +5,8 @@ defined) points ``numba.config.CACHE_DIR`` at ``BASE/ellipslepc-<digest>``, wher
 ``$NUMBA_CACHE_DIR`` if set (``./run`` sets it to the checkout's ``.numba_cache``), else
 ``$XDG_CACHE_HOME/ellipslepc/numba`` (``~/.cache/ellipslepc/numba``), and <digest> is
 :func:`source_digest` of the package.  ``ELLIPSLEPC_NUMBA_CACHE=off`` leaves Numba's own
-setting alone.
+setting alone.  :func:`name_kernels` gives the kernels of a factory (closures) fixed
+identities, so that Numba's cache finds them again in a new process.
 
 Why: Numba checks a cached function against its own file only.  A kernel whose callees live in
 another file (assembly's Hessian fill calls core's contact derivatives) is loaded from the cache
@@ -77,11 +78,12 @@ def name_kernels(scope, tag):
     Why: Numba's cache key of a closure hashes the pickled contents of its cells (and, through
     them, the globals of the functions they hold), and a dispatcher pickles with a random
     identity drawn once per process.  So a factory's kernel that calls another kernel of the
-    same factory missed the cache in every new process and was compiled again: 4 s of every
-    process that ran FIRE (docs/robustness.md, "Numba's cache").  A kernel that a closure
-    calls from another module must be reached as a module attribute (``potential.pair_force``,
-    as ``geo.*`` is), which pickles by reference.  A dispatcher that has been pickled already
-    keeps its identity."""
+    same factory missed the cache in every new process and was compiled again (a small jam in
+    a new process: 8.2 s before, 2.5 s after; docs/robustness.md, "Numba's cache").  A kernel
+    that a closure calls from another module must be reached as a module attribute
+    (``potential.pair_force``, as ``geo.*`` is), which pickles by reference.  A dispatcher that
+    has been pickled already keeps its identity; a Numba without ``_set_uuid`` (a private
+    method) leaves every identity alone, so such kernels are compiled again as before."""
     from numba.core.dispatcher import Dispatcher
     named = 0
     for name, f in scope.items():
@@ -90,6 +92,8 @@ def name_kernels(scope, tag):
                 f._set_uuid(f"ellipslepc:{tag}:{name}")
             except AssertionError:      # pickled before: its identity is fixed already
                 continue
+            except AttributeError:      # another Numba: compiled in every process, as before
+                return named
             named += 1
     return named
 
