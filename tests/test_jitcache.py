@@ -73,3 +73,81 @@ def test_a_second_process_loads_every_kernel_from_the_cache():
     saved = [line for line in runs[1].stdout.splitlines() + runs[1].stderr.splitlines()
              if "data saved" in line]
     assert saved == [], saved
+
+
+# A factory of one kernel per dimension, as potential, assembly and FIRE have, and a caller of
+# both variants: written to a file so that Numba caches it.  TOY_NAMED=0 leaves out
+# name_kernels (how the package's factories were before).
+TOY = '''
+import os
+import numpy as np
+from numba import njit
+from ellipslepc import jitcache
+
+
+def make(d):
+    @njit(cache=True)
+    def scale(x):
+        out = np.empty_like(x)
+        for k in range(x.shape[0]):
+            out[k] = x[k] * d
+        return out
+    if os.environ.get("TOY_NAMED") == "1":
+        jitcache.name_kernels(locals(), f"toy.{d}d")
+    return scale
+
+
+K2 = make(2)
+K3 = make(3)
+
+
+@njit(cache=True)
+def both(x):
+    return K2(x)[0], K3(x)[0]
+'''
+
+
+def toy_runs(tmp_path, named):
+    """Three processes over one fresh cache: the 3D variant alone, the 2D variant alone (each
+    the first compile of its process), then a caller of both.  Returns what the caller got."""
+    (tmp_path / "toy.py").write_text(TOY)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / f"cache{named}"),
+               TOY_NAMED=str(int(named)), PYTHONPATH=os.pathsep.join(
+                   [str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    env.pop("ELLIPSLEPC_NUMBA_CACHE", None)
+    out = []
+    for code in ("toy.K3(np.ones(2))", "toy.K2(np.ones(2))", "print(*toy.both(np.ones(2)))"):
+        p = subprocess.run([sys.executable, "-c", f"import numpy as np, toy; {code}"], env=env,
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
+        out.append(p.stdout.split())
+    return [float(x) for x in out[-1]]
+
+
+def test_the_2d_and_3d_kernels_of_a_factory_never_share_a_compiled_symbol(tmp_path):
+    """Numba names a compiled function by its qualified name, a per-process counter and its
+    argument types, so the 2D and 3D kernels of one factory, compiled first in two processes,
+    get the same symbol, and a caller of both, compiled over the cache, runs one body for both
+    (the finite-size study's null-space count after a 3D task saw a contact Jacobian of 1e15).
+    With name_kernels (the variant in the qualified name) each keeps its own: 2 and 3.  Without
+    it (TOY_NAMED=0) this Numba (0.68.1) gives 3 and 3 (checked)."""
+    assert toy_runs(tmp_path, named=True) == [2.0, 3.0]
+
+
+def test_every_factory_variant_has_its_own_name_and_cache_file():
+    """The package's kernel factories (the pair loop, the Hessian rows, FIRE) name their 2D and
+    3D kernels apart (name_kernels), so the two never share a symbol or a cache index."""
+    from numba.core.dispatcher import Dispatcher
+    from ellipslepc.mechanics import assembly, potential
+    from ellipslepc.relax import fire
+    pairs = [(potential._eval_chunk_2d, potential._eval_chunk_3d),
+             (assembly._fill_rows_2d, assembly._fill_rows_3d)]
+    pairs += [(fire._FIRE[2], fire._FIRE[3]), (fire._MD[2], fire._MD[3])]
+    pairs += [(fire._PARTS[2][k], fire._PARTS[3][k]) for k in fire._PARTS[2]
+              if isinstance(fire._PARTS[2][k], Dispatcher)]
+    assert len(pairs) > 10
+    for a, b in pairs:
+        assert a.py_func.__qualname__ != b.py_func.__qualname__
+        assert a._cache._cache_file._index_name != b._cache._cache_file._index_name
+    names = [f.py_func.__qualname__ for ab in pairs for f in ab]
+    assert len(set(names)) == len(names)

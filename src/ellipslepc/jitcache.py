@@ -5,7 +5,8 @@ defined) points ``numba.config.CACHE_DIR`` at ``BASE/ellipslepc-<digest>``, wher
 ``$NUMBA_CACHE_DIR`` if set (``./run`` sets it to the checkout's ``.numba_cache``), else
 ``$XDG_CACHE_HOME/ellipslepc/numba`` (``~/.cache/ellipslepc/numba``), and <digest> is
 :func:`source_digest` of the package.  ``ELLIPSLEPC_NUMBA_CACHE=off`` leaves Numba's own
-setting alone.  :func:`name_kernels` gives the kernels of a factory (closures) fixed
+setting alone.  :func:`name_kernels` gives the kernels of a factory (closures) names of
+their own per variant, so that a 2D and a 3D kernel never share a compiled symbol, and fixed
 identities, so that Numba's cache finds them again in a new process.
 
 Why: Numba checks a cached function against its own file only.  A kernel whose callees live in
@@ -72,29 +73,45 @@ def configure(environ=os.environ):
 
 
 def name_kernels(scope, tag):
-    """Give every Numba dispatcher in `scope` (a kernel factory's ``locals()``) the fixed
-    identity ``ellipslepc:<tag>:<name>``; returns how many were named.
+    """Give every Numba dispatcher in `scope` (a kernel factory's ``locals()``) a name and an
+    identity of its own: the qualified name ``<qualname>[<tag>]`` (tag: the factory and its
+    variant, such as ``relax.fire.2d``) and the fixed identity ``ellipslepc:<tag>:<name>``.
+    Call it in the factory, before any kernel of it is compiled; returns how many dispatchers
+    got a fixed identity.
 
-    Why: Numba's cache key of a closure hashes the pickled contents of its cells (and, through
-    them, the globals of the functions they hold), and a dispatcher pickles with a random
-    identity drawn once per process.  So a factory's kernel that calls another kernel of the
-    same factory missed the cache in every new process and was compiled again (a small jam in
-    a new process: 8.2 s before, 2.5 s after; docs/robustness.md, "Numba's cache").  A kernel
-    that a closure calls from another module must be reached as a module attribute
-    (``potential.pair_force``, as ``geo.*`` is), which pickles by reference.  A dispatcher that
-    has been pickled already keeps its identity; a Numba without ``_set_uuid`` (a private
-    method) leaves every identity alone, so such kernels are compiled again as before."""
+    Why the name: the kernels a factory makes for 2D and for 3D are one Python function with
+    one qualified name, and they take the same argument types.  Numba names a compiled
+    function by its qualified name, a counter that each process starts again, and the argument
+    types; two processes that compile the two variants in the same order give them the same
+    symbol, and a process that loads both from the cache runs one body for both calls (the
+    linker keeps the first definition of a name).  A 2D count after a 3D one in one process
+    then saw a contact Jacobian of 1e15 instead of 766 (docs/robustness.md, "Numba's cache").
+    With the variant in the name no two different bodies share a symbol, and each variant has
+    its own index file in the cache.
+
+    Why the identity: Numba's cache key of a closure hashes the pickled contents of its cells
+    (and, through them, the globals of the functions they hold), and a dispatcher pickles with a
+    random identity drawn once per process.  So a factory's kernel that calls another kernel of
+    the same factory missed the cache in every new process and was compiled again (a small jam
+    in a new process: 8.2 s before, 2.5 s after).  A kernel that a closure calls from another
+    module must be reached as a module attribute (``potential.pair_force``, as ``geo.*`` is),
+    which pickles by reference.  A dispatcher that has been pickled already keeps its identity;
+    a Numba without ``_set_uuid`` (a private method) leaves every identity alone, so such
+    kernels are compiled again in each process, as before."""
     from numba.core.dispatcher import Dispatcher
+    kernels = [(name, f) for name, f in scope.items() if isinstance(f, Dispatcher)]
+    for _, f in kernels:
+        f.py_func.__qualname__ = f"{f.py_func.__qualname__}[{tag}]"
+        f.enable_caching()      # the cache's file names follow the qualified name
     named = 0
-    for name, f in scope.items():
-        if isinstance(f, Dispatcher):
-            try:
-                f._set_uuid(f"ellipslepc:{tag}:{name}")
-            except AssertionError:      # pickled before: its identity is fixed already
-                continue
-            except AttributeError:      # another Numba: compiled in every process, as before
-                return named
-            named += 1
+    for name, f in kernels:
+        try:
+            f._set_uuid(f"ellipslepc:{tag}:{name}")
+        except AssertionError:      # pickled before: its identity is fixed already
+            continue
+        except AttributeError:      # another Numba: compiled in every process, as before
+            break
+        named += 1
     return named
 
 

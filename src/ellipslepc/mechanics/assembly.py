@@ -21,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit, prange
 
+from .. import jitcache
 from ..core import geometry as geo
 from ..core.neighbours import adjacency
 from ..errors import InputError
@@ -122,6 +123,7 @@ def _make_fill_rows(d, dr):
                         dataH[st + ds * df + cc] += ga * g2[0, oi + cc]
                         dataS[st + ds * df + cc] += w * h[oi + a, oi + cc]
 
+    jitcache.name_kernels(locals(), f"mechanics.assembly.{d}d")
     return fill_rows
 
 

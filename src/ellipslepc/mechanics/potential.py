@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from .. import jitcache
 from ..core import geometry as geo
 from ..core.neighbours import VerletList
 from ..errors import InputError
@@ -39,6 +40,7 @@ def _make_eval_chunk(d, dr):
             s[k] = sk
             lam[k] = lk
 
+    jitcache.name_kernels(locals(), f"mechanics.potential.{d}d")
     return chunk
 
 
