@@ -151,3 +151,47 @@ def test_every_factory_variant_has_its_own_name_and_cache_file():
         assert a._cache._cache_file._index_name != b._cache._cache_file._index_name
     names = [f.py_func.__qualname__ for ab in pairs for f in ab]
     assert len(set(names)) == len(names)
+
+
+RACE = '''
+import multiprocessing as mp
+import sys
+
+
+def worker(path, w, n, barrier):
+    import ellipslepc.jitcache  # noqa: F401  (locks Numba's cache saves)
+    from numba.core.caching import IndexDataCacheFile
+    f = IndexDataCacheFile(path, "f", ("stamp", 1))
+    barrier.wait()
+    for k in range(n):
+        f.save(("key", w, k), ("data", w, k))
+
+
+if __name__ == "__main__":
+    path = sys.argv[1]
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(4)
+    ps = [ctx.Process(target=worker, args=(path, w, 25, barrier)) for w in range(4)]
+    for p in ps:
+        p.start()
+    for p in ps:
+        p.join()
+    assert all(p.exitcode == 0 for p in ps)
+    from numba.core.caching import IndexDataCacheFile
+    f = IndexDataCacheFile(path, "f", ("stamp", 1))
+    print(sum(f.load(("key", w, k)) != ("data", w, k) for w in range(4) for k in range(25)))
+'''
+
+
+def test_processes_saving_to_one_cache_index_at_once_lose_no_entry(tmp_path):
+    """Four processes save 25 entries each into one Numba cache index at the same moment (as
+    MPI ranks or test workers compiling one kernel): every entry is there afterwards and loads
+    its own data.  Numba's own save (read the index, add, write back, no lock) lost or mixed up
+    18 and 23 of the 100 in two runs; jitcache.lock_cache_saves serialises them."""
+    (tmp_path / "race.py").write_text(RACE)
+    (tmp_path / "cache").mkdir()
+    p = subprocess.run([sys.executable, str(tmp_path / "race.py"), str(tmp_path / "cache")],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert jitcache.LOCKED
+    assert int(p.stdout.split()[-1]) == 0

@@ -7,7 +7,8 @@ defined) points ``numba.config.CACHE_DIR`` at ``BASE/ellipslepc-<digest>``, wher
 :func:`source_digest` of the package.  ``ELLIPSLEPC_NUMBA_CACHE=off`` leaves Numba's own
 setting alone.  :func:`name_kernels` gives the kernels of a factory (closures) names of
 their own per variant, so that a 2D and a 3D kernel never share a compiled symbol, and fixed
-identities, so that Numba's cache finds them again in a new process.
+identities, so that Numba's cache finds them again in a new process; :func:`lock_cache_saves`
+(called on import) makes Numba's saves into one index file one at a time across processes.
 
 Why: Numba checks a cached function against its own file only.  A kernel whose callees live in
 another file (assembly's Hessian fill calls core's contact derivatives) is loaded from the cache
@@ -18,6 +19,7 @@ gives a fresh directory, compiled once; editing a module without kernels keeps t
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import pathlib
@@ -115,4 +117,46 @@ def name_kernels(scope, tag):
     return named
 
 
+def lock_cache_saves():
+    """Make Numba's cache saves one at a time per index file (an exclusive ``flock`` of
+    ``<index>.lock`` around ``IndexDataCacheFile.save``); returns whether saves are locked.
+
+    Why: a save reads a function's index, adds its entry with the first free data-file number
+    and writes both back, with no lock.  Two processes that compile the same function at once
+    (two MPI ranks, two test workers, a job array over one cache) read the same index, so one
+    entry is lost or, worse, an entry names the other's data file and a later process loads the
+    wrong code.  Four processes saving 25 entries each at once into one index lost or mixed up
+    18 and 23 of the 100 in two runs (tests/test_jitcache.py).  Loads need no lock: the index
+    and the data files are replaced whole (os.replace).  Where ``flock`` is refused (some
+    network file systems), the save goes on unlocked, as Numba's own."""
+    try:
+        import fcntl
+        from numba.core.caching import IndexDataCacheFile
+    except ImportError:         # no fcntl (Windows) or another Numba: its own saves
+        return False
+    save = IndexDataCacheFile.save
+    if getattr(save, "ellipslepc_locked", False):
+        return True
+
+    @functools.wraps(save)
+    def locked_save(self, key, data):
+        try:
+            fd = os.open(self._index_path + ".lock", os.O_CREAT | os.O_RDWR, 0o644)
+        except OSError:
+            return save(self, key, data)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            except OSError:
+                pass
+            return save(self, key, data)
+        finally:
+            os.close(fd)        # and with it the lock
+
+    locked_save.ellipslepc_locked = True
+    IndexDataCacheFile.save = locked_save
+    return True
+
+
 CACHE_DIR = configure()
+LOCKED = lock_cache_saves()
