@@ -29,7 +29,7 @@ from ellipslepc.mechanics.potential import system_from_packing
 from ellipslepc.relax.driver import measured_residual
 from ellipslepc.spectra.common import counting
 from ellipslepc.spectra.nullspace import (GAP_MIN, gap_count, gap_ratios, gram_rows,
-                                         quartic_contacts)
+                                         inf_norm, quartic_contacts)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from off_floor import as_they_end  # noqa: E402
@@ -41,7 +41,7 @@ def lowest_of_g(pk, system, cnt):
     pairs, lam, keep = quartic_contacts(pk, cnt)
     cpairs, perm = contact_order(pairs)
     G = gram_rows(pk, system, cpairs, np.asarray(lam, dtype=float)[perm], keep, 0, len(cpairs))
-    return np.linalg.eigvalsh(G.toarray()), float(abs(G).sum(axis=1).max())
+    return np.linalg.eigvalsh(G.toarray()), inf_norm(G)
 
 
 def margin(pk):

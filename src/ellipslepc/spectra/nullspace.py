@@ -138,6 +138,12 @@ def gap_count(eigenvalues, scale, n_rows=None, what="G = B B^T"):
     return k, float(r[k]), float(math.sqrt(zeros[k] * a[k]))
 
 
+def inf_norm(G):
+    """||G||_inf, the largest row sum of |G| (0 for no rows): the scale of the count's round-off
+    floor and zero threshold (module docstring)."""
+    return float(abs(G).sum(axis=1).max()) if G.shape[0] else 0.0
+
+
 def _lowest_dense(G):
     return np.linalg.eigvalsh(G.toarray() if sp.issparse(G) else G)
 
@@ -152,7 +158,7 @@ def _lowest_scipy(G, m, scale):
 def _count_serial(G, method, what):
     """n_ss of the whole (serial, scipy) Gram matrix G."""
     nc = G.shape[0]
-    scale = float(abs(G).sum(axis=1).max()) if nc else 0.0
+    scale = inf_norm(G)
     if nc == 0:
         return 0, math.nan, 0.0, np.zeros(0), scale
     if method == "auto":
@@ -211,7 +217,7 @@ def gram_petsc(packing, system, pairs, lam, keep, comm):
     lo, hi = block_range(packing.N, size, rank)
     c_lo, c_hi = (int(x) for x in np.searchsorted(pairs[:, 0], [lo, hi]))
     Gl = gram_rows(packing, system, pairs, lam, keep, c_lo, c_hi)
-    loc = float(abs(Gl).sum(axis=1).max()) if Gl.shape[0] else 0.0
+    loc = inf_norm(Gl)
     scale = float(comm.tompi4py().allreduce(loc, op=_mpi_max()))
     G, _ = ss.drop_zero_dofs(Gl, c_lo, len(pairs), comm=comm, keep=np.ones(len(pairs), bool))
     return G, scale
