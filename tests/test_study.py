@@ -706,8 +706,13 @@ def test_a_packing_whose_analysis_fails_is_left_out_and_the_task_kept(monkeypatc
     said = []
     groups, _, skipped, uncounted = study.run_task(task, cfg, log=said.append)
     assert skipped == [0.0] and uncounted == [0.0]
-    assert sorted(groups) == [f"/{task.name}/dphi{d:.3g}" for d in sorted(task.dphi)]
+    left = f"/left_out/{task.name}/onset"
+    assert sorted(groups) == sorted([f"/{task.name}/dphi{d:.3g}" for d in task.dphi] + [left])
     assert any("onset: analysis failed, left out: zero modes of H" in m for m in said)
+    # the left-out onset keeps its configuration (to be analysed again), not its spectra
+    ds, at = groups[left]
+    assert "eigenvalues" not in ds and at["dphi"] == 0.0
+    assert at["analysis_error"] == "zero modes of H: no gap (test)"
 
 
 def test_a_task_with_no_packing_left_keeps_its_uncounted_packings(monkeypatch, tmp_path):
@@ -735,6 +740,18 @@ def test_a_task_with_no_packing_left_keeps_its_uncounted_packings(monkeypatch, t
         failed, uncounted = (json.loads(f.attrs[k]) for k in ("failed", "uncounted"))
     assert [t for t, _ in failed] == [task.name]
     assert uncounted == [[task.name, d] for d in [0.0] + sorted(task.dphi)]
+    # the packings themselves are kept, under /left_out, as packings (the ones the task made:
+    # the same seed gives the same packings), and are not read as results
+    from ellipslepc.io import read_packings
+    kept = read_packings(out)
+    assert sorted(kept) == sorted(e.value.left)
+    assert sorted(kept) == sorted(f"/left_out/{task.name}/{'onset' if d == 0 else f'dphi{d:.3g}'}"
+                                  for d in [0.0] + list(task.dphi))
+    onset = kept[f"/left_out/{task.name}/onset"]
+    made = e.value.left[f"/left_out/{task.name}/onset"][0]
+    assert onset.position.tolist() == made["position"].tolist() and onset.dphi == 0.0
+    assert onset.extra_attrs["analysis_error"] == "zero modes of H: no gap (test)"
+    assert study.read_study(out).records == []
 
 
 def test_variant_inertia_scale_and_protocol_reach_jam_and_the_groups(monkeypatch):

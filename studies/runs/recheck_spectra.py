@@ -24,6 +24,7 @@ from ellipslepc import spectra
 from ellipslepc.io import read_packings
 from ellipslepc.mechanics.potential import system_from_packing
 from ellipslepc.relax.driver import measured_residual
+from ellipslepc.studies.runner import LEFT_OUT
 
 KEYS = ("eigenvalues", "h_eigenvalues", "s_eigenvalues")
 
@@ -57,6 +58,8 @@ def main(argv=None):
     for parts in a.parts:
         for path in sorted(glob.glob(os.path.join(parts, "task*.h5"))):
             for name, pk in read_packings(path).items():
+                if name.startswith(f"/{LEFT_OUT}/"):    # not analysed: nothing to compare
+                    continue
                 diff, nq0, nq1, r0, r1 = recheck(path, name, pk)
                 off = diff > a.tol or nq0 != nq1
                 bad += off

@@ -62,22 +62,33 @@ def norm_group(group: str) -> str:
 
 # ----------------------------------------------------------------------------- writing
 
-def _write_group(f: h5py.File, group_path: str, p: Packing) -> None:
-    """Write packing ``p`` into ``f`` at ``group_path`` (creating groups in creation order)."""
-    g = f
-    for part in [q for q in group_path.split("/") if q]:
-        g = g[part] if part in g else g.create_group(part, track_order=True)
-    for name in REQUIRED_DATASETS + OPTIONAL_DATASETS:
-        if name in g:
-            raise InputError(f"group {group_path!r} already holds {name!r}")
-        g.create_dataset(name, data=np.asarray(getattr(p, name), dtype=np.float64))
+def packing_group(p: Packing):
+    """(datasets, attrs) of packing ``p`` as a packing group stores them (docs/format.md): what
+    :func:`read_packings` reads back, for writers that compose a file of several kinds of group
+    (io.results.write_groups)."""
+    datasets = {name: np.asarray(getattr(p, name), dtype=np.float64)
+                for name in REQUIRED_DATASETS + OPTIONAL_DATASETS}
     attrs = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "dim": p.dim, "N": p.N, "alpha": p.alpha, "phi": p.phi,
         "phi_J": p.phi_J, "dphi": p.dphi, "energy": p.energy, "seed": p.seed,
         "contact_model": p.contact_model,
     }
-    for key, value in list(attrs.items()) + list(p.extra_attrs.items()):
+    attrs.update(p.extra_attrs)
+    return datasets, attrs
+
+
+def _write_group(f: h5py.File, group_path: str, p: Packing) -> None:
+    """Write packing ``p`` into ``f`` at ``group_path`` (creating groups in creation order)."""
+    g = f
+    for part in [q for q in group_path.split("/") if q]:
+        g = g[part] if part in g else g.create_group(part, track_order=True)
+    datasets, attrs = packing_group(p)
+    for name, data in datasets.items():
+        if name in g:
+            raise InputError(f"group {group_path!r} already holds {name!r}")
+        g.create_dataset(name, data=data)
+    for key, value in attrs.items():
         g.attrs[key] = value
 
 

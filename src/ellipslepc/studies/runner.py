@@ -34,7 +34,7 @@ from ..analysis import quartic
 from ..errors import SolveError
 from ..spectra.nullspace import COUNT_ERROR
 from ..io import atomic
-from ..io.packings import plain_value
+from ..io.packings import packing_group, plain_value
 from ..io.results import write_groups
 from ..io.resume import LockedError, PartsDir, ResumeError, RunLock
 from ..relax.protocol import CHECKPOINT_TAILS, jam, remove_checkpoints
@@ -43,6 +43,10 @@ from .config import (QuarticConfig, StudyConfig, StudyError, Task, Variant, conf
 
 FORMAT = "ellipslepc-study"
 FORMAT_VERSION = 1
+#: the root group of the packings whose analysis failed (LEFT_OUT/<task>/<onset|dphi...>): their
+#: configurations as packing groups (io.packings.packing_group) with the reason in the attribute
+#: analysis_error, so that they can be analysed again without making them again
+LEFT_OUT = "left_out"
 
 
 # ------------------------------------------------------------------------------- one packing
@@ -165,7 +169,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None, checkpoint=N
     """All packing groups of one task: ({group: (datasets, attrs)}, wall time, skipped dphi,
     uncounted dphi).  skipped: every dphi left out (0 for the onset); uncounted: those of them
     whose analysis failed (the zero-mode count of H without a clear gap), which the report
-    counts against the N_z rule.  checkpoint: jam's path prefix of resumable protocol state
+    counts against the N_z rule; their configurations are groups under /LEFT_OUT/.  checkpoint: jam's path prefix of resumable protocol state
     (relax.protocol.jam; the caller removes it once the task's shard is written), so that a
     task stopped in its onset search or ladder goes on from there, with the same packings.
     The wall time is that of this call."""
@@ -175,6 +179,7 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None, checkpoint=N
               vtol=v.vtol, minimizer=v.minimizer, ktol=v.ktol, progress=progress, stop=v.stop,
               checkpoint=checkpoint, inertia_scale=v.inertia_scale, protocol=v.protocol)
     out = {}
+    left = {}
     info = variant_info(v, task.series, task.name, alpha=task.alpha)
     skipped = []
     uncounted = []
@@ -196,6 +201,9 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None, checkpoint=N
             # count of H) is left out and said so; the task keeps its other packings
             skipped.append(dphi)
             uncounted.append(dphi)
+            ds, at = packing_group(pk)
+            left[f"/{LEFT_OUT}/{task.name}/{tag}"] = (ds, dict(at, **info,
+                                                                analysis_error=str(e)))
             if log is not None:
                 log(f"{tag}: analysis failed, left out: {e}")
             continue
@@ -207,17 +215,20 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None, checkpoint=N
                 + (f" delta*={at['delta_star_low']:.3g}" if do_q else ""))
     if not out or len([d for d in skipped if d > 0]) == len(task.dphi) > 0:
         raise NothingToKeep(f"no packing to keep: not converged, unjammed or not analysable at "
-                            f"dphi {skipped}", skipped, uncounted)
+                            f"dphi {skipped}", skipped, uncounted, left)
+    out.update(left)
     return out, time.perf_counter() - t0, skipped, uncounted
 
 
 class NothingToKeep(SolveError):
     """run_task's failure when no packing of the task is kept: carries its skipped and
-    uncounted dphi, which the task's shard keeps (shard_failures counts the uncounted ones)."""
+    uncounted dphi, which the task's shard keeps (shard_failures counts the uncounted ones),
+    and the groups of the packings whose analysis failed (/LEFT_OUT/...)."""
 
-    def __init__(self, message, skipped, uncounted):
+    def __init__(self, message, skipped, uncounted, left=None):
         super().__init__(message)
         self.skipped, self.uncounted = list(skipped), list(uncounted)
+        self.left = dict(left or {})
 
 
 # ------------------------------------------------------------------------------- files
@@ -237,8 +248,16 @@ def _packing_groups(f):
     return sorted(out)
 
 
+def _left_out_groups(f):
+    """The groups of packings whose analysis failed (/LEFT_OUT/<task>/<tag>)."""
+    if LEFT_OUT not in f:
+        return []
+    return sorted(f"/{LEFT_OUT}/{t}/{g}" for t in f[LEFT_OUT] for g in f[LEFT_OUT][t])
+
+
 def _merge(out, shards, root_attrs):
-    """Copy the packing groups of every shard into `out`, atomically (io's writer)."""
+    """Copy the packing groups of every shard, and those of its packings whose analysis failed
+    (/LEFT_OUT/), into `out`, atomically (io's writer)."""
     size = sum(os.path.getsize(p) for p in shards) + 65536
     with atomic.h5_file(out, size) as fo:
         for k, v in root_attrs.items():
@@ -246,7 +265,7 @@ def _merge(out, shards, root_attrs):
                 fo.attrs[k] = v
         for p in shards:
             with h5py.File(p, "r") as fi:
-                for g in _packing_groups(fi):
+                for g in _packing_groups(fi) + _left_out_groups(fi):
                     parent = g.rsplit("/", 1)[0] or "/"
                     fo.require_group(parent)
                     fi.copy(fi[g], fo[parent], name=g.rsplit("/", 1)[1])
@@ -450,12 +469,13 @@ def _run_tasks(cfg, text, out, tasks, pdir, digest, t_start, comm, partial, quie
             failed.append((t.name, str(e)))
             say(f"task {t.index + 1}/{len(tasks)} {t.name}: FAILED: {e}")
             # a failed task is recorded as done (no packings) so that resuming does not loop
-            more = {}
+            more, left = {}, {}
             if isinstance(err, NothingToKeep):
                 more = dict(skipped_dphi=json.dumps(err.skipped),
                             uncounted_dphi=json.dumps(err.uncounted))
-            write_study_groups(shard, {}, dict(complete=1, failed=str(e), task=t.name, **more,
-                                               **resumed))
+                left = err.left
+            write_study_groups(shard, left, dict(complete=1, failed=str(e), task=t.name, **more,
+                                                 **resumed))
             remove_checkpoints(ckpt)
             ran += 1
             continue
