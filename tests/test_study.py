@@ -827,3 +827,28 @@ def test_a_task_stopped_in_its_onset_search_resumes_from_its_checkpoint(tmp_path
         for k in ("position", "orientation", "semi_axes", "eigenvalues"):
             assert np.array_equal(ra.data[k], rb.data[k]), (ra.group, k)
         assert ra.attrs["phi_J"] == rb.attrs["phi_J"]
+
+
+def test_recheck_spectra_finds_a_stored_spectrum_that_the_configuration_does_not_give(
+        band_task, tmp_path, capsys):
+    """studies/runs/recheck_spectra.py (the check of kept shards after the Numba cache fault)
+    remakes each stored packing's spectra: a shard as the study writes it passes, bitwise;
+    one whose stored eigenvalues of M were changed by 1e-6 of the largest is reported."""
+    import h5py
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "studies", "runs"))
+    try:
+        import recheck_spectra
+    finally:
+        sys.path.pop(0)
+    task, groups = band_task
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    study.write_study_groups(str(parts / "task00000.h5"), groups, dict(complete=1))
+    assert recheck_spectra.main([str(parts)]) == 0
+    assert "0 differ" in capsys.readouterr().out
+    with h5py.File(parts / "task00000.h5", "r+") as f:
+        w = f[f"/{task.name}/onset/eigenvalues"]
+        w[-1] = w[-1] * (1 + 1e-6)
+    assert recheck_spectra.main([str(parts)]) == 1
+    out = capsys.readouterr().out
+    assert "1 differ" in out and f"/{task.name}/onset" in out.split("DIFFERS")[0]
