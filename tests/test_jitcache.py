@@ -187,7 +187,7 @@ def test_processes_saving_to_one_cache_index_at_once_lose_no_entry(tmp_path):
     """Four processes save 25 entries each into one Numba cache index at the same moment (as
     MPI ranks or test workers compiling one kernel): every entry is there afterwards and loads
     its own data.  Numba's own save (read the index, add, write back, no lock) lost or mixed up
-    18 and 23 of the 100 in two runs; jitcache.lock_cache_saves serialises them."""
+    18, 23 and 63 of the 100 in three runs; jitcache.lock_cache_saves serialises them."""
     (tmp_path / "race.py").write_text(RACE)
     (tmp_path / "cache").mkdir()
     p = subprocess.run([sys.executable, str(tmp_path / "race.py"), str(tmp_path / "cache")],

@@ -87,7 +87,7 @@ def name_kernels(scope, tag):
     types; two processes that compile the two variants in the same order give them the same
     symbol, and a process that loads both from the cache runs one body for both calls (the
     linker keeps the first definition of a name).  A 2D count after a 3D one in one process
-    then saw a contact Jacobian of 1e15 instead of 766 (docs/robustness.md, "Numba's cache").
+    then saw a contact Jacobian with sum |B| = 1e15 instead of 766 (docs/robustness.md, "Numba's cache").
     With the variant in the name no two different bodies share a symbol, and each variant has
     its own index file in the cache.
 
@@ -126,7 +126,7 @@ def lock_cache_saves():
     (two MPI ranks, two test workers, a job array over one cache) read the same index, so one
     entry is lost or, worse, an entry names the other's data file and a later process loads the
     wrong code.  Four processes saving 25 entries each at once into one index lost or mixed up
-    18 and 23 of the 100 in two runs (tests/test_jitcache.py).  Loads need no lock: the index
+    18, 23 and 63 of the 100 in three runs (tests/test_jitcache.py).  Loads need no lock: the index
     and the data files are replaced whole (os.replace).  Where ``flock`` is refused (some
     network file systems), the save goes on unlocked, as Numba's own."""
     try:
