@@ -36,7 +36,8 @@ def recheck(path, name, pk):
         old = {k: np.sort(g[k][()]) for k in KEYS if k in g}
         nq_old = int(g.attrs.get("n_quartic", -1))
         res_old = float(g.attrs.get("residual", np.nan))
-    m = spectra.analyse(pk, solver="dense", dos=False)
+    # "try": a count without a gap now is a difference (n_quartic -1), not a stop
+    m = spectra.analyse(pk, solver="dense", dos=False, zero_count="try")
     diff = 0.0
     for k, w in old.items():
         new = np.sort(np.asarray(m.datasets[k]))
