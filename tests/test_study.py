@@ -751,7 +751,11 @@ def test_a_task_with_no_packing_left_keeps_its_uncounted_packings(monkeypatch, t
     made = e.value.left[f"/left_out/{task.name}/onset"][0]
     assert onset.position.tolist() == made["position"].tolist() and onset.dphi == 0.0
     assert onset.extra_attrs["analysis_error"] == "zero modes of H: no gap (test)"
-    assert study.read_study(out).records == []
+    res = study.read_study(out)
+    assert res.records == [] and res.left_out == sorted(kept)
+    from ellipslepc.studies.report import nz_summary
+    said = " ".join(nz_summary(res))
+    assert f"configurations of {len(kept)} of them are kept" in said and "/left_out/" in said
 
 
 def test_variant_inertia_scale_and_protocol_reach_jam_and_the_groups(monkeypatch):

@@ -130,7 +130,10 @@ def nz_summary(res):
         L.append(f"Not in these numbers: {what} left out of the study because the zero-mode "
                  f"count of H had no clear spectral gap ({names}). Counted as misses: "
                  f"{sum(nz)} of {len(nz) + len(unc)} "
-                 f"({100 * sum(nz) / (len(nz) + len(unc)):.1f}%).\n")
+                 f"({100 * sum(nz) / (len(nz) + len(unc)):.1f}%)."
+                 + (f" The configurations of {len(res.left_out)} of them are kept in the "
+                    "results file under /left_out/<task>/, to be counted again (docs/"
+                    "studies.md, \"Results file\")." if res.left_out else "") + "\n")
     tight = [bool(r.attrs["nz_rule"]) for r in res.records
              if r.attrs["alpha"] > 1 and not loose_vtol(r)]
     if len(tight) < len(nz):

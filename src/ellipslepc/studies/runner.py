@@ -249,10 +249,17 @@ def _packing_groups(f):
 
 
 def _left_out_groups(f):
-    """The groups of packings whose analysis failed (/LEFT_OUT/<task>/<tag>)."""
+    """The groups of packings whose analysis failed (/LEFT_OUT/<task>/<tag>; a task's name
+    holds its series: <series>/<name>)."""
     if LEFT_OUT not in f:
         return []
-    return sorted(f"/{LEFT_OUT}/{t}/{g}" for t in f[LEFT_OUT] for g in f[LEFT_OUT][t])
+    out = []
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Group) and "position" in obj:
+            out.append(f"/{LEFT_OUT}/{name}")
+    f[LEFT_OUT].visititems(visit)
+    return sorted(out)
 
 
 def _merge(out, shards, root_attrs):
@@ -543,6 +550,9 @@ class Results:
     sources: List["Results"] = field(default_factory=list)
     #: records left out of `records` as saddles of V (studies.fits.without_saddles)
     saddles: List[Record] = field(default_factory=list)
+    #: the groups of the packings whose analysis failed (/LEFT_OUT/<task>/<tag>), kept with
+    #: their configurations only
+    left_out: List[str] = field(default_factory=list)
 
     @property
     def config(self) -> StudyConfig:
@@ -594,7 +604,8 @@ def read_study(path) -> Results:
                 at["alpha"] = float(f"{float(at['alpha']):.10g}")
             data = {k: grp[k][()] for k in grp.keys()}
             recs.append(Record(g, at, data))
-    return Results(path, root, recs)
+        left = _left_out_groups(f)
+    return Results(path, root, recs, left_out=left)
 
 
 #: what has to agree for packings of several results files to be pooled: the analysis
@@ -630,7 +641,8 @@ def pool_studies(results: List[Results]) -> Results:
     root["partial"] = int(any(int(r.root.get("partial", 0)) for r in results))
     root["wall_time"] = sum(float(r.root.get("wall_time", 0.0)) for r in results)
     return Results(first.path, root, [rec for r in results for rec in r.records],
-                   first.fit_range, list(results))
+                   first.fit_range, list(results),
+                   left_out=[g for r in results for g in r.left_out])
 
 
 def read_studies(paths) -> Results:
