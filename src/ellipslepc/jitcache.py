@@ -87,9 +87,9 @@ def name_kernels(scope, tag):
     types; two processes that compile the two variants in the same order give them the same
     symbol, and a process that loads both from the cache runs one body for both calls (the
     linker keeps the first definition of a name).  A 2D count after a 3D one in one process
-    then saw a contact Jacobian with sum |B| = 1e15 instead of 766 (docs/robustness.md, "Numba's cache").
-    With the variant in the name no two different bodies share a symbol, and each variant has
-    its own index file in the cache.
+    then saw a contact Jacobian with sum |B| = 1e15 instead of 766 (docs/robustness.md,
+    "Numba's cache").  With the variant in the name no two different bodies share a symbol,
+    and each variant has its own index file in the cache.
 
     Why the identity: Numba's cache key of a closure hashes the pickled contents of its cells
     (and, through them, the globals of the functions they hold), and a dispatcher pickles with a

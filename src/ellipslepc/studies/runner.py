@@ -169,10 +169,11 @@ def run_task(task: Task, cfg: StudyConfig, progress=None, log=None, checkpoint=N
     """All packing groups of one task: ({group: (datasets, attrs)}, wall time, skipped dphi,
     uncounted dphi).  skipped: every dphi left out (0 for the onset); uncounted: those of them
     whose analysis failed (the zero-mode count of H without a clear gap), which the report
-    counts against the N_z rule; their configurations are groups under /LEFT_OUT/.  checkpoint: jam's path prefix of resumable protocol state
-    (relax.protocol.jam; the caller removes it once the task's shard is written), so that a
-    task stopped in its onset search or ladder goes on from there, with the same packings.
-    The wall time is that of this call."""
+    counts against the N_z rule; their configurations are groups under /LEFT_OUT/.
+    checkpoint: jam's path prefix of resumable protocol state (relax.protocol.jam; the caller
+    removes it once the task's shard is written), so that a task stopped in its onset search
+    or ladder goes on from there, with the same packings.  The wall time is that of this
+    call."""
     v = task.variant
     t0 = time.perf_counter()
     res = jam(task.N, task.dim, task.alpha, dphis=task.dphi, seed=task.seed, model=v.contact,
