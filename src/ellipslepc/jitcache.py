@@ -78,8 +78,7 @@ def name_kernels(scope, tag):
     """Give every Numba dispatcher in `scope` (a kernel factory's ``locals()``) a name and an
     identity of its own: the qualified name ``<qualname>[<tag>]`` (tag: the factory and its
     variant, such as ``relax.fire.2d``) and the fixed identity ``ellipslepc:<tag>:<name>``.
-    Call it in the factory, before any kernel of it is compiled; returns how many dispatchers
-    got a fixed identity.
+    Call it in the factory, before any kernel of it is compiled.
 
     Why the name: the kernels a factory makes for 2D and for 3D are one Python function with
     one qualified name, and they take the same argument types.  Numba names a compiled
@@ -105,7 +104,6 @@ def name_kernels(scope, tag):
     for _, f in kernels:
         f.py_func.__qualname__ = f"{f.py_func.__qualname__}[{tag}]"
         f.enable_caching()      # the cache's file names follow the qualified name
-    named = 0
     for name, f in kernels:
         try:
             f._set_uuid(f"ellipslepc:{tag}:{name}")
@@ -113,8 +111,6 @@ def name_kernels(scope, tag):
             continue
         except AttributeError:      # another Numba: compiled in every process, as before
             break
-        named += 1
-    return named
 
 
 def lock_cache_saves():

@@ -29,13 +29,12 @@ from ellipslepc.studies.runner import LEFT_OUT
 KEYS = ("eigenvalues", "h_eigenvalues", "s_eigenvalues")
 
 
-def recheck(path, name, pk):
-    """(largest relative difference over KEYS, n_quartic stored, now, residual stored, now)."""
-    with h5py.File(path, "r") as f:
-        g = f[name]
-        old = {k: np.sort(g[k][()]) for k in KEYS if k in g}
-        nq_old = int(g.attrs.get("n_quartic", -1))
-        res_old = float(g.attrs.get("residual", np.nan))
+def recheck(g, pk):
+    """(largest relative difference over KEYS, n_quartic stored, now, residual stored, now) of
+    the packing pk stored in the h5py group g."""
+    old = {k: np.sort(g[k][()]) for k in KEYS if k in g}
+    nq_old = int(g.attrs.get("n_quartic", -1))
+    res_old = float(g.attrs.get("residual", np.nan))
     # "try": a count without a gap now is a difference (n_quartic -1), not a stop
     m = spectra.analyse(pk, solver="dense", dos=False, zero_count="try")
     diff = 0.0
@@ -58,17 +57,19 @@ def main(argv=None):
     worst = 0.0
     for parts in a.parts:
         for path in sorted(glob.glob(os.path.join(parts, "task*.h5"))):
-            for name, pk in read_packings(path).items():
-                if name.startswith(f"/{LEFT_OUT}/"):    # not analysed: nothing to compare
-                    continue
-                diff, nq0, nq1, r0, r1 = recheck(path, name, pk)
-                off = diff > a.tol or nq0 != nq1
-                bad += off
-                n += 1
-                worst = max(worst, diff)
-                print(f"{os.path.basename(path)} {name:42s} d_eig={diff:9.2e} "
-                      f"n_quartic {nq0}/{nq1} residual {r0:9.2e}/{r1:9.2e}"
-                      f"{'  DIFFERS' if off else ''}", flush=True)
+            packings = read_packings(path)
+            with h5py.File(path, "r") as f:
+                for name, pk in packings.items():
+                    if name.startswith(f"/{LEFT_OUT}/"):    # not analysed: nothing to compare
+                        continue
+                    diff, nq0, nq1, r0, r1 = recheck(f[name], pk)
+                    off = diff > a.tol or nq0 != nq1
+                    bad += off
+                    n += 1
+                    worst = max(worst, diff)
+                    print(f"{os.path.basename(path)} {name:42s} d_eig={diff:9.2e} "
+                          f"n_quartic {nq0}/{nq1} residual {r0:9.2e}/{r1:9.2e}"
+                          f"{'  DIFFERS' if off else ''}", flush=True)
     print(f"{n} packings; {bad} differ (tol {a.tol:g}); largest relative eigenvalue "
           f"difference {worst:.3g}")
     return 1 if bad else 0
